@@ -48,10 +48,7 @@ impl Aabb {
             if !(self.max[axis] > self.min[axis]) {
                 return Err(GeometryError::Invalid {
                     field: format!("aabb.{name}"),
-                    detail: format!(
-                        "min {} must be below max {}",
-                        self.min[axis], self.max[axis]
-                    ),
+                    detail: format!("min {} must be below max {}", self.min[axis], self.max[axis]),
                 });
             }
         }
@@ -145,10 +142,7 @@ mod tests {
     fn ray_through_centre_hits() {
         let b = unit_box();
         let origin = Point3::new(-5.0, 0.0, 1.0);
-        let ray = Ray {
-            origin,
-            direction: (b.centre() - origin).normalize(),
-        };
+        let ray = Ray { origin, direction: (b.centre() - origin).normalize() };
         let (near, far) = b.intersect(&ray).unwrap();
         assert!((near - 4.0).abs() < 1e-12 && (far - 6.0).abs() < 1e-12);
     }
@@ -156,32 +150,17 @@ mod tests {
     #[test]
     fn misses_and_behind() {
         let b = unit_box();
-        let ray = Ray {
-            origin: Point3::new(-5.0, 0.0, 3.0),
-            direction: Vector3::x(),
-        };
+        let ray = Ray { origin: Point3::new(-5.0, 0.0, 3.0), direction: Vector3::x() };
         assert_eq!(b.intersect(&ray), None, "axis-parallel miss above the box");
-        let ray = Ray {
-            origin: Point3::new(5.0, 0.0, 1.0),
-            direction: Vector3::x(),
-        };
+        let ray = Ray { origin: Point3::new(5.0, 0.0, 1.0), direction: Vector3::x() };
         assert_eq!(b.intersect(&ray), None, "box behind the origin");
-        let ray = Ray {
-            origin: Point3::new(-5.0, 2.0, 2.0),
-            direction: Vector3::x(),
-        };
-        assert!(
-            b.intersect(&ray).is_some_and(|(n, f)| f > n),
-            "edge-on ray along a face is inside"
-        );
+        let ray = Ray { origin: Point3::new(-5.0, 2.0, 2.0), direction: Vector3::x() };
+        assert!(b.intersect(&ray).is_some_and(|(n, f)| f > n), "edge-on ray along a face is inside");
     }
 
     #[test]
     fn inside_starts_at_zero() {
-        let ray = Ray {
-            origin: Point3::new(0.0, 0.0, 1.0),
-            direction: Vector3::z(),
-        };
+        let ray = Ray { origin: Point3::new(0.0, 0.0, 1.0), direction: Vector3::z() };
         assert_eq!(unit_box().intersect(&ray), Some((0.0, 1.0)));
     }
 

@@ -96,16 +96,8 @@ pub fn citystreet() -> Result<[Camera; 3], GeometryError> {
     let make = |i: usize| -> Result<Camera, GeometryError> {
         let (fx, fy, cx, cy) = K[i];
         let k = Matrix3::new(fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0);
-        k_rt(
-            &k,
-            &[DIST[i].0, DIST[i].1, 0.0, 0.0, 0.0],
-            &RT[i],
-            2704,
-            1520,
-            1e-3,
-            &flip,
-        )
-        .map_err(|e| e.in_file(format!("citystreet camera {}", [1, 3, 4][i]), ""))
+        k_rt(&k, &[DIST[i].0, DIST[i].1, 0.0, 0.0, 0.0], &RT[i], 2704, 1520, 1e-3, &flip)
+            .map_err(|e| e.in_file(format!("citystreet camera {}", [1, 3, 4][i]), ""))
     };
     Ok([make(0)?, make(1)?, make(2)?])
 }
@@ -135,30 +127,15 @@ pub fn cvcs_json(
         detail,
     };
     let numbers = |field: &str| -> Result<Vec<f64>, GeometryError> {
-        let v = value
-            .get(field)
-            .ok_or_else(|| err(field, "missing".into()))?;
+        let v = value.get(field).ok_or_else(|| err(field, "missing".into()))?;
         flatten_numbers(v).ok_or_else(|| err(field, "expected a list of numbers".into()))
     };
     let m = numbers("cameraMatrix")?;
     if m.len() != 9 {
-        return Err(err(
-            "cameraMatrix",
-            format!("expected 9 values, got {}", m.len()),
-        ));
+        return Err(err("cameraMatrix", format!("expected 9 values, got {}", m.len())));
     }
     let (w, h) = (width as f64, height as f64);
-    let k = Matrix3::new(
-        m[0] * w,
-        m[1] * w,
-        m[2] * w,
-        m[3],
-        m[4] * h,
-        m[5] * h,
-        m[6],
-        m[7],
-        m[8],
-    );
+    let k = Matrix3::new(m[0] * w, m[1] * w, m[2] * w, m[3], m[4] * h, m[5] * h, m[6], m[7], m[8]);
     let dist = numbers("distCoeffs")?;
     let three = |field: &str| -> Result<[f64; 3], GeometryError> {
         let v = numbers(field)?;
@@ -171,16 +148,13 @@ pub fn cvcs_json(
 
 /// Reads a CVCS `json_paras/<cam>.json` file (see [`cvcs_json`]).
 pub fn cvcs_file(path: &Path, width: u32, height: u32, unit: f64) -> Result<Camera, GeometryError> {
-    let text = std::fs::read_to_string(path).map_err(|source| GeometryError::Io {
+    let text = std::fs::read_to_string(path)
+        .map_err(|source| GeometryError::Io { path: path.to_path_buf(), source })?;
+    let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| GeometryError::Calibration {
         path: path.to_path_buf(),
-        source,
+        field: "json".into(),
+        detail: e.to_string(),
     })?;
-    let value: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| GeometryError::Calibration {
-            path: path.to_path_buf(),
-            field: "json".into(),
-            detail: e.to_string(),
-        })?;
     cvcs_json(&value, width, height, unit, path)
 }
 
@@ -242,9 +216,7 @@ pub struct TsaiParameters {
 /// `fx = sx f / dpx`, `fy = f / dpy` and [`Distortion::Division`] with `kappa = kappa1 f^2`.
 pub fn tsai(p: &TsaiParameters, unit: f64) -> Result<Camera, GeometryError> {
     let intrinsics = Intrinsics::new(p.sx * p.focal / p.dpx, p.focal / p.dpy, p.cx, p.cy)?;
-    let distortion = Distortion::Division {
-        kappa: p.kappa1 * p.focal * p.focal,
-    };
+    let distortion = Distortion::Division { kappa: p.kappa1 * p.focal * p.focal };
     let [rx, ry, rz] = p.r;
     let rotation = Rotation3::from_axis_angle(&Vector3::z_axis(), rz)
         * Rotation3::from_axis_angle(&Vector3::y_axis(), ry)
@@ -268,20 +240,13 @@ pub fn parse_tsai_xml(text: &str, source: &Path) -> Result<TsaiParameters, Geome
             .find(|n| n.is_element() && n.tag_name().name().eq_ignore_ascii_case(tag))
             .ok_or_else(|| err(tag.to_string(), "element is missing".into()))
     };
-    let (geometry, intrinsic, extrinsic) = (
-        element("Geometry")?,
-        element("Intrinsic")?,
-        element("Extrinsic")?,
-    );
+    let (geometry, intrinsic, extrinsic) =
+        (element("Geometry")?, element("Intrinsic")?, element("Extrinsic")?);
     let attr = |node: roxmltree::Node, tag: &str, name: &str| -> Result<f64, GeometryError> {
         let field = format!("{tag}.{name}");
-        let raw = node
-            .attribute(name)
-            .ok_or_else(|| err(field.clone(), "attribute is missing".into()))?;
-        let value: f64 = raw
-            .trim()
-            .parse()
-            .map_err(|_| err(field.clone(), format!("`{raw}` is not a number")))?;
+        let raw = node.attribute(name).ok_or_else(|| err(field.clone(), "attribute is missing".into()))?;
+        let value: f64 =
+            raw.trim().parse().map_err(|_| err(field.clone(), format!("`{raw}` is not a number")))?;
         if value.is_finite() {
             Ok(value)
         } else {
@@ -334,10 +299,8 @@ pub fn parse_tsai_xml(text: &str, source: &Path) -> Result<TsaiParameters, Geome
 
 /// Reads a PETS2009 Tsai XML calibration file into a camera (world units scaled by `unit`).
 pub fn tsai_file(path: &Path, unit: f64) -> Result<Camera, GeometryError> {
-    let text = std::fs::read_to_string(path).map_err(|source| GeometryError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let text = std::fs::read_to_string(path)
+        .map_err(|source| GeometryError::Io { path: path.to_path_buf(), source })?;
     let params = parse_tsai_xml(&text, path)?;
     tsai(&params, unit).map_err(|e| e.in_file(path, ""))
 }
@@ -358,18 +321,10 @@ mod tests {
 
     #[test]
     fn tsai_xml_loads_and_round_trips() {
-        let cam = tsai(
-            &parse_tsai_xml(PETS_XML, Path::new("View_001.xml")).unwrap(),
-            1e-3,
-        )
-        .unwrap();
+        let cam = tsai(&parse_tsai_xml(PETS_XML, Path::new("View_001.xml")).unwrap(), 1e-3).unwrap();
         assert_eq!(cam.size(), (768, 576));
         assert!(matches!(cam.distortion, Distortion::Division { .. }));
-        for px in [
-            Point2::new(10.0, 20.0),
-            Point2::new(700.0, 550.0),
-            Point2::new(384.0, 288.0),
-        ] {
+        for px in [Point2::new(10.0, 20.0), Point2::new(700.0, 550.0), Point2::new(384.0, 288.0)] {
             let ray = cam.pixel_to_ray(px);
             let back = cam.project(&ray.at(15.0)).unwrap();
             assert!((back - px).norm() < 1e-6, "{px} -> {back}");
@@ -379,46 +334,25 @@ mod tests {
     #[test]
     fn malformed_tsai_xml_names_the_field() {
         let missing = PETS_XML.replace(r#"kappa1="0.005" "#, "");
-        let err = parse_tsai_xml(&missing, Path::new("View_002.xml"))
-            .unwrap_err()
-            .to_string();
-        assert!(
-            err.contains("View_002.xml") && err.contains("Intrinsic.kappa1"),
-            "{err}"
-        );
+        let err = parse_tsai_xml(&missing, Path::new("View_002.xml")).unwrap_err().to_string();
+        assert!(err.contains("View_002.xml") && err.contains("Intrinsic.kappa1"), "{err}");
         let not_number = PETS_XML.replace(r#"focal="5.56""#, r#"focal="abc""#);
-        let err = parse_tsai_xml(&not_number, Path::new("v.xml"))
-            .unwrap_err()
-            .to_string();
-        assert!(
-            err.contains("Intrinsic.focal") && err.contains("not a number"),
-            "{err}"
-        );
+        let err = parse_tsai_xml(&not_number, Path::new("v.xml")).unwrap_err().to_string();
+        assert!(err.contains("Intrinsic.focal") && err.contains("not a number"), "{err}");
         let truncated = &PETS_XML[..PETS_XML.len() / 2];
-        let err = parse_tsai_xml(truncated, Path::new("v.xml"))
-            .unwrap_err()
-            .to_string();
+        let err = parse_tsai_xml(truncated, Path::new("v.xml")).unwrap_err().to_string();
         assert!(err.contains("v.xml: xml"), "{err}");
         let nan = PETS_XML.replace(r#"tz="17636.97""#, r#"tz="NaN""#);
-        let err = parse_tsai_xml(&nan, Path::new("v.xml"))
-            .unwrap_err()
-            .to_string();
-        assert!(
-            err.contains("Extrinsic.tz") && err.contains("finite"),
-            "{err}"
-        );
+        let err = parse_tsai_xml(&nan, Path::new("v.xml")).unwrap_err().to_string();
+        assert!(err.contains("Extrinsic.tz") && err.contains("finite"), "{err}");
         let no_extrinsic = PETS_XML.replace("Extrinsic", "Other");
-        let err = parse_tsai_xml(&no_extrinsic, Path::new("v.xml"))
-            .unwrap_err()
-            .to_string();
+        let err = parse_tsai_xml(&no_extrinsic, Path::new("v.xml")).unwrap_err().to_string();
         assert!(err.contains("Extrinsic: element is missing"), "{err}");
     }
 
     #[test]
     fn tsai_file_reports_io_errors_with_the_path() {
-        let err = tsai_file(Path::new("/nonexistent/View_009.xml"), 1e-3)
-            .unwrap_err()
-            .to_string();
+        let err = tsai_file(Path::new("/nonexistent/View_009.xml"), 1e-3).unwrap_err().to_string();
         assert!(err.contains("/nonexistent/View_009.xml"), "{err}");
     }
 
@@ -462,47 +396,29 @@ mod tests {
             "image_info": []
         });
         let cam = cvcs_json(&value, 1920, 1080, 1.0, Path::new("cam1.json")).unwrap();
-        assert!(
-            (cam.intrinsics.fx - 960.0).abs() < 1e-9 && (cam.intrinsics.cy - 540.0).abs() < 1e-9
-        );
+        assert!((cam.intrinsics.fx - 960.0).abs() < 1e-9 && (cam.intrinsics.cy - 540.0).abs() < 1e-9);
         let mut bad = value.clone();
         bad["rvec"] = serde_json::json!([1.0, 2.0]);
-        let err = cvcs_json(&bad, 1920, 1080, 1.0, Path::new("cam1.json"))
-            .unwrap_err()
-            .to_string();
+        let err = cvcs_json(&bad, 1920, 1080, 1.0, Path::new("cam1.json")).unwrap_err().to_string();
         assert!(err.contains("cam1.json: rvec: expected 3 values"), "{err}");
         let mut nan = value;
-        nan["cameraMatrix"] =
-            serde_json::json!([[f64::NAN, 0.0, 0.5], [0.0, 0.9, 0.5], [0.0, 0.0, 1.0]]);
-        let err = cvcs_json(&nan, 1920, 1080, 1.0, Path::new("cam1.json"))
-            .unwrap_err()
-            .to_string();
+        nan["cameraMatrix"] = serde_json::json!([[f64::NAN, 0.0, 0.5], [0.0, 0.9, 0.5], [0.0, 0.0, 1.0]]);
+        let err = cvcs_json(&nan, 1920, 1080, 1.0, Path::new("cam1.json")).unwrap_err().to_string();
         assert!(err.contains("cam1.json"), "{err}");
     }
 
     #[test]
     fn non_orthonormal_rotation_in_k_rt_is_an_error() {
         let k = Matrix3::new(100.0, 0.0, 50.0, 0.0, 100.0, 50.0, 0.0, 0.0, 1.0);
-        let rt = [
-            [1.0, 0.2, 0.0, 0.0],
-            [0.0, 1.0, 0.0, 0.0],
-            [0.0, 0.0, 1.0, 10.0],
-        ];
-        let err = k_rt(&k, &[], &rt, 100, 100, 1.0, &Matrix3::identity())
-            .unwrap_err()
-            .to_string();
-        assert!(
-            err.contains("pose.rotation is not a proper rotation"),
-            "{err}"
-        );
+        let rt = [[1.0, 0.2, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 10.0]];
+        let err = k_rt(&k, &[], &rt, 100, 100, 1.0, &Matrix3::identity()).unwrap_err().to_string();
+        assert!(err.contains("pose.rotation is not a proper rotation"), "{err}");
     }
 
     #[test]
     fn nan_focal_length_is_an_error() {
         let k = Matrix3::new(f64::NAN, 0.0, 50.0, 0.0, 100.0, 50.0, 0.0, 0.0, 1.0);
-        let err = opencv(&k, &[], [0.0; 3], [0.0, 0.0, 5.0], 100, 100, 1.0)
-            .unwrap_err()
-            .to_string();
+        let err = opencv(&k, &[], [0.0; 3], [0.0, 0.0, 5.0], 100, 100, 1.0).unwrap_err().to_string();
         assert!(err.contains("intrinsics.fx must be finite"), "{err}");
         let _ = Point3::<f64>::origin();
     }

@@ -64,13 +64,7 @@ impl Camera {
                 detail: format!("image size must be positive, got {width}x{height}"),
             });
         }
-        let camera = Self {
-            intrinsics,
-            distortion,
-            pose,
-            width,
-            height,
-        };
+        let camera = Self { intrinsics, distortion, pose, width, height };
         camera.check_invertible()?;
         Ok(camera)
     }
@@ -121,42 +115,24 @@ impl Camera {
     /// Back-projects a pixel to a ray in world coordinates: origin at the optical centre, unit
     /// direction through the (undistorted) pixel.
     pub fn pixel_to_ray(&self, pixel: Point2<f64>) -> Ray {
-        let xu = self
-            .distortion
-            .undistort(self.intrinsics.to_normalised(pixel));
+        let xu = self.distortion.undistort(self.intrinsics.to_normalised(pixel));
         let d_cam = Vector3::new(xu.x, xu.y, 1.0);
         let direction = self.pose.camera_to_world_direction(&d_cam).normalize();
-        Ray {
-            origin: self.pose.centre(),
-            direction,
-        }
+        Ray { origin: self.pose.centre(), direction }
     }
 
     /// The same camera for an image resized to `width x height` (e.g. a feature map at stride 4).
     pub fn resized(&self, width: u32, height: u32) -> Result<Self, GeometryError> {
         let sx = width as f64 / self.width as f64;
         let sy = height as f64 / self.height as f64;
-        Camera::new(
-            self.intrinsics.scaled(sx, sy),
-            self.distortion,
-            self.pose,
-            width,
-            height,
-        )
+        Camera::new(self.intrinsics.scaled(sx, sy), self.distortion, self.pose, width, height)
     }
 
     /// Checks that undistortion converges at the image border, where distortion is strongest.
     fn check_invertible(&self) -> Result<(), GeometryError> {
         let (w, h) = (self.width as f64 - 0.5, self.height as f64 - 0.5);
         let max_r = self.distortion.max_radius();
-        for pixel in [
-            (-0.5, -0.5),
-            (w, -0.5),
-            (-0.5, h),
-            (w, h),
-            (w / 2.0, -0.5),
-            (-0.5, h / 2.0),
-        ] {
+        for pixel in [(-0.5, -0.5), (w, -0.5), (-0.5, h), (w, h), (w / 2.0, -0.5), (-0.5, h / 2.0)] {
             let pixel = Point2::new(pixel.0, pixel.1);
             let xd = self.intrinsics.to_normalised(pixel);
             let xu = self.distortion.undistort(xd);
@@ -203,8 +179,7 @@ mod tests {
 
     fn camera(distortion: Distortion) -> Camera {
         let k = Intrinsics::new(400.0, 410.0, 159.5, 119.5).unwrap();
-        let pose =
-            Pose::look_at(Point3::new(0.0, -12.0, 8.0), Point3::origin(), Vector3::z()).unwrap();
+        let pose = Pose::look_at(Point3::new(0.0, -12.0, 8.0), Point3::origin(), Vector3::z()).unwrap();
         Camera::new(k, distortion, pose, 320, 240).unwrap()
     }
 
@@ -216,21 +191,13 @@ mod tests {
         assert_eq!(back.size(), cam.size());
         assert!((back.pose.rotation() - cam.pose.rotation()).abs().max() < 1e-15);
         let bad = json.replacen("\"fx\":400.0", "\"fx\":-400.0", 1);
-        let err = serde_json::from_str::<Camera>(&bad)
-            .unwrap_err()
-            .to_string();
+        let err = serde_json::from_str::<Camera>(&bad).unwrap_err().to_string();
         assert!(err.contains("intrinsics.fx must be positive"), "{err}");
     }
 
     #[test]
     fn optical_axis_lands_on_principal_point() {
-        let cam = camera(Distortion::RadialTangential {
-            k1: -0.3,
-            k2: 0.1,
-            p1: 0.001,
-            p2: 0.002,
-            k3: 0.0,
-        });
+        let cam = camera(Distortion::RadialTangential { k1: -0.3, k2: 0.1, p1: 0.001, p2: 0.002, k3: 0.0 });
         let px = cam.project(&Point3::origin()).unwrap();
         assert!((px - Point2::new(159.5, 119.5)).norm() < 1e-9, "{px}");
     }
@@ -238,21 +205,9 @@ mod tests {
     #[test]
     fn rejections_say_why() {
         let cam = camera(Distortion::None);
-        assert_eq!(
-            cam.project(&Point3::new(0.0, -20.0, 8.0)),
-            Err(Rejection::BehindCamera)
-        );
-        assert!(matches!(
-            cam.project(&Point3::new(40.0, 0.0, 0.0)),
-            Err(Rejection::OutsideImage { .. })
-        ));
-        let folding = Distortion::RadialTangential {
-            k1: -0.5,
-            k2: 0.0,
-            p1: 0.0,
-            p2: 0.0,
-            k3: 0.0,
-        };
+        assert_eq!(cam.project(&Point3::new(0.0, -20.0, 8.0)), Err(Rejection::BehindCamera));
+        assert!(matches!(cam.project(&Point3::new(40.0, 0.0, 0.0)), Err(Rejection::OutsideImage { .. })));
+        let folding = Distortion::RadialTangential { k1: -0.5, k2: 0.0, p1: 0.0, p2: 0.0, k3: 0.0 };
         let k = Intrinsics::new(100.0, 100.0, 9.5, 9.5).unwrap();
         let cam = Camera::new(k, folding, cam.pose, 20, 20).unwrap();
         // Far off axis (normalised radius 2 > fold radius ~0.82) is rejected, not folded back.
@@ -262,13 +217,7 @@ mod tests {
 
     #[test]
     fn folding_lens_over_the_image_is_an_error() {
-        let folding = Distortion::RadialTangential {
-            k1: -0.5,
-            k2: 0.0,
-            p1: 0.0,
-            p2: 0.0,
-            k3: 0.0,
-        };
+        let folding = Distortion::RadialTangential { k1: -0.5, k2: 0.0, p1: 0.0, p2: 0.0, k3: 0.0 };
         let k = Intrinsics::new(100.0, 100.0, 159.5, 119.5).unwrap();
         let err = Camera::new(k, folding, camera(Distortion::None).pose, 320, 240).unwrap_err();
         assert!(err.to_string().contains("camera.distortion"), "{err}");

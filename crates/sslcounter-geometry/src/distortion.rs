@@ -62,13 +62,7 @@ impl Distortion {
             });
         }
         let get = |i: usize| coeffs.get(i).copied().unwrap_or(0.0);
-        let d = Distortion::RadialTangential {
-            k1: get(0),
-            k2: get(1),
-            p1: get(2),
-            p2: get(3),
-            k3: get(4),
-        };
+        let d = Distortion::RadialTangential { k1: get(0), k2: get(1), p1: get(2), p2: get(3), k3: get(4) };
         d.validate()?;
         Ok(d)
     }
@@ -231,13 +225,8 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
 
-    const STRONG: Distortion = Distortion::RadialTangential {
-        k1: -0.2489,
-        k2: 0.07148,
-        p1: 1e-3,
-        p2: -5e-4,
-        k3: 0.0,
-    };
+    const STRONG: Distortion =
+        Distortion::RadialTangential { k1: -0.2489, k2: 0.07148, p1: 1e-3, p2: -5e-4, k3: 0.0 };
 
     #[test]
     fn jacobian_matches_finite_differences() {

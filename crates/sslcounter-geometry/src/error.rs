@@ -86,11 +86,7 @@ impl GeometryError {
                     | GeometryError::Invalid { field, .. } => field.clone(),
                     GeometryError::Calibration { .. } | GeometryError::Io { .. } => String::new(),
                 };
-                let full = if prefix.is_empty() {
-                    field
-                } else {
-                    format!("{prefix}.{field}")
-                };
+                let full = if prefix.is_empty() { field } else { format!("{prefix}.{field}") };
                 GeometryError::Calibration {
                     path: path.into(),
                     field: full,
@@ -114,10 +110,7 @@ pub(crate) fn finite(field: &str, value: f64) -> Result<f64, GeometryError> {
     if value.is_finite() {
         Ok(value)
     } else {
-        Err(GeometryError::NonFinite {
-            field: field.to_string(),
-            value,
-        })
+        Err(GeometryError::NonFinite { field: field.to_string(), value })
     }
 }
 
@@ -127,9 +120,6 @@ pub(crate) fn positive(field: &str, value: f64) -> Result<f64, GeometryError> {
     if value > 0.0 {
         Ok(value)
     } else {
-        Err(GeometryError::NonPositive {
-            field: field.to_string(),
-            value,
-        })
+        Err(GeometryError::NonPositive { field: field.to_string(), value })
     }
 }

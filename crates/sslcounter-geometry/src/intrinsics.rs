@@ -34,13 +34,7 @@ impl Intrinsics {
 
     /// Builds intrinsics with an explicit skew term.
     pub fn with_skew(fx: f64, fy: f64, cx: f64, cy: f64, skew: f64) -> Result<Self, GeometryError> {
-        let k = Self {
-            fx,
-            fy,
-            cx,
-            cy,
-            skew,
-        };
+        let k = Self { fx, fy, cx, cy, skew };
         k.validate()?;
         Ok(k)
     }
@@ -72,17 +66,12 @@ impl Intrinsics {
 
     /// The camera matrix `K`.
     pub fn matrix(&self) -> Matrix3<f64> {
-        Matrix3::new(
-            self.fx, self.skew, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0,
-        )
+        Matrix3::new(self.fx, self.skew, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0)
     }
 
     /// Normalised image point (undistorted `z = 1` plane) to pixel.
     pub fn to_pixel(&self, xn: Point2<f64>) -> Point2<f64> {
-        Point2::new(
-            self.fx * xn.x + self.skew * xn.y + self.cx,
-            self.fy * xn.y + self.cy,
-        )
+        Point2::new(self.fx * xn.x + self.skew * xn.y + self.cx, self.fy * xn.y + self.cy)
     }
 
     /// Pixel to normalised image point (inverse of [`Intrinsics::to_pixel`]).
@@ -118,10 +107,7 @@ mod tests {
     #[test]
     fn rejects_negative_focal_length() {
         let err = Intrinsics::new(100.0, -1.0, 10.0, 10.0).unwrap_err();
-        assert!(
-            err.to_string().contains("intrinsics.fy must be positive"),
-            "{err}"
-        );
+        assert!(err.to_string().contains("intrinsics.fy must be positive"), "{err}");
     }
 
     #[test]

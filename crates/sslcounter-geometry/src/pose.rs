@@ -34,9 +34,7 @@ impl Pose {
             }
             finite(&format!("pose.translation[{r}]"), translation[r])?;
         }
-        let gram_error = (rotation.transpose() * rotation - Matrix3::identity())
-            .abs()
-            .max();
+        let gram_error = (rotation.transpose() * rotation - Matrix3::identity()).abs().max();
         if gram_error > ROTATION_TOLERANCE {
             return Err(GeometryError::NotARotation {
                 field: "pose.rotation".into(),
@@ -67,11 +65,7 @@ impl Pose {
     }
 
     /// A camera at `eye` looking at `target`, with `up` (world) pointing up in the image.
-    pub fn look_at(
-        eye: Point3<f64>,
-        target: Point3<f64>,
-        up: Vector3<f64>,
-    ) -> Result<Self, GeometryError> {
+    pub fn look_at(eye: Point3<f64>, target: Point3<f64>, up: Vector3<f64>) -> Result<Self, GeometryError> {
         let forward = target - eye;
         if !(forward.norm() > 1e-12) {
             return Err(GeometryError::Invalid {
@@ -127,12 +121,7 @@ impl Pose {
     /// The pose after changing world coordinates by `p_world = A p_new + b` and scaling world
     /// units by `unit` (e.g. 0.001 for millimetres to metres): the returned pose maps `p_new`
     /// (in the new units) to the camera frame in the new units.
-    pub fn reframed(
-        &self,
-        a: &Matrix3<f64>,
-        b: &Vector3<f64>,
-        unit: f64,
-    ) -> Result<Self, GeometryError> {
+    pub fn reframed(&self, a: &Matrix3<f64>, b: &Vector3<f64>, unit: f64) -> Result<Self, GeometryError> {
         let r = self.rotation() * a;
         let t = (self.rotation() * b + self.world_to_camera_translation) * unit;
         Self::new(r, t)
@@ -152,10 +141,7 @@ struct PoseRecord {
 impl TryFrom<PoseRecord> for Pose {
     type Error = GeometryError;
     fn try_from(r: PoseRecord) -> Result<Self, GeometryError> {
-        Pose::new(
-            Matrix3::from_fn(|i, j| r.rotation[i][j]),
-            Vector3::from(r.translation),
-        )
+        Pose::new(Matrix3::from_fn(|i, j| r.rotation[i][j]), Vector3::from(r.translation))
     }
 }
 
@@ -200,11 +186,7 @@ mod tests {
     fn rejects_non_orthonormal_rotation() {
         let r = Matrix3::new(1.0, 0.1, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0);
         let err = Pose::new(r, Vector3::zeros()).unwrap_err();
-        assert!(
-            err.to_string()
-                .contains("pose.rotation is not a proper rotation"),
-            "{err}"
-        );
+        assert!(err.to_string().contains("pose.rotation is not a proper rotation"), "{err}");
     }
 
     #[test]

@@ -140,8 +140,7 @@ pub fn project_points<B: Backend>(
     // Radial-tangential model (OpenCV); identity when its coefficients are zero.
     let r2 = xn.clone().powi_scalar(2) + yn.clone().powi_scalar(2);
     let (k1, k2, p1, p2, k3) = (d(0), d(1), d(2), d(3), d(4));
-    let radial =
-        k1 * r2.clone() + k2 * r2.clone().powi_scalar(2) + k3 * r2.clone().powi_scalar(3) + 1.0;
+    let radial = k1 * r2.clone() + k2 * r2.clone().powi_scalar(2) + k3 * r2.clone().powi_scalar(3) + 1.0;
     let xy = xn.clone() * yn.clone();
     let xd = xn.clone() * radial.clone()
         + p1.clone() * xy.clone() * 2.0
@@ -209,9 +208,7 @@ pub fn rays_for_pixels<B: Backend>(
             }
         }
     }
-    let t = |data: Vec<f64>, cols: usize| {
-        Tensor::<B, 2>::from_data(TensorData::new(data, [k, cols]), device)
-    };
+    let t = |data: Vec<f64>, cols: usize| Tensor::<B, 2>::from_data(TensorData::new(data, [k, cols]), device);
     RayTensors {
         origins: t(origins, 3),
         directions: t(directions, 3),
@@ -239,39 +236,21 @@ mod tests {
 
     fn near_border(cam: &Camera, px: &Point2<f64>) -> bool {
         let (w, h) = (cam.width as f64 - 0.5, cam.height as f64 - 0.5);
-        [px.x + 0.5, px.y + 0.5, w - px.x, h - px.y]
-            .iter()
-            .any(|d| d.abs() < BORDER_MARGIN)
+        [px.x + 0.5, px.y + 0.5, w - px.x, h - px.y].iter().any(|d| d.abs() < BORDER_MARGIN)
     }
 
     fn cameras() -> Vec<Camera> {
         let k = Intrinsics::new(300.0, 310.0, 159.5, 119.5).unwrap();
         let mk = |eye: Point3<f64>, d: Distortion| {
-            Camera::new(
-                k,
-                d,
-                Pose::look_at(eye, Point3::origin(), Vector3::z()).unwrap(),
-                320,
-                240,
-            )
-            .unwrap()
+            Camera::new(k, d, Pose::look_at(eye, Point3::origin(), Vector3::z()).unwrap(), 320, 240).unwrap()
         };
         vec![
             mk(Point3::new(0.0, -15.0, 8.0), Distortion::None),
             mk(
                 Point3::new(14.0, 3.0, 6.0),
-                Distortion::RadialTangential {
-                    k1: -0.25,
-                    k2: 0.07,
-                    p1: 1e-3,
-                    p2: -1e-3,
-                    k3: 0.01,
-                },
+                Distortion::RadialTangential { k1: -0.25, k2: 0.07, p1: 1e-3, p2: -1e-3, k3: 0.01 },
             ),
-            mk(
-                Point3::new(-9.0, 9.0, 12.0),
-                Distortion::Division { kappa: -0.1 },
-            ),
+            mk(Point3::new(-9.0, 9.0, 12.0), Distortion::Division { kappa: -0.1 }),
         ]
     }
 
@@ -289,16 +268,11 @@ mod tests {
             for (i, p) in points.iter().enumerate() {
                 let j = v * points.len() + i;
                 match cam.project(p) {
-                    Ok(host) | Err(Rejection::OutsideImage { pixel: host })
-                        if near_border(cam, &host) => {}
+                    Ok(host) | Err(Rejection::OutsideImage { pixel: host }) if near_border(cam, &host) => {}
                     Ok(host) => {
                         assert!(valid[j], "view {v} point {i} should be valid");
-                        let d = ((px[2 * j] - host.x).powi(2) + (px[2 * j + 1] - host.y).powi(2))
-                            .sqrt();
-                        assert!(
-                            d < tol,
-                            "view {v} point {i}: tensor and host differ by {d} px"
-                        );
+                        let d = ((px[2 * j] - host.x).powi(2) + (px[2 * j + 1] - host.y).powi(2)).sqrt();
+                        assert!(d < tol, "view {v} point {i}: tensor and host differ by {d} px");
                     }
                     Err(
                         Rejection::OutsideImage { .. }
@@ -351,12 +325,7 @@ mod tests {
         let nf: Vec<f64> = rays.near_far.into_data().convert::<f64>().to_vec().unwrap();
         assert_eq!(hit, vec![true, false], "top-row pixel looks over the box");
         let o: Vec<f64> = rays.origins.into_data().convert::<f64>().to_vec().unwrap();
-        let d: Vec<f64> = rays
-            .directions
-            .into_data()
-            .convert::<f64>()
-            .to_vec()
-            .unwrap();
+        let d: Vec<f64> = rays.directions.into_data().convert::<f64>().to_vec().unwrap();
         let mid = 0.5 * (nf[0] + nf[1]);
         let p = Point3::new(o[0] + mid * d[0], o[1] + mid * d[1], o[2] + mid * d[2]);
         assert!(aabb.contains(&p));

@@ -59,11 +59,7 @@ impl VoxelGrid {
     /// Cell edge lengths, metres.
     pub fn voxel_size(&self) -> Vector3<f64> {
         let e = self.aabb.extent();
-        Vector3::new(
-            e.x / self.dims[0] as f64,
-            e.y / self.dims[1] as f64,
-            e.z / self.dims[2] as f64,
-        )
+        Vector3::new(e.x / self.dims[0] as f64, e.y / self.dims[1] as f64, e.z / self.dims[2] as f64)
     }
 
     /// Volume of one cell, cubic metres.
@@ -75,11 +71,7 @@ impl VoxelGrid {
     pub fn centre(&self, ix: usize, iy: usize, iz: usize) -> Point3<f64> {
         let s = self.voxel_size();
         self.aabb.min
-            + Vector3::new(
-                (ix as f64 + 0.5) * s.x,
-                (iy as f64 + 0.5) * s.y,
-                (iz as f64 + 0.5) * s.z,
-            )
+            + Vector3::new((ix as f64 + 0.5) * s.x, (iy as f64 + 0.5) * s.y, (iz as f64 + 0.5) * s.z)
     }
 
     /// Flat index of cell `(ix, iy, iz)` in the `[Z, Y, X]` row-major layout of volume tensors.
@@ -105,22 +97,14 @@ impl VoxelGrid {
     pub fn to_normalised(&self, p_world: &Point3<f64>) -> Vector3<f64> {
         let e = self.aabb.extent();
         let d = p_world - self.aabb.min;
-        Vector3::new(
-            2.0 * d.x / e.x - 1.0,
-            2.0 * d.y / e.y - 1.0,
-            2.0 * d.z / e.z - 1.0,
-        )
+        Vector3::new(2.0 * d.x / e.x - 1.0, 2.0 * d.y / e.y - 1.0, 2.0 * d.z / e.z - 1.0)
     }
 
     /// Normalised coordinates to a world point (inverse of [`VoxelGrid::to_normalised`]).
     pub fn from_normalised(&self, u: &Vector3<f64>) -> Point3<f64> {
         let e = self.aabb.extent();
         self.aabb.min
-            + Vector3::new(
-                (u.x + 1.0) * 0.5 * e.x,
-                (u.y + 1.0) * 0.5 * e.y,
-                (u.z + 1.0) * 0.5 * e.z,
-            )
+            + Vector3::new((u.x + 1.0) * 0.5 * e.x, (u.y + 1.0) * 0.5 * e.y, (u.z + 1.0) * 0.5 * e.z)
     }
 
     /// Normalised coordinates to continuous cell indices `(x, y, z)`: integer values are cell
@@ -145,11 +129,7 @@ impl VoxelGrid {
         }
         let i = self.world_to_index(p_world);
         let clamp = |v: f64, n: usize| ((v + 0.5).floor().max(0.0) as usize).min(n - 1);
-        Some([
-            clamp(i.x, self.dims[0]),
-            clamp(i.y, self.dims[1]),
-            clamp(i.z, self.dims[2]),
-        ])
+        Some([clamp(i.x, self.dims[0]), clamp(i.y, self.dims[1]), clamp(i.z, self.dims[2])])
     }
 }
 
@@ -174,12 +154,7 @@ impl GroundGrid {
         let e = aabb.extent();
         let nx = ((e.x / cell_size) - 1e-9).ceil().max(1.0) as usize;
         let ny = ((e.y / cell_size) - 1e-9).ceil().max(1.0) as usize;
-        Ok(Self {
-            aabb,
-            cell_size,
-            nx,
-            ny,
-        })
+        Ok(Self { aabb, cell_size, nx, ny })
     }
 
     /// Cells along world x.
@@ -215,10 +190,7 @@ impl GroundGrid {
     /// Continuous cell coordinates `(x, y)` of a ground position; integer values are cell
     /// centres (for splatting Gaussian kernels).
     pub fn to_cell_coords(&self, x: f64, y: f64) -> (f64, f64) {
-        (
-            (x - self.aabb.min.x) / self.cell_size - 0.5,
-            (y - self.aabb.min.y) / self.cell_size - 0.5,
-        )
+        ((x - self.aabb.min.x) / self.cell_size - 0.5, (y - self.aabb.min.y) / self.cell_size - 0.5)
     }
 }
 
@@ -237,9 +209,7 @@ mod tests {
     fn centres_sit_at_the_stated_normalised_coordinates() {
         let g = grid();
         let u = g.to_normalised(&g.centre(0, 3, 1));
-        assert!(
-            (u - Vector3::new(1.0 / 8.0 - 1.0, 7.0 / 4.0 - 1.0, 3.0 / 2.0 - 1.0)).norm() < 1e-12
-        );
+        assert!((u - Vector3::new(1.0 / 8.0 - 1.0, 7.0 / 4.0 - 1.0, 3.0 / 2.0 - 1.0)).norm() < 1e-12);
         let i = g.normalised_to_index(&u);
         assert!((i - Vector3::new(0.0, 3.0, 1.0)).norm() < 1e-12);
         // Box faces are at -1 and +1, index -0.5 and N - 0.5.
