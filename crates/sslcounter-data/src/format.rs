@@ -1,0 +1,994 @@
+//! The on-disk dataset format (version 1): a JSON manifest, PNG images and `.npy` maps.
+//!
+//! The layout, the manifest's fields and what is validated on read are documented in the crate
+//! docs ([`crate`], section "On-disk format").
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use nalgebra::{Matrix3, Point2, Point3, Vector3};
+use serde::{Deserialize, Serialize};
+use sslcounter_geometry::{Aabb, Camera, Distortion, Intrinsics, Pose};
+
+use crate::array::{InstanceMask, Map2, RgbImage};
+use crate::density::DensitySpec;
+use crate::error::DataError;
+use crate::npy;
+use crate::sample::{Dataset, Frame, HeadObservation, LabeledFrame, Labels, Split, Splits, View, ViewLabels};
+
+/// The format version this build writes and reads.
+pub const FORMAT_VERSION: u64 = 1;
+/// The manifest's file name inside a dataset directory.
+pub const MANIFEST: &str = "manifest.json";
+
+/// A scene box as stored in the manifest.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct BoxRecord {
+    /// Minimum corner `[x, y, z]`, metres.
+    pub min: [f64; 3],
+    /// Maximum corner `[x, y, z]`, metres.
+    pub max: [f64; 3],
+}
+
+/// A camera as stored in the manifest.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CameraRecord {
+    /// Camera id, unique within its scene.
+    pub id: String,
+    /// Image width, pixels.
+    pub width: u32,
+    /// Image height, pixels.
+    pub height: u32,
+    /// Pinhole intrinsics.
+    pub intrinsics: Intrinsics,
+    /// Lens distortion.
+    #[serde(default)]
+    pub distortion: Distortion,
+    /// World-to-camera rotation `R_cw`, rows.
+    pub rotation: [[f64; 3]; 3],
+    /// World-to-camera translation `t_cw`, metres.
+    pub translation: [f64; 3],
+}
+
+impl CameraRecord {
+    /// The record of a camera.
+    pub fn from_camera(id: &str, camera: &Camera) -> Self {
+        let r = camera.pose.rotation();
+        let t = camera.pose.translation();
+        Self {
+            id: id.to_string(),
+            width: camera.width,
+            height: camera.height,
+            intrinsics: camera.intrinsics,
+            distortion: camera.distortion,
+            rotation: [
+                [r[(0, 0)], r[(0, 1)], r[(0, 2)]],
+                [r[(1, 0)], r[(1, 1)], r[(1, 2)]],
+                [r[(2, 0)], r[(2, 1)], r[(2, 2)]],
+            ],
+            translation: [t.x, t.y, t.z],
+        }
+    }
+
+    /// Builds and validates the camera.
+    pub fn to_camera(&self) -> Result<Camera, sslcounter_geometry::GeometryError> {
+        let r = Matrix3::from_fn(|i, j| self.rotation[i][j]);
+        let pose = Pose::new(r, Vector3::from(self.translation))?;
+        Camera::new(self.intrinsics, self.distortion, pose, self.width, self.height)
+    }
+}
+
+/// A scene as stored in the manifest.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SceneRecord {
+    /// Scene name.
+    pub name: String,
+    /// Scene box.
+    pub scene_box: BoxRecord,
+    /// Cameras of the scene.
+    pub cameras: Vec<CameraRecord>,
+}
+
+/// A head observation as stored in the manifest.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct HeadRecord {
+    /// Index into the frame's `heads_world`, if tied to a 3D head.
+    #[serde(default)]
+    pub world_index: Option<usize>,
+    /// Pixel `[u, v]`.
+    pub pixel: [f64; 2],
+    /// Whether the head is inside the image.
+    pub in_image: bool,
+    /// Whether it is occluded; `null` when unknown.
+    #[serde(default)]
+    pub occluded: Option<bool>,
+}
+
+/// A view as stored in the manifest.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ViewRecord {
+    /// Camera id within the frame's scene.
+    pub camera: String,
+    /// RGB image (PNG or JPEG), relative path.
+    pub image: String,
+    /// Image density map `.npy`.
+    pub density: String,
+    /// Depth prior `.npy` (or 16-bit PNG).
+    #[serde(default)]
+    pub depth_prior: Option<String>,
+    /// True depth `.npy`.
+    #[serde(default)]
+    pub depth: Option<String>,
+    /// Instance mask, 16-bit PNG.
+    #[serde(default)]
+    pub instance_mask: Option<String>,
+    /// The view count.
+    pub count: usize,
+    /// Head observations.
+    #[serde(default)]
+    pub heads: Vec<HeadRecord>,
+}
+
+/// A frame as stored in the manifest.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FrameRecord {
+    /// Frame id, unique.
+    pub id: String,
+    /// Scene name.
+    pub scene: String,
+    /// Time index within the sequence.
+    #[serde(default)]
+    pub time_index: u32,
+    /// 3D head centres, metres.
+    pub heads_world: Vec<[f64; 3]>,
+    /// Scene count.
+    pub scene_count: usize,
+    /// Ground density `.npy`.
+    pub ground_density: String,
+    /// Volume density `.npy`.
+    pub volume_density: String,
+    /// Views.
+    pub views: Vec<ViewRecord>,
+}
+
+/// Frame ids per split.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct SplitsRecord {
+    /// Training frame ids.
+    #[serde(default)]
+    pub train: Vec<String>,
+    /// Validation frame ids.
+    #[serde(default)]
+    pub val: Vec<String>,
+    /// Test frame ids.
+    #[serde(default)]
+    pub test: Vec<String>,
+}
+
+/// The manifest.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    /// Format version ([`FORMAT_VERSION`]).
+    pub format_version: u64,
+    /// Dataset name.
+    pub name: String,
+    /// Provenance.
+    #[serde(default)]
+    pub source: String,
+    /// Density spec.
+    pub density: DensitySpec,
+    /// Scenes.
+    pub scenes: Vec<SceneRecord>,
+    /// Splits.
+    pub splits: SplitsRecord,
+    /// Frames.
+    pub frames: Vec<FrameRecord>,
+}
+
+/// Whether any sampled point of the scene box (a 9 x 9 grid on its bottom and top faces, a
+/// 9-point vertical line through its centre, and its corners) projects into the camera's image.
+pub fn camera_sees_box(camera: &Camera, scene_box: &Aabb) -> bool {
+    let n = 9;
+    let (lo, hi) = (scene_box.min, scene_box.max);
+    let lerp = |a: f64, b: f64, i: usize| a + (b - a) * i as f64 / (n - 1) as f64;
+    let mut points: Vec<Point3<f64>> = scene_box.corners().to_vec();
+    for i in 0..n {
+        for j in 0..n {
+            for z in [lo.z, hi.z] {
+                points.push(Point3::new(lerp(lo.x, hi.x, i), lerp(lo.y, hi.y, j), z));
+            }
+        }
+        points.push(Point3::new((lo.x + hi.x) / 2.0, (lo.y + hi.y) / 2.0, lerp(lo.z, hi.z, i)));
+    }
+    points.iter().any(|p| camera.project(p).is_ok())
+}
+
+/// Makes a string safe as one path component.
+fn safe_component(s: &str) -> String {
+    s.chars()
+        .map(|c| if c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.') { c } else { '_' })
+        .collect()
+}
+
+fn write_png_rgb(path: &Path, img: &RgbImage) -> Result<(), DataError> {
+    let buf = image::RgbImage::from_raw(img.width, img.height, img.data.clone())
+        .ok_or_else(|| DataError::invalid(path, "image", "buffer size does not match width x height"))?;
+    buf.save_with_format(path, image::ImageFormat::Png)
+        .map_err(|e| DataError::invalid(path, "image", format!("cannot write PNG: {e}")))
+}
+
+fn write_png_u16(path: &Path, mask: &InstanceMask) -> Result<(), DataError> {
+    let buf: image::ImageBuffer<image::Luma<u16>, Vec<u16>> =
+        image::ImageBuffer::from_raw(mask.width, mask.height, mask.data.clone()).ok_or_else(|| {
+            DataError::invalid(path, "instance_mask", "buffer size does not match width x height")
+        })?;
+    buf.save_with_format(path, image::ImageFormat::Png)
+        .map_err(|e| DataError::invalid(path, "instance_mask", format!("cannot write PNG: {e}")))
+}
+
+fn create_dir(path: &Path) -> Result<(), DataError> {
+    std::fs::create_dir_all(path).map_err(|e| DataError::io(path, e))
+}
+
+/// Writes a dataset frame by frame (so that large synthetic datasets never sit in memory), then
+/// the manifest on [`DatasetWriter::finish`].
+#[derive(Debug)]
+pub struct DatasetWriter {
+    dir: PathBuf,
+    manifest: Manifest,
+    scene_index: BTreeMap<String, usize>,
+}
+
+impl DatasetWriter {
+    /// Starts a dataset in `dir` (created if needed).
+    pub fn create(dir: &Path, name: &str, source: &str, density: DensitySpec) -> Result<Self, DataError> {
+        density.validate()?;
+        create_dir(&dir.join("frames"))?;
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            manifest: Manifest {
+                format_version: FORMAT_VERSION,
+                name: name.to_string(),
+                source: source.to_string(),
+                density,
+                scenes: Vec::new(),
+                splits: SplitsRecord::default(),
+                frames: Vec::new(),
+            },
+            scene_index: BTreeMap::new(),
+        })
+    }
+
+    /// Registers the frame's scene and cameras, checking consistency with earlier frames.
+    fn register_scene(&mut self, frame: &Frame) -> Result<(), DataError> {
+        let idx = match self.scene_index.get(&frame.scene) {
+            Some(&i) => i,
+            None => {
+                self.manifest.scenes.push(SceneRecord {
+                    name: frame.scene.clone(),
+                    scene_box: BoxRecord {
+                        min: [frame.scene_box.min.x, frame.scene_box.min.y, frame.scene_box.min.z],
+                        max: [frame.scene_box.max.x, frame.scene_box.max.y, frame.scene_box.max.z],
+                    },
+                    cameras: Vec::new(),
+                });
+                let i = self.manifest.scenes.len() - 1;
+                self.scene_index.insert(frame.scene.clone(), i);
+                i
+            }
+        };
+        let scene = &mut self.manifest.scenes[idx];
+        let b = &frame.scene_box;
+        if scene.scene_box.min != [b.min.x, b.min.y, b.min.z]
+            || scene.scene_box.max != [b.max.x, b.max.y, b.max.z]
+        {
+            return Err(DataError::config(
+                format!("frame {}", frame.id),
+                format!("scene box differs from earlier frames of scene '{}'", frame.scene),
+            ));
+        }
+        for v in &frame.views {
+            let rec = CameraRecord::from_camera(&v.camera_id, &v.camera);
+            match scene.cameras.iter().find(|c| c.id == v.camera_id) {
+                Some(existing) if *existing != rec => {
+                    return Err(DataError::config(
+                        format!("frame {} camera {}", frame.id, v.camera_id),
+                        format!(
+                            "camera differs from an earlier frame's camera of the same id in scene '{}'",
+                            frame.scene
+                        ),
+                    ));
+                }
+                Some(_) => {}
+                None => scene.cameras.push(rec),
+            }
+        }
+        Ok(())
+    }
+
+    /// Writes one sample's files and records it in the manifest under `split`.
+    pub fn add(&mut self, sample: &LabeledFrame, split: Split) -> Result<(), DataError> {
+        let (frame, labels) = (sample.frame(), sample.labels());
+        if self.manifest.frames.iter().any(|f| f.id == frame.id) {
+            return Err(DataError::config(format!("frame {}", frame.id), "duplicate frame id"));
+        }
+        self.register_scene(frame)?;
+        let frame_rel = PathBuf::from("frames").join(safe_component(&frame.id));
+        create_dir(&self.dir.join(&frame_rel))?;
+        let rel = |p: &Path| p.to_string_lossy().replace('\\', "/");
+        let ground_rel = frame_rel.join("ground_density.npy");
+        let g = &labels.ground_density;
+        npy::write_f32(&self.dir.join(&ground_rel), &g.shape(), &g.data)?;
+        let volume_rel = frame_rel.join("volume_density.npy");
+        let v = &labels.volume_density;
+        npy::write_f32(&self.dir.join(&volume_rel), &v.shape(), &v.data)?;
+        let mut views = Vec::with_capacity(frame.views.len());
+        for (i, (view, vl)) in frame.views.iter().zip(&labels.views).enumerate() {
+            let view_rel = frame_rel.join(format!("{i:02}-{}", safe_component(&view.camera_id)));
+            create_dir(&self.dir.join(&view_rel))?;
+            let image_rel = view_rel.join("image.png");
+            write_png_rgb(&self.dir.join(&image_rel), &view.image)?;
+            let density_rel = view_rel.join("density.npy");
+            npy::write_f32(&self.dir.join(&density_rel), &vl.density.shape(), &vl.density.data)?;
+            let depth_prior = match &view.depth_prior {
+                Some(m) => {
+                    let p = view_rel.join("depth_prior.npy");
+                    npy::write_f32(&self.dir.join(&p), &m.shape(), &m.data)?;
+                    Some(rel(&p))
+                }
+                None => None,
+            };
+            let depth = match &vl.depth {
+                Some(m) => {
+                    let p = view_rel.join("depth.npy");
+                    npy::write_f32(&self.dir.join(&p), &m.shape(), &m.data)?;
+                    Some(rel(&p))
+                }
+                None => None,
+            };
+            let instance_mask = match &vl.instance_mask {
+                Some(m) => {
+                    let p = view_rel.join("instance.png");
+                    write_png_u16(&self.dir.join(&p), m)?;
+                    Some(rel(&p))
+                }
+                None => None,
+            };
+            views.push(ViewRecord {
+                camera: view.camera_id.clone(),
+                image: rel(&image_rel),
+                density: rel(&density_rel),
+                depth_prior,
+                depth,
+                instance_mask,
+                count: vl.count,
+                heads: vl
+                    .heads
+                    .iter()
+                    .map(|h| HeadRecord {
+                        world_index: h.world_index,
+                        pixel: [h.pixel.x, h.pixel.y],
+                        in_image: h.in_image,
+                        occluded: h.occluded,
+                    })
+                    .collect(),
+            });
+        }
+        self.manifest.frames.push(FrameRecord {
+            id: frame.id.clone(),
+            scene: frame.scene.clone(),
+            time_index: frame.time_index,
+            heads_world: labels.heads_world.iter().map(|p| [p.x, p.y, p.z]).collect(),
+            scene_count: labels.scene_count,
+            ground_density: rel(&ground_rel),
+            volume_density: rel(&volume_rel),
+            views,
+        });
+        let list = match split {
+            Split::Train => &mut self.manifest.splits.train,
+            Split::Val => &mut self.manifest.splits.val,
+            Split::Test => &mut self.manifest.splits.test,
+        };
+        list.push(frame.id.clone());
+        Ok(())
+    }
+
+    /// Writes the manifest and returns its path.
+    pub fn finish(self) -> Result<PathBuf, DataError> {
+        let path = self.dir.join(MANIFEST);
+        let text = serde_json::to_string_pretty(&self.manifest)
+            .map_err(|e| DataError::Json { path: path.clone(), source: e })?;
+        std::fs::write(&path, text).map_err(|e| DataError::io(&path, e))?;
+        Ok(path)
+    }
+}
+
+/// Writes a whole dataset to `dir` (see the module docs for the layout) and returns the
+/// manifest's path. Every sample must be in exactly one split.
+pub fn write_dataset(dataset: &Dataset, dir: &Path) -> Result<PathBuf, DataError> {
+    dataset.validate()?;
+    let mut split_of = vec![None; dataset.samples.len()];
+    for split in [Split::Train, Split::Val, Split::Test] {
+        for &i in dataset.splits.get(split) {
+            split_of[i] = Some(split);
+        }
+    }
+    let mut writer = DatasetWriter::create(dir, &dataset.name, &dataset.source, dataset.density)?;
+    for (i, sample) in dataset.samples.iter().enumerate() {
+        let split = split_of[i].ok_or_else(|| DataError::config(format!("sample {i}"), "is in no split"))?;
+        writer.add(sample, split)?;
+    }
+    writer.finish()
+}
+
+/// Generates a synthetic dataset straight to `dir`, rendering `chunk` frames at a time in
+/// parallel (memory stays bounded for the `full` sizes).
+pub fn write_synthetic(config: &crate::synth::SynthConfig, dir: &Path) -> Result<PathBuf, DataError> {
+    use rayon::prelude::*;
+    let generator = crate::synth::Generator::new(config)?;
+    let mut writer = DatasetWriter::create(dir, &config.dataset_name(), &generator.source(), config.density)?;
+    let chunk = rayon::current_num_threads().max(1) * 2;
+    let mut start = 0;
+    while start < generator.len() {
+        let end = (start + chunk).min(generator.len());
+        let frames =
+            (start..end).into_par_iter().map(|i| generator.frame(i)).collect::<Result<Vec<_>, _>>()?;
+        for (offset, f) in frames.iter().enumerate() {
+            let split = generator.split_of(start + offset).unwrap_or(Split::Train);
+            writer.add(f, split)?;
+        }
+        start = end;
+    }
+    writer.finish()
+}
+
+/// Reads and validates the manifest of a dataset directory, with its cameras; frames are loaded
+/// on demand with [`DatasetReader::load`].
+#[derive(Debug, Clone)]
+pub struct DatasetReader {
+    dir: PathBuf,
+    manifest_path: PathBuf,
+    manifest: Manifest,
+    /// Per scene: box and cameras by id.
+    scenes: BTreeMap<String, (Aabb, BTreeMap<String, Camera>)>,
+    splits: Splits,
+}
+
+fn parse_manifest(path: &Path) -> Result<Manifest, DataError> {
+    if !path.exists() {
+        return Err(DataError::MissingFile { path: path.to_path_buf(), field: "manifest".into() });
+    }
+    let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
+    let value: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| DataError::Json { path: path.to_path_buf(), source: e })?;
+    match value.get("format_version") {
+        None => return Err(DataError::invalid(path, "format_version", "missing")),
+        Some(v) => match v.as_u64() {
+            Some(FORMAT_VERSION) => {}
+            Some(found) => {
+                return Err(DataError::UnknownFormatVersion {
+                    path: path.to_path_buf(),
+                    found,
+                    supported: FORMAT_VERSION,
+                })
+            }
+            None => {
+                return Err(DataError::invalid(
+                    path,
+                    "format_version",
+                    format!("must be an integer, got {v}"),
+                ))
+            }
+        },
+    }
+    serde_json::from_str(&text).map_err(|e| DataError::Json { path: path.to_path_buf(), source: e })
+}
+
+impl DatasetReader {
+    /// Opens `dir/manifest.json`, validating the format version, density spec, scene boxes,
+    /// cameras (each must see part of its scene box), frame references and splits.
+    pub fn open(dir: &Path) -> Result<Self, DataError> {
+        let manifest_path = dir.join(MANIFEST);
+        let manifest = parse_manifest(&manifest_path)?;
+        let mp = &manifest_path;
+        manifest.density.validate().map_err(|e| DataError::invalid(mp, "density", e.to_string()))?;
+        let mut scenes = BTreeMap::new();
+        for (si, s) in manifest.scenes.iter().enumerate() {
+            let field = format!("scenes[{si}]");
+            let b = Aabb::new(Point3::from(s.scene_box.min), Point3::from(s.scene_box.max))
+                .map_err(|e| DataError::geometry(mp, format!("{field}.scene_box"), e))?;
+            let mut cams = BTreeMap::new();
+            for (ci, c) in s.cameras.iter().enumerate() {
+                let cfield = format!("{field}.cameras[{ci}] ('{}')", c.id);
+                let cam = c.to_camera().map_err(|e| DataError::geometry(mp, cfield.clone(), e))?;
+                if !camera_sees_box(&cam, &b) {
+                    return Err(DataError::CameraSeesNoSceneBox {
+                        path: mp.clone(),
+                        field: cfield,
+                        camera: c.id.clone(),
+                        scene: s.name.clone(),
+                    });
+                }
+                if cams.insert(c.id.clone(), cam).is_some() {
+                    return Err(DataError::invalid(mp, cfield, "duplicate camera id"));
+                }
+            }
+            if scenes.insert(s.name.clone(), (b, cams)).is_some() {
+                return Err(DataError::invalid(mp, field, format!("duplicate scene name '{}'", s.name)));
+            }
+        }
+        let mut index = BTreeMap::new();
+        for (fi, f) in manifest.frames.iter().enumerate() {
+            let field = format!("frames[{fi}]");
+            let Some((_, cams)) = scenes.get(&f.scene) else {
+                return Err(DataError::invalid(
+                    mp,
+                    format!("{field}.scene"),
+                    format!("unknown scene '{}'", f.scene),
+                ));
+            };
+            for (vi, v) in f.views.iter().enumerate() {
+                if !cams.contains_key(&v.camera) {
+                    return Err(DataError::invalid(
+                        mp,
+                        format!("{field}.views[{vi}].camera"),
+                        format!("unknown camera '{}' in scene '{}'", v.camera, f.scene),
+                    ));
+                }
+            }
+            if index.insert(f.id.clone(), fi).is_some() {
+                return Err(DataError::invalid(
+                    mp,
+                    format!("{field}.id"),
+                    format!("duplicate frame id '{}'", f.id),
+                ));
+            }
+        }
+        let mut splits = Splits::default();
+        let mut seen = vec![false; manifest.frames.len()];
+        for (name, ids, out) in [
+            ("train", &manifest.splits.train, &mut splits.train),
+            ("val", &manifest.splits.val, &mut splits.val),
+            ("test", &manifest.splits.test, &mut splits.test),
+        ] {
+            for id in ids {
+                let Some(&i) = index.get(id) else {
+                    return Err(DataError::invalid(
+                        mp,
+                        format!("splits.{name}"),
+                        format!("unknown frame id '{id}'"),
+                    ));
+                };
+                if std::mem::replace(&mut seen[i], true) {
+                    return Err(DataError::invalid(
+                        mp,
+                        format!("splits.{name}"),
+                        format!("frame '{id}' is in two splits"),
+                    ));
+                }
+                out.push(i);
+            }
+        }
+        Ok(Self { dir: dir.to_path_buf(), manifest_path, manifest, scenes, splits })
+    }
+
+    /// The manifest.
+    pub fn manifest(&self) -> &Manifest {
+        &self.manifest
+    }
+
+    /// Number of frames.
+    pub fn len(&self) -> usize {
+        self.manifest.frames.len()
+    }
+
+    /// Whether there are no frames.
+    pub fn is_empty(&self) -> bool {
+        self.manifest.frames.is_empty()
+    }
+
+    /// Frame indices per split.
+    pub fn splits(&self) -> &Splits {
+        &self.splits
+    }
+
+    /// Loads and validates frame `index` with its labels.
+    pub fn load(&self, index: usize) -> Result<LabeledFrame, DataError> {
+        let mp = &self.manifest_path;
+        let f = self
+            .manifest
+            .frames
+            .get(index)
+            .ok_or_else(|| DataError::invalid(mp, "frames", format!("no frame {index}")))?;
+        let field = format!("frames[{index}]");
+        let (scene_box, cams) = self
+            .scenes
+            .get(&f.scene)
+            .ok_or_else(|| DataError::invalid(mp, format!("{field}.scene"), "unknown scene"))?;
+        let spec = &self.manifest.density;
+        let mut heads_world = Vec::with_capacity(f.heads_world.len());
+        for (hi, h) in f.heads_world.iter().enumerate() {
+            if !h.iter().all(|v| v.is_finite()) {
+                return Err(DataError::invalid(
+                    mp,
+                    format!("{field}.heads_world[{hi}]"),
+                    format!("non-finite {h:?}"),
+                ));
+            }
+            heads_world.push(Point3::from(*h));
+        }
+        let mut views = Vec::with_capacity(f.views.len());
+        let mut view_labels = Vec::with_capacity(f.views.len());
+        for (vi, v) in f.views.iter().enumerate() {
+            let vf = format!("{field}.views[{vi}]");
+            let camera = cams
+                .get(&v.camera)
+                .ok_or_else(|| DataError::invalid(mp, format!("{vf}.camera"), "unknown camera"))?
+                .clone();
+            let (w, h) = (camera.width, camera.height);
+            let image = read_rgb(&self.dir.join(&v.image), &format!("{vf}.image"), Some((w, h)))?;
+            let density = npy::read_map2(
+                &self.dir.join(&v.density),
+                &format!("{vf}.density"),
+                Some(spec.image_map_shape(w, h)),
+            )?;
+            let hw = [h as usize, w as usize];
+            let depth_prior = match &v.depth_prior {
+                Some(p) => Some(read_prior(&self.dir.join(p), &format!("{vf}.depth_prior"), hw)?),
+                None => None,
+            };
+            let depth = match &v.depth {
+                Some(p) => Some(npy::read_map2(&self.dir.join(p), &format!("{vf}.depth"), Some(hw))?),
+                None => None,
+            };
+            let instance_mask = match &v.instance_mask {
+                Some(p) => Some(read_mask(&self.dir.join(p), &format!("{vf}.instance_mask"), (w, h))?),
+                None => None,
+            };
+            let mut heads = Vec::with_capacity(v.heads.len());
+            for (hi, hr) in v.heads.iter().enumerate() {
+                if !(hr.pixel[0].is_finite() && hr.pixel[1].is_finite()) {
+                    return Err(DataError::invalid(
+                        mp,
+                        format!("{vf}.heads[{hi}].pixel"),
+                        "non-finite pixel",
+                    ));
+                }
+                if hr.world_index.is_some_and(|k| k >= heads_world.len()) {
+                    return Err(DataError::invalid(
+                        mp,
+                        format!("{vf}.heads[{hi}].world_index"),
+                        "out of range of heads_world",
+                    ));
+                }
+                heads.push(HeadObservation {
+                    world_index: hr.world_index,
+                    pixel: Point2::from(hr.pixel),
+                    in_image: hr.in_image,
+                    occluded: hr.occluded,
+                });
+            }
+            let in_image = heads.iter().filter(|h| h.in_image).count();
+            if !heads.is_empty() && in_image != v.count {
+                return Err(DataError::invalid(
+                    mp,
+                    format!("{vf}.count"),
+                    format!("{} but {in_image} heads are in_image", v.count),
+                ));
+            }
+            views.push(View { camera_id: v.camera.clone(), camera, image, depth_prior });
+            view_labels.push(ViewLabels { heads, count: v.count, density, depth, instance_mask });
+        }
+        let ground_density = npy::read_map2(
+            &self.dir.join(&f.ground_density),
+            &format!("{field}.ground_density"),
+            Some(spec.ground_map_shape(scene_box)),
+        )?;
+        let volume_density = npy::read_volume3(
+            &self.dir.join(&f.volume_density),
+            &format!("{field}.volume_density"),
+            spec.volume_shape(),
+        )?;
+        let frame = Frame {
+            id: f.id.clone(),
+            scene: f.scene.clone(),
+            time_index: f.time_index,
+            scene_box: *scene_box,
+            views,
+        };
+        let labels = Labels {
+            heads_world,
+            scene_count: f.scene_count,
+            views: view_labels,
+            ground_density,
+            volume_density,
+        };
+        LabeledFrame::new(frame, labels)
+    }
+}
+
+/// Reads a whole dataset directory into memory, validating everything (see the module docs).
+pub fn read_dataset(dir: &Path) -> Result<Dataset, DataError> {
+    let reader = DatasetReader::open(dir)?;
+    let samples = (0..reader.len()).map(|i| reader.load(i)).collect::<Result<Vec<_>, _>>()?;
+    let m = reader.manifest();
+    Ok(Dataset {
+        name: m.name.clone(),
+        source: m.source.clone(),
+        density: m.density,
+        samples,
+        splits: reader.splits.clone(),
+    })
+}
+
+/// Decodes an image file (format guessed from its content), mapping decoder failures (corrupt
+/// or truncated data) to [`DataError::ImageDecode`].
+pub(crate) fn decode_image(path: &Path, field: &str) -> Result<image::DynamicImage, DataError> {
+    if !path.exists() {
+        return Err(DataError::MissingFile { path: path.to_path_buf(), field: field.to_string() });
+    }
+    let decode_err = |detail: String| DataError::ImageDecode {
+        path: path.to_path_buf(),
+        field: field.to_string(),
+        detail,
+    };
+    image::ImageReader::open(path)
+        .map_err(|e| DataError::io(path, e))?
+        .with_guessed_format()
+        .map_err(|e| DataError::io(path, e))?
+        .decode()
+        .map_err(|e| decode_err(e.to_string()))
+}
+
+/// Reads an RGB image, checking its size against `expected` `(width, height)` when given.
+pub fn read_rgb(path: &Path, field: &str, expected: Option<(u32, u32)>) -> Result<RgbImage, DataError> {
+    let img = decode_image(path, field)?.to_rgb8();
+    if let Some((ew, eh)) = expected {
+        if img.dimensions() != (ew, eh) {
+            return Err(DataError::WrongImageSize {
+                path: path.to_path_buf(),
+                field: field.to_string(),
+                expected_width: ew,
+                expected_height: eh,
+                found_width: img.width(),
+                found_height: img.height(),
+            });
+        }
+    }
+    Ok(RgbImage { width: img.width(), height: img.height(), data: img.into_raw() })
+}
+
+fn read_mask(path: &Path, field: &str, (w, h): (u32, u32)) -> Result<InstanceMask, DataError> {
+    let img = decode_image(path, field)?;
+    let data: Vec<u16> = match &img {
+        image::DynamicImage::ImageLuma16(b) => b.as_raw().clone(),
+        image::DynamicImage::ImageLuma8(b) => b.as_raw().iter().map(|&v| v as u16).collect(),
+        other => {
+            return Err(DataError::ImageDecode {
+                path: path.to_path_buf(),
+                field: field.to_string(),
+                detail: format!("instance masks must be 8- or 16-bit greyscale, found {:?}", other.color()),
+            })
+        }
+    };
+    if (img.width(), img.height()) != (w, h) {
+        return Err(DataError::WrongImageSize {
+            path: path.to_path_buf(),
+            field: field.to_string(),
+            expected_width: w,
+            expected_height: h,
+            found_width: img.width(),
+            found_height: img.height(),
+        });
+    }
+    Ok(InstanceMask { width: w, height: h, data })
+}
+
+/// Reads a depth prior `[H, W]`: a float `.npy`, or a 16-bit greyscale PNG scaled to `[0, 1]`
+/// (`value / 65535`) as Depth Anything exports are commonly saved.
+pub fn read_prior(path: &Path, field: &str, hw: [usize; 2]) -> Result<Map2, DataError> {
+    let is_png = path.extension().and_then(|e| e.to_str()).is_some_and(|e| e.eq_ignore_ascii_case("png"));
+    if !is_png {
+        return npy::read_map2(path, field, Some(hw));
+    }
+    let img = decode_image(path, field)?;
+    let (w, h) = (img.width(), img.height());
+    if [h as usize, w as usize] != hw {
+        return Err(DataError::WrongImageSize {
+            path: path.to_path_buf(),
+            field: field.to_string(),
+            expected_width: hw[1] as u32,
+            expected_height: hw[0] as u32,
+            found_width: w,
+            found_height: h,
+        });
+    }
+    let data = img.to_luma16().into_raw().into_iter().map(|v| v as f32 / 65535.0).collect();
+    Ok(Map2 { height: hw[0], width: hw[1], data })
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
+mod tests {
+    use super::*;
+    use crate::synth::{generate, Preset, Size, SynthConfig};
+
+    fn tiny() -> Dataset {
+        generate(&SynthConfig::preset(Preset::Pets, Size::Tiny, 21)).unwrap()
+    }
+
+    fn written() -> (tempfile::TempDir, Dataset) {
+        let dir = tempfile::tempdir().unwrap();
+        let d = tiny();
+        write_dataset(&d, dir.path()).unwrap();
+        (dir, d)
+    }
+
+    fn edit_manifest(dir: &Path, f: impl FnOnce(&mut serde_json::Value)) {
+        let p = dir.join(MANIFEST);
+        let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+        f(&mut v);
+        std::fs::write(&p, serde_json::to_string_pretty(&v).unwrap()).unwrap();
+    }
+
+    fn first_view_file(dir: &Path, key: &str) -> PathBuf {
+        let m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join(MANIFEST)).unwrap()).unwrap();
+        dir.join(m["frames"][0]["views"][0][key].as_str().unwrap())
+    }
+
+    #[test]
+    fn round_trip_is_lossless() {
+        let (dir, d) = written();
+        let back = read_dataset(dir.path()).unwrap();
+        assert_eq!(back.name, d.name);
+        assert_eq!(back.density, d.density);
+        assert_eq!(back.splits, d.splits);
+        assert_eq!(back.samples.len(), d.samples.len());
+        for (a, b) in d.samples.iter().zip(&back.samples) {
+            let (fa, fb) = (a.frame(), b.frame());
+            assert_eq!(fa.id, fb.id);
+            assert_eq!(fa.scene_box, fb.scene_box);
+            for (va, vb) in fa.views.iter().zip(&fb.views) {
+                assert_eq!(va.camera_id, vb.camera_id);
+                // Pose::new re-orthonormalises on load, so rotations agree to rounding only.
+                assert_eq!(va.camera.intrinsics, vb.camera.intrinsics);
+                assert_eq!(va.camera.distortion, vb.camera.distortion);
+                assert_eq!(va.camera.size(), vb.camera.size());
+                assert!((va.camera.pose.rotation() - vb.camera.pose.rotation()).abs().max() < 1e-14);
+                assert!((va.camera.pose.translation() - vb.camera.pose.translation()).abs().max() < 1e-12);
+                assert_eq!(va.image, vb.image);
+                assert_eq!(va.depth_prior, vb.depth_prior);
+            }
+            let (la, lb) = (a.labels(), b.labels());
+            assert_eq!(la.heads_world, lb.heads_world);
+            assert_eq!(la.scene_count, lb.scene_count);
+            assert_eq!(la.ground_density, lb.ground_density);
+            assert_eq!(la.volume_density, lb.volume_density);
+            for (x, y) in la.views.iter().zip(&lb.views) {
+                assert_eq!(x.heads, y.heads);
+                assert_eq!(x.count, y.count);
+                assert_eq!(x.density, y.density);
+                assert_eq!(x.depth, y.depth);
+                assert_eq!(x.instance_mask, y.instance_mask);
+            }
+        }
+    }
+
+    #[test]
+    fn streaming_synthetic_writer_matches_in_memory_generation() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = SynthConfig::preset(Preset::Cvcs, Size::Tiny, 4);
+        write_synthetic(&cfg, dir.path()).unwrap();
+        let back = read_dataset(dir.path()).unwrap();
+        let mem = generate(&cfg).unwrap();
+        assert_eq!(back.splits, mem.splits);
+        assert_eq!(back.samples[3].frame().views[2].image, mem.samples[3].frame().views[2].image);
+        // Scenes hold all candidate cameras that any frame used.
+        let reader = DatasetReader::open(dir.path()).unwrap();
+        assert!(reader.manifest().scenes.iter().all(|s| s.cameras.len() >= 5));
+    }
+
+    #[test]
+    fn unknown_format_version_is_named() {
+        let (dir, _) = written();
+        edit_manifest(dir.path(), |v| v["format_version"] = 7.into());
+        let err = read_dataset(dir.path()).unwrap_err();
+        assert!(matches!(err, DataError::UnknownFormatVersion { found: 7, .. }), "{err}");
+        assert!(err.to_string().contains("manifest.json: format_version"), "{err}");
+    }
+
+    #[test]
+    fn missing_file_names_file_and_field() {
+        let (dir, _) = written();
+        let p = first_view_file(dir.path(), "density");
+        std::fs::remove_file(&p).unwrap();
+        let err = read_dataset(dir.path()).unwrap_err();
+        assert!(matches!(err, DataError::MissingFile { .. }), "{err}");
+        let msg = err.to_string();
+        assert!(msg.contains("density.npy") && msg.contains("frames[0].views[0].density"), "{msg}");
+    }
+
+    #[test]
+    fn wrong_image_size_is_reported() {
+        let (dir, _) = written();
+        let p = first_view_file(dir.path(), "image");
+        image::RgbImage::new(10, 10).save(&p).unwrap();
+        let err = read_dataset(dir.path()).unwrap_err();
+        assert!(matches!(err, DataError::WrongImageSize { found_width: 10, .. }), "{err}");
+        assert!(err.to_string().contains("frames[0].views[0].image"), "{err}");
+    }
+
+    #[test]
+    fn truncated_image_is_reported() {
+        let (dir, _) = written();
+        let p = first_view_file(dir.path(), "image");
+        let bytes = std::fs::read(&p).unwrap();
+        std::fs::write(&p, &bytes[..bytes.len() / 2]).unwrap();
+        let err = read_dataset(dir.path()).unwrap_err();
+        assert!(matches!(err, DataError::ImageDecode { .. }), "{err}");
+        assert!(err.to_string().contains("image.png"), "{err}");
+    }
+
+    #[test]
+    fn nan_in_a_map_is_reported() {
+        let (dir, _) = written();
+        let p = first_view_file(dir.path(), "depth_prior");
+        let (shape, mut data) = npy::read_f32(&p, "x").unwrap();
+        data[5] = f32::NAN;
+        npy::write_f32(&p, &shape, &data).unwrap();
+        let err = read_dataset(dir.path()).unwrap_err();
+        assert!(matches!(err, DataError::NonFinite { index: 5, .. }), "{err}");
+        assert!(err.to_string().contains("frames[0].views[0].depth_prior"), "{err}");
+    }
+
+    #[test]
+    fn camera_that_sees_none_of_the_box_is_reported() {
+        let (dir, _) = written();
+        // Turn camera 0 around: flip its x and z axes (still a proper rotation).
+        edit_manifest(dir.path(), |v| {
+            let cam = &mut v["scenes"][0]["cameras"][0];
+            let mut rec: CameraRecord = serde_json::from_value(cam.clone()).unwrap();
+            let r = Matrix3::from_fn(|i, j| rec.rotation[i][j]);
+            let flip = Matrix3::new(-1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, -1.0);
+            let r2 = flip * r;
+            let t2 = flip * Vector3::from(rec.translation);
+            rec.rotation = [0, 1, 2].map(|i| [r2[(i, 0)], r2[(i, 1)], r2[(i, 2)]]);
+            rec.translation = [t2.x, t2.y, t2.z];
+            *cam = serde_json::to_value(rec).unwrap();
+        });
+        let err = read_dataset(dir.path()).unwrap_err();
+        assert!(matches!(err, DataError::CameraSeesNoSceneBox { .. }), "{err}");
+        assert!(err.to_string().contains("scenes[0].cameras[0]"), "{err}");
+    }
+
+    #[test]
+    fn map_of_the_wrong_shape_and_bad_json_are_reported() {
+        let (dir, _) = written();
+        let m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.path().join(MANIFEST)).unwrap()).unwrap();
+        let p = dir.path().join(m["frames"][0]["volume_density"].as_str().unwrap());
+        npy::write_f32(&p, &[1, 2, 3], &[0.0; 6]).unwrap();
+        let err = read_dataset(dir.path()).unwrap_err();
+        assert!(matches!(err, DataError::WrongShape { .. }), "{err}");
+        edit_manifest(dir.path(), |v| {
+            v["frames"][0].as_object_mut().unwrap().remove("scene_count");
+        });
+        let err = read_dataset(dir.path()).unwrap_err();
+        assert!(err.to_string().contains("scene_count"), "{err}");
+        std::fs::remove_file(dir.path().join(MANIFEST)).unwrap();
+        assert!(matches!(read_dataset(dir.path()).unwrap_err(), DataError::MissingFile { .. }));
+    }
+
+    #[test]
+    fn png_priors_are_read_as_unit_range() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("prior.png");
+        let buf: image::ImageBuffer<image::Luma<u16>, Vec<u16>> =
+            image::ImageBuffer::from_raw(2, 1, vec![0, 65535]).unwrap();
+        buf.save(&p).unwrap();
+        let m = read_prior(&p, "prior", [1, 2]).unwrap();
+        assert_eq!(m.data, vec![0.0, 1.0]);
+        assert!(matches!(read_prior(&p, "prior", [2, 2]).unwrap_err(), DataError::WrongImageSize { .. }));
+    }
+}

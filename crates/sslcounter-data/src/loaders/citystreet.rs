@@ -1,0 +1,270 @@
+//! CityStreet (Zhang and Chan, CVPR 2019) in the layout its peer loaders read.
+//!
+//! ```text
+//! ROOT/
+//!   image_frames/camera1/frame_0636.jpg ... (also camera3/, camera4/)
+//!   labels/via_region_data_view1.json        per-view head points (view1 = camera1,
+//!   labels/via_region_data_view2.json         view2 = camera3, view3 = camera4), VIA format,
+//!   labels/via_region_data_view3.json         pixels of the 2704 x 1520 calibration
+//!   labels/bev_labels/frame_0636.json        refined 3D heads {id: [[x, y, z], ...]}, mm
+//! PRIORS/camera1/frame_0636.npy (or .png)    optional depth priors (LoadOptions::prior_dir)
+//! ```
+//! Cameras are the hard-coded calibration of [`sslcounter_geometry::calib::citystreet`]
+//! (2704 x 1520; images stored smaller with the same aspect ratio are accepted). World points
+//! of the label files `(x, y, z)` in millimetres (z = height, positive) map to this project's
+//! z-up metric frame as `(x, -y, z) / 1000`, the inverse of the 180-degree rotation about x
+//! applied to the calibration (the label's z negated first, as CountFormer does).
+//!
+//! Splits: frames up to 1234 are training frames (636..1234 step 2 in the benchmark), later
+//! ones test frames (1236..1634); the last [`LoadOptions::val_count`] training frames become
+//! the validation split. The scene count is the number of refined 3D heads inside the scene
+//! box; view counts are the VIA points inside each image.
+
+use std::path::Path;
+
+use nalgebra::Point3;
+use sslcounter_geometry::calib;
+
+use crate::error::DataError;
+use crate::loaders::{
+    assemble, check_cameras, derive_box, load_image, load_prior, observations, read_json, read_via,
+    FrameMeta, LoadOptions, RawView,
+};
+use crate::sample::{Dataset, Splits};
+
+/// Camera directory names, in view order.
+pub const CAMERAS: [&str; 3] = ["camera1", "camera3", "camera4"];
+/// Last frame number of the training range.
+pub const LAST_TRAIN_FRAME: u32 = 1234;
+
+/// Parses a refined bird's-eye label file into project-frame head points (metres, z up).
+pub fn read_bev_labels(path: &Path) -> Result<Vec<Point3<f64>>, DataError> {
+    let value = read_json(path)?;
+    let mut raw: Vec<(String, &serde_json::Value)> = Vec::new();
+    match &value {
+        serde_json::Value::Object(o) => raw.extend(o.iter().map(|(k, v)| (k.clone(), v))),
+        serde_json::Value::Array(a) => raw.extend(a.iter().enumerate().map(|(i, v)| (format!("[{i}]"), v))),
+        _ => {
+            return Err(DataError::invalid(path, "(top level)", "expected an object {id: [[x, y, z], ...]}"))
+        }
+    }
+    let mut heads = Vec::new();
+    let triple = |field: &str, v: &serde_json::Value| -> Result<Point3<f64>, DataError> {
+        let a = v
+            .as_array()
+            .filter(|a| a.len() == 3)
+            .ok_or_else(|| DataError::invalid(path, field, "expected [x, y, z]"))?;
+        let n: Vec<f64> = a.iter().filter_map(|x| x.as_f64()).filter(|x| x.is_finite()).collect();
+        if n.len() != 3 {
+            return Err(DataError::invalid(path, field, "expected three finite numbers"));
+        }
+        Ok(Point3::new(n[0] / 1000.0, -n[1] / 1000.0, n[2] / 1000.0))
+    };
+    for (key, v) in raw {
+        let items = v.as_array().ok_or_else(|| DataError::invalid(path, key.as_str(), "expected a list"))?;
+        if items.first().is_some_and(|x| x.is_array()) {
+            for (i, item) in items.iter().enumerate() {
+                heads.push(triple(&format!("{key}[{i}]"), item)?);
+            }
+        } else {
+            heads.push(triple(&key, v)?);
+        }
+    }
+    Ok(heads)
+}
+
+/// Frame numbers found as `frame_NNNN.jpg` in a directory, sorted.
+pub(crate) fn frame_numbers(dir: &Path, prefix: &str, ext: &str) -> Result<Vec<u32>, DataError> {
+    if !dir.is_dir() {
+        return Err(DataError::MissingFile { path: dir.to_path_buf(), field: "image directory".into() });
+    }
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(dir).map_err(|e| DataError::io(dir, e))? {
+        let entry = entry.map_err(|e| DataError::io(dir, e))?;
+        let name = entry.file_name().to_string_lossy().to_string();
+        if let Some(num) = name.strip_prefix(prefix).and_then(|r| r.strip_suffix(ext)) {
+            if let Ok(n) = num.parse::<u32>() {
+                out.push(n);
+            }
+        }
+    }
+    out.sort_unstable();
+    Ok(out)
+}
+
+/// Loads CityStreet from `root` (see the module docs for the layout).
+pub fn load_citystreet(root: &Path, options: &LoadOptions) -> Result<Dataset, DataError> {
+    options.validate()?;
+    let calib_cams = calib::citystreet().map_err(|e| DataError::geometry(root, "calibration", e))?;
+    let cameras: Vec<(String, _)> = CAMERAS.iter().map(|c| c.to_string()).zip(calib_cams).collect();
+    let frames = frame_numbers(&root.join("image_frames").join(CAMERAS[0]), "frame_", ".jpg")?;
+    if frames.is_empty() {
+        return Err(DataError::MissingFile {
+            path: root.join("image_frames/camera1/frame_NNNN.jpg"),
+            field: "frames".into(),
+        });
+    }
+    let via: Vec<_> = (1..=3)
+        .map(|v| read_via(&root.join("labels").join(format!("via_region_data_view{v}.json"))))
+        .collect::<Result<_, _>>()?;
+    let heads: Vec<Vec<Point3<f64>>> = frames
+        .iter()
+        .map(|n| read_bev_labels(&root.join("labels/bev_labels").join(format!("frame_{n:04}.json"))))
+        .collect::<Result<_, _>>()?;
+    let all: Vec<Point3<f64>> = heads.iter().flatten().copied().collect();
+    let scene_box = derive_box(&all, options, &root.join("labels/bev_labels"))?;
+    check_cameras(&cameras, &scene_box, "citystreet", root)?;
+    let mut samples = Vec::with_capacity(frames.len());
+    let mut splits = Splits::default();
+    for (fi, (&n, heads)) in frames.iter().zip(heads).enumerate() {
+        let name = format!("frame_{n:04}.jpg");
+        let mut raw = Vec::with_capacity(3);
+        for (vi, (cam_id, camera)) in cameras.iter().enumerate() {
+            let path = root.join("image_frames").join(cam_id).join(&name);
+            let field = format!("frame {n} {cam_id} image");
+            if !path.exists() {
+                return Err(DataError::MissingFile { path, field });
+            }
+            let loaded = load_image(&path, &field, camera, options.scale)?;
+            let via_path = root.join("labels").join(format!("via_region_data_view{}.json", vi + 1));
+            let points = via[vi].get(&name).ok_or_else(|| {
+                DataError::invalid(&via_path, name.as_str(), "no annotation entry for this frame")
+            })?;
+            let hw = [loaded.camera.height as usize, loaded.camera.width as usize];
+            let prior = load_prior(
+                options,
+                &Path::new(cam_id).join(format!("frame_{n:04}")),
+                &format!("frame {n} {cam_id} depth prior"),
+                hw,
+            )?;
+            let heads_obs = observations(points, &loaded, |_| None);
+            raw.push(RawView { camera_id: cam_id.clone(), loaded, prior, heads: heads_obs });
+        }
+        let sample = assemble(
+            FrameMeta { id: format!("frame_{n:04}"), scene: "citystreet".into(), time_index: n, scene_box },
+            raw,
+            heads.clone(),
+            &heads,
+            &options.density,
+        )?;
+        samples.push(sample);
+        if n <= LAST_TRAIN_FRAME {
+            splits.train.push(fi)
+        } else {
+            splits.test.push(fi)
+        }
+    }
+    let k = options.val_count.min(splits.train.len());
+    splits.val = splits.train.split_off(splits.train.len() - k);
+    Ok(Dataset {
+        name: "citystreet".into(),
+        source: format!("CityStreet layout at {}", root.display()),
+        density: options.density,
+        samples,
+        splits,
+    })
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
+mod tests {
+    use super::*;
+    use crate::loaders::tests::{write_jpeg, write_via};
+    use nalgebra::Point2;
+
+    /// Builds a two-frame CityStreet fixture with images at a quarter of the calibration size;
+    /// returns the true heads of each frame (project frame).
+    fn fixture(root: &Path, with_priors: Option<&Path>) -> Vec<Vec<Point3<f64>>> {
+        let cams = calib::citystreet().unwrap();
+        let mut truth = Vec::new();
+        let mut via: Vec<Vec<(String, Vec<Point2<f64>>)>> = vec![vec![], vec![], vec![]];
+        for (k, n) in [636u32, 1236].into_iter().enumerate() {
+            // Heads on the 1.7 m plane under a few pixels of camera1.
+            let heads: Vec<Point3<f64>> =
+                [(900.0, 700.0), (1400.0, 900.0), (1800.0, 1100.0), (1200.0 + 100.0 * k as f64, 1300.0)]
+                    .iter()
+                    .map(|&(u, v)| {
+                        let ray = cams[0].pixel_to_ray(Point2::new(u, v));
+                        let t = (1.7 - ray.origin.z) / ray.direction.z;
+                        ray.at(t)
+                    })
+                    .collect();
+            let mut obj = serde_json::Map::new();
+            for (i, h) in heads.iter().enumerate() {
+                obj.insert(i.to_string(), serde_json::json!([[h.x * 1000.0, -h.y * 1000.0, h.z * 1000.0]]));
+            }
+            let bev = root.join(format!("labels/bev_labels/frame_{n:04}.json"));
+            std::fs::create_dir_all(bev.parent().unwrap()).unwrap();
+            std::fs::write(&bev, serde_json::to_string(&obj).unwrap()).unwrap();
+            for (v, cam) in cams.iter().enumerate() {
+                write_jpeg(&root.join(format!("image_frames/{}/frame_{n:04}.jpg", CAMERAS[v])), 676, 380);
+                let pts: Vec<Point2<f64>> = heads.iter().filter_map(|h| cam.project(h).ok()).collect();
+                via[v].push((format!("frame_{n:04}.jpg"), pts));
+                if let Some(pd) = with_priors {
+                    let p = pd.join(CAMERAS[v]).join(format!("frame_{n:04}.npy"));
+                    std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+                    crate::npy::write_f32(&p, &[10, 20], &[0.5; 200]).unwrap();
+                }
+            }
+            truth.push(heads);
+        }
+        for (v, files) in via.iter().enumerate() {
+            write_via(&root.join(format!("labels/via_region_data_view{}.json", v + 1)), files);
+        }
+        truth
+    }
+
+    #[test]
+    fn loads_a_citystreet_fixture() {
+        let dir = tempfile::tempdir().unwrap();
+        let priors = dir.path().join("priors");
+        let truth = fixture(dir.path(), Some(&priors));
+        let options = LoadOptions { scale: 0.25, prior_dir: Some(priors), ..LoadOptions::default() };
+        let d = load_citystreet(dir.path(), &options).unwrap();
+        d.validate().unwrap();
+        assert_eq!(d.samples.len(), 2);
+        assert_eq!((d.splits.train.clone(), d.splits.test.clone()), (vec![0], vec![1]));
+        for (s, heads) in d.samples.iter().zip(&truth) {
+            let (f, l) = (s.frame(), s.labels());
+            for (a, b) in l.heads_world.iter().zip(heads) {
+                assert!((a - b).norm() < 1e-9);
+            }
+            assert_eq!(l.scene_count, heads.len());
+            assert!((l.volume_density.sum() - heads.len() as f64).abs() < 1e-3);
+            for (v, vl) in f.views.iter().zip(&l.views) {
+                assert_eq!((v.camera.width, v.camera.height), (169, 95));
+                // Annotations, rescaled, agree with projecting the true heads with the rescaled camera.
+                let projected = heads.iter().filter(|h| v.camera.project(h).is_ok()).count();
+                assert_eq!(vl.count, projected);
+                assert!(vl.count > 0);
+                assert!((vl.density.sum() - vl.count as f64).abs() < 1e-3);
+                assert_eq!(v.depth_prior.as_ref().unwrap().shape(), [95, 169]);
+            }
+        }
+    }
+
+    #[test]
+    fn missing_labels_and_priors_are_named() {
+        let dir = tempfile::tempdir().unwrap();
+        fixture(dir.path(), None);
+        let options =
+            LoadOptions { prior_dir: Some(dir.path().join("nope")), scale: 0.25, ..LoadOptions::default() };
+        let err = load_citystreet(dir.path(), &options).unwrap_err();
+        assert!(
+            matches!(err, DataError::MissingFile { .. }) && err.to_string().contains("depth prior"),
+            "{err}"
+        );
+        std::fs::remove_file(dir.path().join("labels/bev_labels/frame_1236.json")).unwrap();
+        let err = load_citystreet(dir.path(), &LoadOptions::default()).unwrap_err();
+        assert!(err.to_string().contains("frame_1236.json"), "{err}");
+    }
+
+    #[test]
+    fn images_of_another_aspect_ratio_are_rejected() {
+        let dir = tempfile::tempdir().unwrap();
+        fixture(dir.path(), None);
+        write_jpeg(&dir.path().join("image_frames/camera3/frame_0636.jpg"), 600, 600);
+        let err = load_citystreet(dir.path(), &LoadOptions::default()).unwrap_err();
+        assert!(matches!(err, DataError::WrongImageSize { .. }), "{err}");
+    }
+}

@@ -1,0 +1,909 @@
+//! The synthetic multi-view crowd generator.
+//!
+//! A scene is a textured ground plane with static occluders (boxes, poles, trees) and people
+//! (a capsule body 1.5-1.9 m tall with varied widths and clothing colours, and a head sphere;
+//! the annotation is the head centre). People walk in groups between waypoints and linger at
+//! hotspots, forming congested clusters ([`crowd`]); consecutive frames are consecutive
+//! simulation states. Calibrated cameras stand around and above the area looking down, with
+//! optional lens distortion. The ray caster ([`raycast`]) renders RGB, metric depth along the
+//! ray and an instance mask per view; the labels are exact ([`crate::sample::Labels`]), and a
+//! Depth Anything-like prior ([`prior`]) is derived from the true depth.
+//!
+//! Three presets mirror the statistics of the real benchmarks at reduced resolution (see
+//! [`Preset`]), each at three [`Size`]s. Everything is deterministic in the seed: frames are
+//! rendered in parallel, but every random stream is derived from `(seed, purpose, index)`.
+//!
+//! ## Which count each metric uses
+//! - **View count** (camera-view metrics, C1/C2/C3 columns): the number of heads whose centre
+//!   projects inside that view's image (occluded or not, inside the scene box or not); the image
+//!   density map sums to it.
+//! - **Scene count** (scene-level MAE/NAE): the number of heads inside the scene box; for the
+//!   `cvcs` preset, only those that are also inside at least one of the frame's sampled views
+//!   (the CVCS convention). The ground-plane map and the 3D volume sum to it.
+
+pub mod crowd;
+pub mod prior;
+pub mod raycast;
+pub mod speed;
+pub mod world;
+
+use nalgebra::{Point2, Point3, Vector3};
+use rand::seq::IndexedRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use sslcounter_geometry::{Aabb, Camera, Distortion, Intrinsics, Pose, Rejection};
+
+use crate::density::{ground_density, image_density, volume_density, DensitySpec};
+use crate::error::DataError;
+use crate::sample::{Dataset, Frame, HeadObservation, LabeledFrame, Labels, Split, Splits, View, ViewLabels};
+use crowd::{Crowd, CrowdParams};
+use prior::{depth_prior, PriorParams};
+use raycast::{head_occluded, render_view};
+use world::{sub_seed, GroundTexture, Occluder, OccluderShape, World};
+
+/// Which real benchmark a synthetic dataset imitates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Preset {
+    /// PETS2009-like: one 20 x 16 m scene, 3 cameras around it at 5.5-9 m, 20-40 people,
+    /// a temporal split into separate clips (train / val / test).
+    Pets,
+    /// CityStreet-like: one 40 x 30 m street scene with many poles and trees (heavy occlusion),
+    /// 3 high cameras (14-22 m) on one side with radial distortion, 70-150 people, a temporal
+    /// split of one long sequence.
+    CityStreet,
+    /// CVCS-like: many 90 x 80 m scenes, many candidate cameras per scene, 5 views sampled per
+    /// item, 90-180 people, train / val / test scenes disjoint (cross-scene).
+    Cvcs,
+}
+
+impl Preset {
+    /// All presets.
+    pub const ALL: [Preset; 3] = [Preset::Pets, Preset::CityStreet, Preset::Cvcs];
+
+    /// The preset's name as the CLI spells it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Preset::Pets => "pets",
+            Preset::CityStreet => "citystreet",
+            Preset::Cvcs => "cvcs",
+        }
+    }
+}
+
+impl std::str::FromStr for Preset {
+    type Err = DataError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.to_ascii_lowercase().as_str() {
+            "pets" | "pets2009" => Ok(Preset::Pets),
+            "citystreet" | "city_street" | "city-street" => Ok(Preset::CityStreet),
+            "cvcs" => Ok(Preset::Cvcs),
+            other => {
+                Err(DataError::config("preset", format!("unknown preset '{other}' (pets, citystreet, cvcs)")))
+            }
+        }
+    }
+}
+
+/// How large a synthetic dataset is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Size {
+    /// A few frames of 64 x 48 pixels: for tests, generated in about a second.
+    Tiny,
+    /// Tens to hundreds of frames of about 128 x 96 pixels: CPU reproduction runs.
+    Small,
+    /// Frame counts like the real benchmarks at about a quarter of their resolution.
+    Full,
+}
+
+impl Size {
+    /// All sizes.
+    pub const ALL: [Size; 3] = [Size::Tiny, Size::Small, Size::Full];
+
+    /// The size's name as the CLI spells it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Size::Tiny => "tiny",
+            Size::Small => "small",
+            Size::Full => "full",
+        }
+    }
+}
+
+impl std::str::FromStr for Size {
+    type Err = DataError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.to_ascii_lowercase().as_str() {
+            "tiny" => Ok(Size::Tiny),
+            "small" => Ok(Size::Small),
+            "full" => Ok(Size::Full),
+            other => Err(DataError::config("size", format!("unknown size '{other}' (tiny, small, full)"))),
+        }
+    }
+}
+
+/// Where cameras stand.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RigLayout {
+    /// Evenly spread around the scene, looking at its middle.
+    Around,
+    /// Within a 150 degree arc on one side, looking at the middle (heavily overlapping views).
+    OneSide,
+    /// Each camera looks at its own random point of the scene from a random direction.
+    Scattered,
+}
+
+/// The camera rig of a scene.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RigSpec {
+    /// Layout.
+    pub layout: RigLayout,
+    /// Cameras per scene (candidates, when `views_per_frame` is smaller).
+    pub cameras: usize,
+    /// Views per frame: all cameras, or a per-frame random subset of this size.
+    pub views_per_frame: usize,
+    /// Camera height range, metres.
+    pub height_m: [f64; 2],
+    /// Horizontal distance range from the look-at point, metres.
+    pub distance_m: [f64; 2],
+    /// Horizontal field of view range, degrees.
+    pub hfov_deg: [f64; 2],
+}
+
+/// Static occluders per scene.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct OccluderCounts {
+    /// Boxes (kiosks, shelters, vehicles).
+    pub boxes: usize,
+    /// Poles (lamp posts, bollards).
+    pub poles: usize,
+    /// Trees (a trunk and a crown).
+    pub trees: usize,
+}
+
+/// How frames are split into train / val / test.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SplitMode {
+    /// One scene; each split gets its own clips (separately simulated crowds), `clips[i]` clips
+    /// for split `i` (train, val, test), sharing that split's frame count.
+    Clips {
+        /// Clips per split.
+        clips: [usize; 3],
+    },
+    /// One scene and one continuous sequence cut into consecutive train, val and test chunks.
+    Temporal,
+    /// Disjoint scenes per split: `scenes[i]` scenes for split `i`; the frame counts are per
+    /// scene.
+    CrossScene {
+        /// Scenes per split.
+        scenes: [usize; 3],
+    },
+}
+
+/// Everything that defines a synthetic dataset. Start from [`SynthConfig::preset`] and adjust.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SynthConfig {
+    /// The preset this configuration came from.
+    pub preset: Preset,
+    /// The size it came from.
+    pub size: Size,
+    /// The master seed.
+    pub seed: u64,
+    /// Image width, pixels.
+    pub width: u32,
+    /// Image height, pixels.
+    pub height: u32,
+    /// Scene box extent along x and y, metres (the box is centred on the origin, z from 0).
+    pub scene_extent_m: [f64; 2],
+    /// Scene box height, metres.
+    pub scene_height_m: f64,
+    /// People may walk this far outside the scene box (so they enter and leave it), metres.
+    pub walk_margin_m: f64,
+    /// Number of people per sequence, inclusive range.
+    pub people: [usize; 2],
+    /// Camera rig.
+    pub rig: RigSpec,
+    /// Whether cameras get lens distortion (division model for `pets`, radial-tangential
+    /// otherwise).
+    pub distortion: bool,
+    /// Static occluders per scene.
+    pub occluders: OccluderCounts,
+    /// The split layout.
+    pub split_mode: SplitMode,
+    /// Frames per split (train, val, test); per scene for [`SplitMode::CrossScene`].
+    pub frames: [usize; 3],
+    /// Time between consecutive frames, seconds.
+    pub frame_interval_s: f64,
+    /// Standard deviation of sensor noise on `[0, 1]` intensities.
+    pub noise_sigma: f64,
+    /// Whether cast shadows are rendered.
+    pub shadows: bool,
+    /// Depth prior parameters; `None` writes no prior.
+    pub prior: Option<PriorParams>,
+    /// Ground-truth density maps.
+    pub density: DensitySpec,
+}
+
+impl SynthConfig {
+    /// The configuration of a preset at a size.
+    pub fn preset(preset: Preset, size: Size, seed: u64) -> Self {
+        let si = match size {
+            Size::Tiny => 0,
+            Size::Small => 1,
+            Size::Full => 2,
+        };
+        let (width, height) = match (preset, size) {
+            (_, Size::Tiny) => (64, 48),
+            (Preset::Pets, Size::Small) => (128, 96),
+            (_, Size::Small) => (160, 96),
+            (Preset::Pets, Size::Full) => (384, 288),
+            (Preset::CityStreet, Size::Full) => (672, 384),
+            (Preset::Cvcs, Size::Full) => (480, 272),
+        };
+        let z_cells = [4, 8, 16][si];
+        let image_sigma = [1.0, 1.5, 2.0][si];
+        let ground_sigma = [1.0, 2.0, 3.0][si];
+        let volume_sigma = [1.0, 1.0, 2.0][si];
+        let (extent, scene_h, voxel, ground_cell) = match preset {
+            Preset::Pets => ([20.0, 16.0], 2.2, [1.0, 0.5, 0.25][si], [1.0, 0.5, 0.25][si]),
+            Preset::CityStreet => ([40.0, 30.0], 2.4, [2.0, 0.8, 0.4][si], [2.0, 0.8, 0.4][si]),
+            Preset::Cvcs => ([90.0, 80.0], 2.4, [3.0, 1.2, 0.8][si], [3.0, 1.2, 0.8][si]),
+        };
+        let cells = |len: f64| ((len / voxel) - 1e-9).ceil().max(1.0) as usize;
+        let density = DensitySpec {
+            image_stride: 4,
+            image_sigma_cells: image_sigma,
+            ground_cell_m: ground_cell,
+            ground_sigma_cells: ground_sigma,
+            volume_cells: [cells(extent[0]), cells(extent[1]), z_cells],
+            volume_sigma_cells: volume_sigma,
+        };
+        let base = SynthConfig {
+            preset,
+            size,
+            seed,
+            width,
+            height,
+            scene_extent_m: extent,
+            scene_height_m: scene_h,
+            walk_margin_m: 2.0,
+            people: [20, 40],
+            rig: RigSpec {
+                layout: RigLayout::Around,
+                cameras: 3,
+                views_per_frame: 3,
+                height_m: [5.5, 9.0],
+                distance_m: [11.0, 16.0],
+                hfov_deg: [55.0, 70.0],
+            },
+            distortion: true,
+            occluders: OccluderCounts { boxes: 2, poles: 3, trees: 1 },
+            split_mode: SplitMode::Clips { clips: [2, 1, 2] },
+            frames: [[2, 1, 1], [80, 20, 60], [1000, 105, 794]][si],
+            frame_interval_s: 0.25,
+            noise_sigma: 0.01,
+            shadows: true,
+            prior: Some(PriorParams::default()),
+            density,
+        };
+        match preset {
+            Preset::Pets => base,
+            Preset::CityStreet => SynthConfig {
+                walk_margin_m: 3.0,
+                people: [70, 150],
+                rig: RigSpec {
+                    layout: RigLayout::OneSide,
+                    cameras: 3,
+                    views_per_frame: 3,
+                    height_m: [14.0, 22.0],
+                    distance_m: [20.0, 28.0],
+                    hfov_deg: [60.0, 75.0],
+                },
+                occluders: OccluderCounts { boxes: 4, poles: 10, trees: 6 },
+                split_mode: SplitMode::Temporal,
+                frames: [[2, 1, 1], [60, 10, 30], [270, 30, 200]][si],
+                frame_interval_s: 0.5,
+                ..base
+            },
+            Preset::Cvcs => SynthConfig {
+                people: [90, 180],
+                rig: RigSpec {
+                    layout: RigLayout::Scattered,
+                    cameras: [8, 16, 60][si],
+                    views_per_frame: 5,
+                    height_m: [6.0, 16.0],
+                    distance_m: [8.0, 30.0],
+                    hfov_deg: [55.0, 85.0],
+                },
+                distortion: false,
+                occluders: OccluderCounts { boxes: 8, poles: 12, trees: 8 },
+                split_mode: SplitMode::CrossScene { scenes: [[1, 1, 1], [4, 1, 2], [20, 3, 8]][si] },
+                frames: [[2, 2, 2], [20, 20, 20], [100, 100, 100]][si],
+                frame_interval_s: 1.0,
+                ..base
+            },
+        }
+    }
+
+    /// Checks that the configuration can be generated.
+    pub fn validate(&self) -> Result<(), DataError> {
+        self.density.validate()?;
+        if self.width == 0 || self.height == 0 {
+            return Err(DataError::config("width/height", "image size must be positive"));
+        }
+        if self.people[0] > self.people[1] {
+            return Err(DataError::config("people", format!("range {:?} is empty", self.people)));
+        }
+        if self.rig.cameras == 0
+            || self.rig.views_per_frame == 0
+            || self.rig.views_per_frame > self.rig.cameras
+        {
+            return Err(DataError::config(
+                "rig",
+                format!(
+                    "need 1 <= views_per_frame ({}) <= cameras ({})",
+                    self.rig.views_per_frame, self.rig.cameras
+                ),
+            ));
+        }
+        for (name, r) in [
+            ("rig.height_m", self.rig.height_m),
+            ("rig.distance_m", self.rig.distance_m),
+            ("rig.hfov_deg", self.rig.hfov_deg),
+        ] {
+            if !(r[0].is_finite() && r[1].is_finite() && r[0] > 0.0 && r[0] <= r[1]) {
+                return Err(DataError::config(name, format!("bad range {r:?}")));
+            }
+        }
+        if self.rig.hfov_deg[1] >= 170.0 {
+            return Err(DataError::config("rig.hfov_deg", "field of view must stay below 170 degrees"));
+        }
+        let e = self.scene_extent_m;
+        if !(e[0] > 0.0 && e[1] > 0.0 && self.scene_height_m > 1.9) {
+            return Err(DataError::config(
+                "scene_extent_m/scene_height_m",
+                "box must be positive and taller than 1.9 m",
+            ));
+        }
+        if !(self.frame_interval_s.is_finite() && self.frame_interval_s > 0.0) {
+            return Err(DataError::config("frame_interval_s", "must be positive"));
+        }
+        Ok(())
+    }
+
+    /// The scene box (centred on the origin in x and y, from the ground up).
+    pub fn scene_box(&self) -> Result<Aabb, DataError> {
+        let [ex, ey] = self.scene_extent_m;
+        Aabb::new(
+            Point3::new(-ex / 2.0, -ey / 2.0, 0.0),
+            Point3::new(ex / 2.0, ey / 2.0, self.scene_height_m),
+        )
+        .map_err(|e| DataError::config("scene_extent_m", e.to_string()))
+    }
+
+    /// A name for datasets generated from this configuration.
+    pub fn dataset_name(&self) -> String {
+        format!("synthetic-{}-{}", self.preset.name(), self.size.name())
+    }
+}
+
+/// A synthetic scene: place, static content and camera rig.
+#[derive(Debug, Clone)]
+pub struct SynthScene {
+    /// Scene name (`scene00`, ...).
+    pub name: String,
+    /// Scene box.
+    pub scene_box: Aabb,
+    /// Static world content (no people).
+    pub world: World,
+    /// `(camera id, camera)` of every camera of the rig.
+    pub cameras: Vec<(String, Camera)>,
+    /// Hotspots where groups cluster.
+    pub hotspots: Vec<Point2<f64>>,
+}
+
+fn range(rng: &mut ChaCha8Rng, r: [f64; 2]) -> f64 {
+    if r[1] > r[0] {
+        rng.random_range(r[0]..r[1])
+    } else {
+        r[0]
+    }
+}
+
+fn build_scene(config: &SynthConfig, index: usize) -> Result<SynthScene, DataError> {
+    let mut rng = ChaCha8Rng::seed_from_u64(sub_seed(config.seed, 1_000 + index as u64));
+    let scene_box = config.scene_box()?;
+    let [ex, ey] = config.scene_extent_m;
+    let (hx, hy) = (ex / 2.0, ey / 2.0);
+    let grey = rng.random_range(0.35..0.6f32);
+    let warm = rng.random_range(0.0..0.12f32);
+    let ground = GroundTexture {
+        seed: rng.random(),
+        tile_m: rng.random_range(0.6..2.0),
+        paving: [grey + warm, grey + warm * 0.6, grey],
+        patch: if rng.random_bool(0.5) { [0.22, 0.42, 0.16] } else { [0.52, 0.45, 0.34] },
+        patch_fraction: rng.random_range(0.1..0.35),
+    };
+    let mut occluders = Vec::new();
+    let pos = |rng: &mut ChaCha8Rng, inset: f64| {
+        Point2::new(rng.random_range(-hx + inset..hx - inset), rng.random_range(-hy + inset..hy - inset))
+    };
+    for _ in 0..config.occluders.boxes {
+        let c = pos(&mut rng, 2.0);
+        let (sx, sy, sz) =
+            (rng.random_range(1.0..4.0), rng.random_range(1.0..3.0), rng.random_range(1.2..3.0));
+        let g = rng.random_range(0.25..0.8f32);
+        occluders.push(Occluder {
+            shape: OccluderShape::Box {
+                min: Point3::new(c.x - sx / 2.0, c.y - sy / 2.0, 0.0),
+                max: Point3::new(c.x + sx / 2.0, c.y + sy / 2.0, sz),
+            },
+            albedo: [g * rng.random_range(0.8..1.2), g, g * rng.random_range(0.8..1.2)],
+        });
+    }
+    for _ in 0..config.occluders.poles {
+        let c = pos(&mut rng, 0.5);
+        let g = rng.random_range(0.15..0.5f32);
+        occluders.push(Occluder {
+            shape: OccluderShape::Pole {
+                base: c,
+                radius: rng.random_range(0.06..0.16),
+                height: rng.random_range(3.0..6.0),
+            },
+            albedo: [g, g, g * 1.05],
+        });
+    }
+    for _ in 0..config.occluders.trees {
+        let c = pos(&mut rng, 1.0);
+        let trunk_h = rng.random_range(2.6..4.0);
+        let crown = rng.random_range(1.2..2.2);
+        occluders.push(Occluder {
+            shape: OccluderShape::Pole { base: c, radius: rng.random_range(0.14..0.25), height: trunk_h },
+            albedo: [0.32, 0.22, 0.14],
+        });
+        let green = rng.random_range(0.25..0.45f32);
+        occluders.push(Occluder {
+            shape: OccluderShape::Sphere {
+                centre: Point3::new(c.x, c.y, trunk_h + 0.7 * crown),
+                radius: crown,
+            },
+            albedo: [green * 0.45, green, green * 0.35],
+        });
+    }
+    let hotspots = (0..rng.random_range(1..=3)).map(|_| pos(&mut rng, 2.0)).collect();
+    let elevation = rng.random_range(35.0f64..70.0).to_radians();
+    let azimuth = rng.random_range(0.0..std::f64::consts::TAU);
+    let sun = Vector3::new(elevation.cos() * azimuth.cos(), elevation.cos() * azimuth.sin(), elevation.sin());
+    let world = World { ground, occluders, people: vec![], sun, ambient: 0.38, shadows: config.shadows };
+
+    let rig = &config.rig;
+    let base_az = rng.random_range(0.0..std::f64::consts::TAU);
+    let mut cameras = Vec::with_capacity(rig.cameras);
+    for c in 0..rig.cameras {
+        let target = match rig.layout {
+            RigLayout::Scattered => {
+                let p = pos(&mut rng, 0.1 * ex.min(ey));
+                Point3::new(p.x, p.y, 0.0)
+            }
+            _ => Point3::new(rng.random_range(-0.1..0.1) * ex, rng.random_range(-0.1..0.1) * ey, 0.0),
+        };
+        let az = match rig.layout {
+            RigLayout::Around => {
+                base_az
+                    + c as f64 * std::f64::consts::TAU / rig.cameras as f64
+                    + rng.random_range(-0.25..0.25)
+            }
+            RigLayout::OneSide => {
+                let f = if rig.cameras > 1 { c as f64 / (rig.cameras - 1) as f64 - 0.5 } else { 0.0 };
+                base_az + f * 150f64.to_radians() + rng.random_range(-0.15..0.15)
+            }
+            RigLayout::Scattered => rng.random_range(0.0..std::f64::consts::TAU),
+        };
+        let dist = range(&mut rng, rig.distance_m);
+        let h = range(&mut rng, rig.height_m);
+        let eye = Point3::new(target.x + dist * az.cos(), target.y + dist * az.sin(), h);
+        let pose = Pose::look_at(eye, target, Vector3::z())
+            .map_err(|e| DataError::config(format!("scene {index} camera {c}"), e.to_string()))?;
+        let hfov = range(&mut rng, rig.hfov_deg).to_radians();
+        let f = (config.width as f64 / 2.0) / (hfov / 2.0).tan();
+        let intrinsics =
+            Intrinsics::new(f, f, (config.width as f64 - 1.0) / 2.0, (config.height as f64 - 1.0) / 2.0)
+                .map_err(|e| DataError::config(format!("scene {index} camera {c}"), e.to_string()))?;
+        let distortion = match (config.distortion, config.preset) {
+            (false, _) => Distortion::None,
+            (true, Preset::Pets) => Distortion::Division { kappa: rng.random_range(0.02..0.06) },
+            (true, _) => Distortion::RadialTangential {
+                k1: rng.random_range(-0.12..-0.05),
+                k2: rng.random_range(0.0..0.015),
+                p1: rng.random_range(-2e-4..2e-4),
+                p2: rng.random_range(-2e-4..2e-4),
+                k3: 0.0,
+            },
+        };
+        let camera = Camera::new(intrinsics, distortion, pose, config.width, config.height)
+            .map_err(|e| DataError::config(format!("scene {index} camera {c}"), e.to_string()))?;
+        cameras.push((format!("cam{c:02}"), camera));
+    }
+    Ok(SynthScene { name: format!("scene{index:02}"), scene_box, world, cameras, hotspots })
+}
+
+/// One planned frame: where and when, and who is where.
+#[derive(Debug, Clone)]
+struct PlannedFrame {
+    id: String,
+    scene: usize,
+    time_index: u32,
+    split: Split,
+    people: Vec<world::Person>,
+}
+
+/// A prepared generator: scenes built and crowds simulated; frames are rendered on demand.
+#[derive(Debug, Clone)]
+pub struct Generator {
+    config: SynthConfig,
+    scenes: Vec<SynthScene>,
+    plan: Vec<PlannedFrame>,
+}
+
+/// Seconds of simulation before a clip's first frame, so that groups are under way.
+const WARMUP_S: f64 = 20.0;
+
+impl Generator {
+    /// Builds the scenes and simulates every clip (cheap next to rendering).
+    pub fn new(config: &SynthConfig) -> Result<Self, DataError> {
+        config.validate()?;
+        let (scene_splits, clips): (Vec<Split>, Vec<(usize, Split, usize)>) = match config.split_mode {
+            SplitMode::Clips { clips } => {
+                let mut out = Vec::new();
+                for (si, split) in [Split::Train, Split::Val, Split::Test].into_iter().enumerate() {
+                    let n = clips[si].max(1);
+                    let total = config.frames[si];
+                    for c in 0..n {
+                        let frames = total / n + usize::from(c < total % n);
+                        if frames > 0 {
+                            out.push((0, split, frames));
+                        }
+                    }
+                }
+                (vec![Split::Train], out)
+            }
+            SplitMode::Temporal => (
+                vec![Split::Train],
+                [Split::Train, Split::Val, Split::Test]
+                    .into_iter()
+                    .zip(config.frames)
+                    .filter(|(_, n)| *n > 0)
+                    .map(|(s, n)| (0, s, n))
+                    .collect(),
+            ),
+            SplitMode::CrossScene { scenes } => {
+                let mut splits = Vec::new();
+                let mut out = Vec::new();
+                for (si, split) in [Split::Train, Split::Val, Split::Test].into_iter().enumerate() {
+                    for _ in 0..scenes[si] {
+                        if config.frames[si] > 0 {
+                            out.push((splits.len(), split, config.frames[si]));
+                        }
+                        splits.push(split);
+                    }
+                }
+                (splits, out)
+            }
+        };
+        let scenes =
+            (0..scene_splits.len()).map(|i| build_scene(config, i)).collect::<Result<Vec<_>, _>>()?;
+        let continuous = matches!(config.split_mode, SplitMode::Temporal);
+        let mut plan = Vec::new();
+        let mut running: Option<(Crowd, u32)> = None;
+        for (clip_index, &(scene, split, frames)) in clips.iter().enumerate() {
+            let s = &scenes[scene];
+            let (mut crowd, mut time) = match running.take().filter(|_| continuous) {
+                Some(state) => state,
+                None => {
+                    let mut rng = ChaCha8Rng::seed_from_u64(sub_seed(config.seed, 2_000 + clip_index as u64));
+                    let count = rng.random_range(config.people[0]..=config.people[1]);
+                    let m = config.walk_margin_m;
+                    let b = &s.scene_box;
+                    let params = CrowdParams {
+                        count,
+                        area: (Point2::new(b.min.x - m, b.min.y - m), Point2::new(b.max.x + m, b.max.y + m)),
+                        hotspots: s.hotspots.clone(),
+                        hotspot_probability: 0.45,
+                        max_group: 8,
+                    };
+                    let obstacles = s.world.occluders.iter().filter_map(Occluder::footprint).collect();
+                    let mut crowd = Crowd::new(params, obstacles, 0, rng);
+                    crowd.advance(WARMUP_S);
+                    (crowd, 0)
+                }
+            };
+            for _ in 0..frames {
+                let id = if continuous {
+                    format!("{}-t{time:05}", s.name)
+                } else {
+                    format!("{}-c{clip_index:02}-t{time:05}", s.name)
+                };
+                plan.push(PlannedFrame { id, scene, time_index: time, split, people: crowd.people() });
+                crowd.advance(config.frame_interval_s);
+                time += 1;
+            }
+            running = Some((crowd, time));
+        }
+        Ok(Self { config: config.clone(), scenes, plan })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &SynthConfig {
+        &self.config
+    }
+
+    /// The scenes.
+    pub fn scenes(&self) -> &[SynthScene] {
+        &self.scenes
+    }
+
+    /// Number of frames.
+    pub fn len(&self) -> usize {
+        self.plan.len()
+    }
+
+    /// Whether there are no frames.
+    pub fn is_empty(&self) -> bool {
+        self.plan.is_empty()
+    }
+
+    /// The split of frame `index`.
+    pub fn split_of(&self, index: usize) -> Option<Split> {
+        self.plan.get(index).map(|p| p.split)
+    }
+
+    /// The splits of all frames, as dataset indices.
+    pub fn splits(&self) -> Splits {
+        let mut s = Splits::default();
+        for (i, p) in self.plan.iter().enumerate() {
+            match p.split {
+                Split::Train => s.train.push(i),
+                Split::Val => s.val.push(i),
+                Split::Test => s.test.push(i),
+            }
+        }
+        s
+    }
+
+    /// The world of frame `index` (static content plus that instant's people).
+    pub fn world(&self, index: usize) -> Option<World> {
+        let p = self.plan.get(index)?;
+        let mut w = self.scenes[p.scene].world.clone();
+        w.people = p.people.clone();
+        Some(w)
+    }
+
+    /// Renders frame `index` with its labels.
+    pub fn frame(&self, index: usize) -> Result<LabeledFrame, DataError> {
+        let p = self
+            .plan
+            .get(index)
+            .ok_or_else(|| DataError::config("frame index", format!("{index} >= {}", self.plan.len())))?;
+        let scene = &self.scenes[p.scene];
+        let mut world = scene.world.clone();
+        world.people = p.people.clone();
+        let cfg = &self.config;
+        let frame_seed = sub_seed(cfg.seed, 1_000_000 + index as u64);
+        let chosen: Vec<usize> = if cfg.rig.views_per_frame < scene.cameras.len() {
+            let mut rng = ChaCha8Rng::seed_from_u64(frame_seed);
+            let all: Vec<usize> = (0..scene.cameras.len()).collect();
+            let mut pick: Vec<usize> =
+                all.choose_multiple(&mut rng, cfg.rig.views_per_frame).copied().collect();
+            pick.sort_unstable();
+            pick
+        } else {
+            (0..scene.cameras.len()).collect()
+        };
+        let heads: Vec<Point3<f64>> = world.people.iter().map(|q| q.head_centre()).collect();
+        let rendered: Vec<(View, ViewLabels)> = chosen
+            .par_iter()
+            .enumerate()
+            .map(|(vi, &ci)| {
+                let (camera_id, camera) = &scene.cameras[ci];
+                let view_seed = sub_seed(frame_seed, 1 + vi as u64);
+                let r = render_view(&world, camera, cfg.noise_sigma, view_seed);
+                let eye = camera.pose.centre();
+                let mut observations = Vec::new();
+                for (k, head) in heads.iter().enumerate() {
+                    match camera.project(head) {
+                        Ok(pixel) => observations.push(HeadObservation {
+                            world_index: Some(k),
+                            pixel,
+                            in_image: true,
+                            occluded: Some(head_occluded(&world, &eye, k)),
+                        }),
+                        Err(Rejection::OutsideImage { pixel }) => observations.push(HeadObservation {
+                            world_index: Some(k),
+                            pixel,
+                            in_image: false,
+                            occluded: None,
+                        }),
+                        Err(_) => {}
+                    }
+                }
+                let inside: Vec<Point2<f64>> =
+                    observations.iter().filter(|o| o.in_image).map(|o| o.pixel).collect();
+                let density = image_density(&inside, camera.width, camera.height, &cfg.density);
+                let depth_prior =
+                    cfg.prior.as_ref().map(|pp| depth_prior(&r.depth, &r.mask, pp, sub_seed(view_seed, 77)));
+                (
+                    View {
+                        camera_id: camera_id.clone(),
+                        camera: camera.clone(),
+                        image: r.image,
+                        depth_prior,
+                    },
+                    ViewLabels {
+                        count: inside.len(),
+                        heads: observations,
+                        density,
+                        depth: Some(r.depth),
+                        instance_mask: Some(r.mask),
+                    },
+                )
+            })
+            .collect();
+        let (views, view_labels): (Vec<View>, Vec<ViewLabels>) = rendered.into_iter().unzip();
+        let seen_by_views = |k: usize| {
+            view_labels.iter().any(|vl| vl.heads.iter().any(|o| o.world_index == Some(k) && o.in_image))
+        };
+        let counted: Vec<Point3<f64>> = heads
+            .iter()
+            .enumerate()
+            .filter(|(k, h)| scene.scene_box.contains(h) && (cfg.preset != Preset::Cvcs || seen_by_views(*k)))
+            .map(|(_, h)| *h)
+            .collect();
+        let labels = Labels {
+            heads_world: heads,
+            scene_count: counted.len(),
+            views: view_labels,
+            ground_density: ground_density(&counted, &scene.scene_box, &cfg.density),
+            volume_density: volume_density(&counted, &scene.scene_box, &cfg.density),
+        };
+        let frame = Frame {
+            id: p.id.clone(),
+            scene: scene.name.clone(),
+            time_index: p.time_index,
+            scene_box: scene.scene_box,
+            views,
+        };
+        LabeledFrame::new(frame, labels)
+    }
+
+    /// A human-readable provenance string.
+    pub fn source(&self) -> String {
+        format!(
+            "sslcounter synthetic generator: preset {} size {} seed {}",
+            self.config.preset.name(),
+            self.config.size.name(),
+            self.config.seed
+        )
+    }
+}
+
+/// Generates a whole synthetic dataset in memory (frames rendered in parallel).
+pub fn generate(config: &SynthConfig) -> Result<Dataset, DataError> {
+    let g = Generator::new(config)?;
+    let samples = (0..g.len()).into_par_iter().map(|i| g.frame(i)).collect::<Result<Vec<_>, _>>()?;
+    Ok(Dataset {
+        name: config.dataset_name(),
+        source: g.source(),
+        density: config.density,
+        samples,
+        splits: g.splits(),
+    })
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
+mod tests {
+    use super::*;
+
+    fn check_dataset(d: &Dataset, cfg: &SynthConfig) {
+        d.validate().unwrap();
+        let box_ = cfg.scene_box().unwrap();
+        for s in &d.samples {
+            let (f, l) = (s.frame(), s.labels());
+            assert_eq!(f.views.len(), cfg.rig.views_per_frame);
+            for (v, vl) in f.views.iter().zip(&l.views) {
+                // The view count is exactly the number of heads projecting inside the image.
+                let projected = l.heads_world.iter().filter(|h| v.camera.project(h).is_ok()).count();
+                assert_eq!(vl.count, projected, "frame {} view {}", f.id, v.camera_id);
+                assert!(
+                    (vl.density.sum() - vl.count as f64).abs() < 1e-3,
+                    "density sum {} vs {}",
+                    vl.density.sum(),
+                    vl.count
+                );
+                assert_eq!((v.image.width, v.image.height), (cfg.width, cfg.height));
+                let prior = v.depth_prior.as_ref().unwrap();
+                assert!(prior.data.iter().all(|x| x.is_finite()));
+                let depth = vl.depth.as_ref().unwrap();
+                assert!(depth.data.iter().all(|x| x.is_finite() && *x >= 0.0));
+            }
+            let in_box = l.heads_world.iter().filter(|h| box_.contains(h)).count();
+            if cfg.preset == Preset::Cvcs {
+                assert!(l.scene_count <= in_box);
+            } else {
+                assert_eq!(l.scene_count, in_box);
+            }
+            assert!((l.volume_density.sum() - l.scene_count as f64).abs() < 1e-3);
+            assert!((l.ground_density.sum() - l.scene_count as f64).abs() < 1e-3);
+            assert!(l.heads_world.len() >= cfg.people[0] && l.heads_world.len() <= cfg.people[1]);
+        }
+    }
+
+    #[test]
+    fn every_tiny_preset_has_consistent_ground_truth() {
+        for preset in Preset::ALL {
+            let cfg = SynthConfig::preset(preset, Size::Tiny, 11);
+            let d = generate(&cfg).unwrap();
+            assert!(!d.samples.is_empty());
+            check_dataset(&d, &cfg);
+            // Cameras see people.
+            let total: usize = d.samples.iter().flat_map(|s| s.labels().views.iter().map(|v| v.count)).sum();
+            assert!(total > 0, "{preset:?}: no head in any view");
+        }
+    }
+
+    #[test]
+    fn generation_is_deterministic() {
+        let cfg = SynthConfig::preset(Preset::Pets, Size::Tiny, 5);
+        let a = generate(&cfg).unwrap();
+        let b = generate(&cfg).unwrap();
+        for (x, y) in a.samples.iter().zip(&b.samples) {
+            assert_eq!(x.frame().views[0].image, y.frame().views[0].image);
+            assert_eq!(x.labels().heads_world, y.labels().heads_world);
+            assert_eq!(x.frame().views[1].depth_prior, y.frame().views[1].depth_prior);
+        }
+        let c = generate(&SynthConfig::preset(Preset::Pets, Size::Tiny, 6)).unwrap();
+        assert_ne!(a.samples[0].labels().heads_world, c.samples[0].labels().heads_world);
+    }
+
+    #[test]
+    fn consecutive_frames_are_correlated() {
+        let cfg = SynthConfig::preset(Preset::CityStreet, Size::Tiny, 3);
+        let g = Generator::new(&cfg).unwrap();
+        let (a, b) = (g.world(0).unwrap(), g.world(1).unwrap());
+        assert_eq!(a.people.len(), b.people.len());
+        let mean_step: f64 =
+            a.people.iter().zip(&b.people).map(|(p, q)| (p.position - q.position).norm()).sum::<f64>()
+                / a.people.len() as f64;
+        assert!(mean_step > 0.0 && mean_step < 1.5, "mean step {mean_step} m");
+    }
+
+    #[test]
+    fn splits_follow_the_preset_layout() {
+        let pets = Generator::new(&SynthConfig::preset(Preset::Pets, Size::Tiny, 1)).unwrap();
+        let s = pets.splits();
+        assert_eq!((s.train.len(), s.val.len(), s.test.len()), (2, 1, 1));
+        let cvcs_cfg = SynthConfig::preset(Preset::Cvcs, Size::Tiny, 1);
+        let cvcs = Generator::new(&cvcs_cfg).unwrap();
+        assert_eq!(cvcs.scenes().len(), 3);
+        let d = generate(&cvcs_cfg).unwrap();
+        let scenes_of = |split: Split| {
+            d.split(split).map(|f| f.frame().scene.clone()).collect::<std::collections::BTreeSet<_>>()
+        };
+        assert!(scenes_of(Split::Train).is_disjoint(&scenes_of(Split::Test)));
+        assert!(scenes_of(Split::Train).is_disjoint(&scenes_of(Split::Val)));
+        // Views are a per-item sample of the candidates.
+        assert_eq!(d.samples[0].frame().views.len(), 5);
+    }
+
+    #[test]
+    fn parses_preset_and_size_names() {
+        assert_eq!("citystreet".parse::<Preset>().unwrap(), Preset::CityStreet);
+        assert_eq!("tiny".parse::<Size>().unwrap(), Size::Tiny);
+        assert!("huge".parse::<Size>().is_err());
+    }
+}
