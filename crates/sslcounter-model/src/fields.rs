@@ -1,0 +1,294 @@
+//! The decoder's fields (SSLCounter section 2.2): `phi_SDF(p, f) -> s`, `phi_RGB(p, f, d) -> c`
+//! and `phi_Density(p, f) -> d`.
+//!
+//! - `p` is a point in the scene box's normalised coordinates (`[-1, 1]` on every axis, see
+//!   [`sslcounter_geometry::voxel`]); it enters through a positional encoding with
+//!   `position_frequencies` octaves (39 values for 6).
+//! - `f` is the feature of the scene volume V at `p` (trilinear lookup,
+//!   [`sslcounter_render::trilinear()`]).
+//! - `d` is the unit viewing direction in world coordinates, encoded with `direction_frequencies`
+//!   octaves (27 values for 4); only the colour depends on it.
+//!
+//! A shared trunk (`trunk_layers` ReLU layers over `[PE(p), f]`) feeds three heads.
+//!
+//! **SDF and its geometric initialisation.** `s(p) = (p_z - ground_z) + h_SDF(p, f)`: a fixed
+//! plane term plus a learned residual whose output layer starts with weights in
+//! `[-sdf_init_scale, sdf_init_scale]` and zero bias. At initialisation the field is therefore
+//! (within about `sdf_init_scale` times the hidden activations' norm) the signed distance to the
+//! ground plane `u_z = ground_z`, positive above it, in *normalised z units* (one unit is half the
+//! box height), so NeuS rendering sees a well-posed surface from step one. The residual can
+//! reshape it freely during training.
+//!
+//! **Colour** `c = sigmoid(h_RGB(trunk, PE(d)))`, in `[0, 1]`.
+//!
+//! **Density** `d = softplus(h_Density(trunk))`, non-negative. Evaluated at the centres of the
+//! model's voxel grid it is in *people per voxel* of that grid, so its sum over the grid is the
+//! scene count (see [`crate::SslCounterOutput::scene_count`]). The output bias starts at the inverse
+//! softplus of `init_density`.
+//!
+//! A ray composite `D_r = sum_i w_i d_i` of this field is therefore in people per voxel too;
+//! comparing it with the encoder's image density (people per stride-4 cell) needs a scale chosen
+//! by the trainer (for example the ratio of a cell's footprint to a voxel's).
+
+use burn::config::Config;
+use burn::module::{Initializer, Module, Param};
+use burn::nn::{Linear, LinearConfig};
+use burn::tensor::activation::{relu, sigmoid};
+use burn::tensor::backend::Backend;
+use burn::tensor::Tensor;
+
+use crate::blocks::{encoded_width, inverse_softplus, positional_encoding, softplus, Mlp, MlpConfig};
+use crate::error::{invalid, ModelResult};
+
+/// The three fields and their shared trunk.
+#[derive(Config, Debug)]
+pub struct FieldsConfig {
+    /// Channels `C` of the volume feature `f`.
+    pub feature_channels: usize,
+    /// Hidden width of the trunk and the heads.
+    pub hidden: usize,
+    /// ReLU layers of the shared trunk (0: the heads read `[PE(p), f]` directly).
+    #[config(default = 1)]
+    pub trunk_layers: usize,
+    /// Hidden ReLU layers of each head before its output layer.
+    #[config(default = 1)]
+    pub head_layers: usize,
+    /// Octaves of the position encoding (`3 + 6 L` values).
+    #[config(default = 6)]
+    pub position_frequencies: usize,
+    /// Octaves of the direction encoding (`3 + 6 L` values).
+    #[config(default = 4)]
+    pub direction_frequencies: usize,
+    /// Height of the ground plane in normalised box coordinates (`-1` is the box's floor).
+    #[config(default = -1.0)]
+    pub ground_z: f64,
+    /// Half-range of the uniform initialisation of the SDF residual's output weights.
+    #[config(default = 1e-3)]
+    pub sdf_init_scale: f64,
+    /// Density (people per voxel) the density head predicts at initialisation.
+    #[config(default = 1e-4)]
+    pub init_density: f64,
+}
+
+/// See [`FieldsConfig`].
+#[derive(Module, Debug)]
+pub struct Fields<B: Backend> {
+    /// Shared trunk layers, each followed by a ReLU.
+    pub trunk: Vec<Linear<B>>,
+    /// SDF residual head.
+    pub sdf: Mlp<B>,
+    /// Colour head (its input also holds the direction encoding).
+    pub rgb: Mlp<B>,
+    /// Density head.
+    pub density: Mlp<B>,
+    /// Octaves of the position encoding.
+    pub position_frequencies: usize,
+    /// Octaves of the direction encoding.
+    pub direction_frequencies: usize,
+    /// Ground-plane height of the SDF's plane term, normalised units.
+    pub ground_z: f64,
+}
+
+/// Per-point outputs of the fields.
+#[derive(Debug, Clone)]
+pub struct FieldOutputs<B: Backend> {
+    /// Signed distance `[N, 1]`, normalised z units, positive above the surface.
+    pub sdf: Tensor<B, 2>,
+    /// Colour `[N, 3]` in `[0, 1]`.
+    pub rgb: Tensor<B, 2>,
+    /// Scene density `[N, 1]`, non-negative (people per voxel of the model's grid).
+    pub density: Tensor<B, 2>,
+}
+
+impl FieldsConfig {
+    /// Width of the trunk's output (the heads' input).
+    fn trunk_width(&self) -> usize {
+        if self.trunk_layers == 0 {
+            self.trunk_input()
+        } else {
+            self.hidden
+        }
+    }
+
+    fn trunk_input(&self) -> usize {
+        encoded_width(self.position_frequencies) + self.feature_channels
+    }
+
+    fn head(&self, d_output: usize) -> MlpConfig {
+        MlpConfig::new(self.trunk_width(), self.hidden, self.head_layers, d_output)
+    }
+
+    fn rgb_head(&self) -> MlpConfig {
+        MlpConfig::new(
+            self.trunk_width() + encoded_width(self.direction_frequencies),
+            self.hidden,
+            self.head_layers,
+            3,
+        )
+    }
+
+    /// Checks the sizes and initial values.
+    pub fn validate(&self) -> ModelResult<()> {
+        if self.feature_channels == 0 || self.hidden == 0 {
+            return Err(invalid("fields", "feature channels and hidden width must be at least 1"));
+        }
+        if !(self.init_density > 0.0 && self.init_density.is_finite()) {
+            return Err(invalid(
+                "fields.init_density",
+                format!("{} is not a positive density", self.init_density),
+            ));
+        }
+        if !(self.sdf_init_scale >= 0.0 && self.sdf_init_scale.is_finite()) {
+            return Err(invalid("fields.sdf_init_scale", "must be finite and non-negative"));
+        }
+        if !self.ground_z.is_finite() {
+            return Err(invalid("fields.ground_z", "must be finite"));
+        }
+        Ok(())
+    }
+
+    /// Builds the fields with the geometric initialisation described in the module docs.
+    pub fn init<B: Backend>(&self, device: &B::Device) -> Fields<B> {
+        let mut trunk = Vec::with_capacity(self.trunk_layers);
+        let mut width = self.trunk_input();
+        for _ in 0..self.trunk_layers {
+            trunk.push(LinearConfig::new(width, self.hidden).init(device));
+            width = self.hidden;
+        }
+        let sdf_cfg = self.head(1);
+        let mut sdf = sdf_cfg.init(device);
+        let last = if self.head_layers == 0 { self.trunk_width() } else { self.hidden };
+        let s = self.sdf_init_scale;
+        let mut out = LinearConfig::new(last, 1)
+            .with_initializer(Initializer::Uniform { min: -s, max: s })
+            .init(device);
+        out.bias = Some(Param::from_tensor(Tensor::zeros([1], device)));
+        sdf.output = out;
+
+        let mut density = self.head(1).init(device);
+        let bias = inverse_softplus(self.init_density);
+        density.output.bias = Some(Param::from_tensor(Tensor::full([1], bias, device)));
+        Fields {
+            trunk,
+            sdf,
+            rgb: self.rgb_head().init(device),
+            density,
+            position_frequencies: self.position_frequencies,
+            direction_frequencies: self.direction_frequencies,
+            ground_z: self.ground_z,
+        }
+    }
+
+    /// Parameters of the fields.
+    pub fn num_params(&self) -> usize {
+        let mut trunk = 0;
+        let mut width = self.trunk_input();
+        for _ in 0..self.trunk_layers {
+            trunk += width * self.hidden + self.hidden;
+            width = self.hidden;
+        }
+        trunk + 2 * self.head(1).num_params() + self.rgb_head().num_params()
+    }
+
+    /// Multiply-accumulates of the trunk for one point.
+    pub fn trunk_macs_per_point(&self) -> u64 {
+        let mut macs = 0;
+        let mut width = self.trunk_input();
+        for _ in 0..self.trunk_layers {
+            macs += width * self.hidden;
+            width = self.hidden;
+        }
+        macs as u64
+    }
+
+    /// Multiply-accumulates of the density alone (trunk and density head) for one point.
+    pub fn density_macs_per_point(&self) -> u64 {
+        self.trunk_macs_per_point() + self.head(1).macs_per_row()
+    }
+
+    /// Multiply-accumulates of all three fields for one point (trunk once, three heads).
+    pub fn macs_per_point(&self) -> u64 {
+        self.trunk_macs_per_point() + 2 * self.head(1).macs_per_row() + self.rgb_head().macs_per_row()
+    }
+}
+
+impl<B: Backend> Fields<B> {
+    /// Trunk features `[N, W]` from normalised points `[N, 3]` and volume features `[N, C]`.
+    pub fn trunk(&self, points: Tensor<B, 2>, features: Tensor<B, 2>) -> Tensor<B, 2> {
+        let pe = positional_encoding(points, self.position_frequencies); // [N, 3 + 6 L]
+        let mut h = Tensor::cat(vec![pe, features], 1); // [N, 3 + 6 L + C]
+        for layer in &self.trunk {
+            h = relu(layer.forward(h));
+        }
+        h
+    }
+
+    /// The SDF from trunk features `h [N, W]` and the points `[N, 3]` that produced them; `[N, 1]`.
+    fn sdf_from_trunk(&self, h: Tensor<B, 2>, points: Tensor<B, 2>) -> Tensor<B, 2> {
+        let plane = points.narrow(1, 2, 1) - self.ground_z; // [N, 1]
+        plane + self.sdf.forward(h)
+    }
+
+    /// All three fields at normalised points `[N, 3]` with volume features `[N, C]` and unit
+    /// directions `[N, 3]`.
+    pub fn forward(
+        &self,
+        points: Tensor<B, 2>,
+        features: Tensor<B, 2>,
+        directions: Tensor<B, 2>,
+    ) -> FieldOutputs<B> {
+        let h = self.trunk(points.clone(), features); // [N, W]
+        let sdf = self.sdf_from_trunk(h.clone(), points); // [N, 1]
+        let density = softplus(self.density.forward(h.clone())); // [N, 1]
+        let pe_d = positional_encoding(directions, self.direction_frequencies); // [N, 3 + 6 L_d]
+        let rgb = sigmoid(self.rgb.forward(Tensor::cat(vec![h, pe_d], 1))); // [N, 3]
+        FieldOutputs { sdf, rgb, density }
+    }
+
+    /// The SDF alone at normalised points `[N, 3]` with features `[N, C]`; `[N, 1]`.
+    pub fn sdf(&self, points: Tensor<B, 2>, features: Tensor<B, 2>) -> Tensor<B, 2> {
+        let h = self.trunk(points.clone(), features);
+        self.sdf_from_trunk(h, points)
+    }
+
+    /// The density alone at normalised points `[N, 3]` with features `[N, C]`; `[N, 1]`,
+    /// non-negative.
+    pub fn density(&self, points: Tensor<B, 2>, features: Tensor<B, 2>) -> Tensor<B, 2> {
+        softplus(self.density.forward(self.trunk(points, features)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::backend::NdArray;
+    use burn::tensor::Distribution;
+
+    type TestBackend = NdArray;
+
+    fn values<const D: usize>(t: Tensor<TestBackend, D>) -> Vec<f32> {
+        t.into_data().convert::<f32>().to_vec().unwrap()
+    }
+
+    #[test]
+    fn shapes_ranges_and_parameter_count() {
+        let d = Default::default();
+        for (trunk, heads) in [(0, 0), (1, 1), (2, 2)] {
+            let cfg = FieldsConfig::new(8, 16).with_trunk_layers(trunk).with_head_layers(heads);
+            let fields = cfg.init::<TestBackend>(&d);
+            assert_eq!(fields.num_params(), cfg.num_params());
+            let p = Tensor::<TestBackend, 2>::random([50, 3], Distribution::Uniform(-1.0, 1.0), &d);
+            let f = Tensor::<TestBackend, 2>::random([50, 8], Distribution::Normal(0.0, 3.0), &d);
+            let dir = Tensor::<TestBackend, 2>::random([50, 3], Distribution::Uniform(-1.0, 1.0), &d);
+            let out = fields.forward(p.clone(), f.clone(), dir);
+            assert_eq!(out.sdf.dims(), [50, 1]);
+            assert_eq!(out.rgb.dims(), [50, 3]);
+            assert_eq!(out.density.dims(), [50, 1]);
+            assert!(values(out.rgb).iter().all(|c| (0.0..=1.0).contains(c)));
+            let density = values(out.density.clone());
+            assert!(density.iter().all(|x| *x >= 0.0));
+            assert_eq!(values(fields.density(p.clone(), f.clone())), density);
+            assert_eq!(values(fields.sdf(p, f)), values(out.sdf));
+        }
+    }
+}

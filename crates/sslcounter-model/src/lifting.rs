@@ -1,0 +1,354 @@
+//! Lifting the multi-view feature pyramid into a scene-level feature volume (CountFormer-style).
+//!
+//! 1. [`LiftingPlan::new`] projects the voxel centres of a [`VoxelGrid`] into every view with the
+//!    geometry crate's batched projection, once per pyramid level, using each camera resized to
+//!    that level's feature-map size ([`Camera::resized`]). A pixel `(u, v)` becomes the
+//!    `grid_sample` coordinate `((u + 0.5) / W_l * 2 - 1, (v + 0.5) / H_l * 2 - 1)`
+//!    (`align_corners = false`). The plan depends only on the cameras and the grid, so a trainer
+//!    with fixed cameras can build it once.
+//! 2. [`Lifting::forward`] samples every level bilinearly at the projected centres (with the
+//!    [`FeatureSampler`] of its config) and fuses the
+//!    views that see a voxel with a masked mean and a masked variance (the variance tells the
+//!    network where the views disagree). Both statistics are symmetric in the views, so the result
+//!    does not depend on their order or count (1 to any number). Voxels that no view sees at a
+//!    level get a learned empty feature for that level instead of zeros from the padding.
+//!
+//! No camera embedding is used: the fusion sees only the sampled features and their statistics.
+
+use burn::config::Config;
+use burn::module::{Module, Param};
+use burn::tensor::backend::Backend;
+use burn::tensor::ops::{GridSampleOptions, GridSamplePaddingMode, InterpolateMode};
+use burn::tensor::{Tensor, TensorData};
+use sslcounter_geometry::tensor::{project_points, CameraTensors};
+use sslcounter_geometry::{Camera, VoxelGrid};
+
+use serde::{Deserialize, Serialize};
+use sslcounter_render::{trilinear, TrilinearMethod};
+
+use crate::encoder::{pyramid_sizes, LEVELS};
+use crate::error::{invalid, ModelError, ModelResult};
+
+/// How the pyramid features are sampled at the projected voxel centres. Both are bilinear with
+/// `align_corners = false` and agree inside the feature map; they differ only within half a cell
+/// of its border, where `Trilinear` repeats the edge value and `GridSample` fades to zero.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum FeatureSampler {
+    /// The render crate's [`trilinear()`] lookup (gather form) on the map viewed as a one-cell-high
+    /// volume `[V, F, 1, H, W]`: a few row gathers, whose backward is a scatter-add. About 2.5x
+    /// faster than `GridSample` forward + backward on burn-ndarray.
+    #[default]
+    Trilinear,
+    /// burn's `grid_sample_2d` (zeros padding). Native on GPU backends in the forward pass;
+    /// under autodiff burn decomposes it into gathers and masks.
+    GridSample,
+}
+
+/// Projection of the voxel centres into the views at one pyramid level.
+#[derive(Debug, Clone)]
+pub struct LevelPlan<B: Backend> {
+    /// Sampling coordinates `[V, N, 3]`: `(gx, gy, 0)` with `gx = (u + 0.5) / W_l * 2 - 1`,
+    /// `gy = (v + 0.5) / H_l * 2 - 1` (clamped to `[-2, 2]` where the point is not visible;
+    /// those entries are masked out).
+    pub sample_points: Tensor<B, 3>,
+    /// Visibility `[V, N, 1]`: 1 where the voxel centre is in front of the camera and inside the
+    /// feature map, else 0.
+    pub mask: Tensor<B, 3>,
+    /// Feature-map size `[H_l, W_l]` the projection was made for.
+    pub size: [usize; 2],
+}
+
+/// Everything the lifting needs from the cameras and the voxel grid.
+#[derive(Debug, Clone)]
+pub struct LiftingPlan<B: Backend> {
+    /// One projection per pyramid level, finest first.
+    pub levels: Vec<LevelPlan<B>>,
+    /// The voxel grid the volume covers.
+    pub grid: VoxelGrid,
+    /// Normalised voxel centres `[N, 3]`, `(x, y, z)` in `[-1, 1]`, in the `[Z, Y, X]` row-major
+    /// order of a flattened volume (`u = (2 i + 1) / n - 1` per axis).
+    pub centres_normalised: Tensor<B, 2>,
+    /// Image size `[H, W]` the plan was made for.
+    pub image_size: [usize; 2],
+    /// Number of views V.
+    pub views: usize,
+}
+
+/// Voxel centres `[N, 3]` in world coordinates, `[Z, Y, X]` order, as backend floats.
+fn world_centres<B: Backend>(grid: &VoxelGrid, device: &B::Device) -> Tensor<B, 2> {
+    let flat: Vec<f32> = grid.centres().iter().flat_map(|p| [p.x as f32, p.y as f32, p.z as f32]).collect();
+    Tensor::from_data(TensorData::new(flat, [grid.len(), 3]), device)
+}
+
+/// Normalised voxel centres `[N, 3]` (see [`LiftingPlan::centres_normalised`]).
+pub fn normalised_centres<B: Backend>(grid: &VoxelGrid, device: &B::Device) -> Tensor<B, 2> {
+    let [nx, ny, nz] = grid.dims;
+    let u = |i: usize, n: usize| ((2 * i + 1) as f64 / n as f64 - 1.0) as f32;
+    let mut flat = Vec::with_capacity(3 * grid.len());
+    for iz in 0..nz {
+        for iy in 0..ny {
+            for ix in 0..nx {
+                flat.extend([u(ix, nx), u(iy, ny), u(iz, nz)]);
+            }
+        }
+    }
+    Tensor::from_data(TensorData::new(flat, [grid.len(), 3]), device)
+}
+
+impl<B: Backend> LiftingPlan<B> {
+    /// Projects the centres of `grid` into `cameras` (any number of views, at least one) for
+    /// images of size `image_size = [H, W]`.
+    ///
+    /// The cameras may be at any resolution (for example the dataset's native one): each is
+    /// resized to the feature-map size of every level, which assumes the `[H, W]` image is the
+    /// camera's full view resampled.
+    pub fn new(
+        cameras: &[Camera],
+        grid: &VoxelGrid,
+        image_size: [usize; 2],
+        device: &B::Device,
+    ) -> ModelResult<Self> {
+        if cameras.is_empty() {
+            return Err(invalid("cameras", "at least one view is needed"));
+        }
+        let points = world_centres::<B>(grid, device); // [N, 3]
+        let n = grid.len();
+        let v = cameras.len();
+        let mut levels = Vec::with_capacity(LEVELS);
+        for size in pyramid_sizes(image_size) {
+            let [h, w] = size;
+            let resized = cameras
+                .iter()
+                .map(|c| c.resized(w as u32, h as u32))
+                .collect::<std::result::Result<Vec<_>, _>>()?;
+            let packed = CameraTensors::<B>::new(&resized, device)?;
+            let projected = project_points(&packed, points.clone());
+            let visible = projected.valid.clone();
+            let u = projected.pixels.clone().narrow(2, 0, 1); // [V, N, 1]
+            let vv = projected.pixels.narrow(2, 1, 1);
+            let gx = (u + 0.5) * (2.0 / w as f64) - 1.0;
+            let gy = (vv + 0.5) * (2.0 / h as f64) - 1.0;
+            let gz = gx.zeros_like();
+            let sample_points = Tensor::cat(vec![gx, gy, gz], 2).clamp(-2.0, 2.0); // [V, N, 3]
+            let mask = visible.float().reshape([v, n, 1]); // [V, N, 1]
+            levels.push(LevelPlan { sample_points, mask, size });
+        }
+        Ok(Self {
+            levels,
+            grid: *grid,
+            centres_normalised: normalised_centres(grid, device),
+            image_size,
+            views: v,
+        })
+    }
+
+    /// How many views see each voxel centre at the finest level, `[N]`.
+    pub fn view_counts(&self) -> Option<Tensor<B, 1>> {
+        self.levels.first().map(|l| {
+            let n = self.grid.len();
+            l.mask.clone().sum_dim(0).reshape([n])
+        })
+    }
+}
+
+/// Fusion of the sampled pyramid features across the views.
+#[derive(Config, Debug)]
+pub struct LiftingConfig {
+    /// Channels F of every pyramid level.
+    pub channels: usize,
+    /// How features are sampled at the projected voxel centres.
+    #[config(default = "FeatureSampler::Trilinear")]
+    pub sampler: FeatureSampler,
+}
+
+/// See [`LiftingConfig`]. Its output has `2 F L` channels: per level, the masked mean then the
+/// masked variance.
+#[derive(Module, Debug)]
+pub struct Lifting<B: Backend> {
+    /// Learned feature of voxels no view sees, `[L, 2 F]` (one row per level), zeros at init.
+    pub empty: Param<Tensor<B, 2>>,
+    /// How features are sampled.
+    #[module(skip)]
+    pub sampler: FeatureSampler,
+}
+
+impl LiftingConfig {
+    /// Builds the fusion.
+    pub fn init<B: Backend>(&self, device: &B::Device) -> Lifting<B> {
+        Lifting {
+            empty: Param::from_tensor(Tensor::zeros([LEVELS, 2 * self.channels], device)),
+            sampler: self.sampler,
+        }
+    }
+
+    /// Output channels, `2 F L`.
+    pub fn out_channels(&self) -> usize {
+        2 * self.channels * LEVELS
+    }
+
+    /// Parameters of the fusion.
+    pub fn num_params(&self) -> usize {
+        self.out_channels()
+    }
+
+    /// Multiply-accumulates of the bilinear sampling (4 taps per channel per view and voxel, per
+    /// level) for `views` views and `cells` voxels.
+    pub fn macs(&self, views: usize, cells: usize) -> u64 {
+        (4 * LEVELS * self.channels) as u64 * views as u64 * cells as u64
+    }
+}
+
+/// Features `[V, F, H, W]` sampled at the points of `level`: `[V, N, F]`.
+pub fn sample_level<B: Backend>(
+    features: Tensor<B, 4>,
+    level: &LevelPlan<B>,
+    sampler: FeatureSampler,
+) -> ModelResult<Tensor<B, 3>> {
+    let [v, f, h, w] = features.dims();
+    let n = level.sample_points.dims()[1];
+    match sampler {
+        FeatureSampler::Trilinear => Ok(trilinear(
+            features.reshape([v, f, 1, h, w]),
+            level.sample_points.clone(),
+            TrilinearMethod::Gather,
+        )?), // [V, N, F]
+        FeatureSampler::GridSample => {
+            let grid = level.sample_points.clone().narrow(2, 0, 2).reshape([v, 1, n, 2]); // [V, 1, N, 2]
+            let options = GridSampleOptions::new(InterpolateMode::Bilinear)
+                .with_padding_mode(GridSamplePaddingMode::Zeros)
+                .with_align_corners(false);
+            Ok(features.grid_sample_2d(grid, options).reshape([v, f, n]).swap_dims(1, 2))
+            // [V, N, F]
+        }
+    }
+}
+
+/// Masked mean and variance over the views of samples `[V, N, F]` with mask `[V, N, 1]`; returns
+/// `([1, N, 2 F], seen [1, N, 1])`, `seen` being 1 where at least one view sees the voxel.
+fn fuse_views<B: Backend>(samples: Tensor<B, 3>, mask: Tensor<B, 3>) -> (Tensor<B, 3>, Tensor<B, 3>) {
+    let count = mask.clone().sum_dim(0); // [1, N, 1]
+    let denom = count.clone().clamp_min(1.0);
+    let mean = (samples.clone() * mask.clone()).sum_dim(0) / denom.clone(); // [1, N, F]
+    let centred = samples - mean.clone();
+    let var = (centred.clone() * centred * mask).sum_dim(0) / denom; // [1, N, F]
+    let seen = count.greater_elem(0.5).float();
+    (Tensor::cat(vec![mean, var], 2), seen)
+}
+
+impl<B: Backend> Lifting<B> {
+    /// Pyramid features `[V, F, H_l, W_l]` (finest first) and a plan for the same views to fused
+    /// voxel features `[1, 2 F L, N]`, `N = Z Y X` in `[Z, Y, X]` row-major order.
+    pub fn forward(
+        &self,
+        pyramid: &[Tensor<B, 4>; LEVELS],
+        plan: &LiftingPlan<B>,
+    ) -> ModelResult<Tensor<B, 3>> {
+        let empty = self.empty.val(); // [L, 2 F]
+        let mut fused = Vec::with_capacity(LEVELS);
+        for (level, (features, lp)) in pyramid.iter().zip(&plan.levels).enumerate() {
+            let [v, f, h, w] = features.dims();
+            if v != plan.views || [h, w] != lp.size || 2 * f != empty.dims()[1] {
+                return Err(ModelError::Shape {
+                    what: "pyramid level",
+                    expected: format!(
+                        "[{}, {}, {}, {}] (views and size of the plan)",
+                        plan.views,
+                        empty.dims()[1] / 2,
+                        lp.size[0],
+                        lp.size[1]
+                    ),
+                    got: vec![v, f, h, w],
+                });
+            }
+            let samples = sample_level(features.clone(), lp, self.sampler)?; // [V, N, F]
+            let (stats, seen) = fuse_views(samples, lp.mask.clone()); // [1, N, 2F], [1, N, 1]
+            let e = empty.clone().narrow(0, level, 1).reshape([1, 1, 2 * f]);
+            fused.push(stats * seen.clone() + e * (seen.neg() + 1.0));
+        }
+        if fused.len() != LEVELS {
+            return Err(invalid("plan", "the plan does not cover every pyramid level"));
+        }
+        let fused = Tensor::cat(fused, 2); // [1, N, 2 F L]
+        Ok(fused.swap_dims(1, 2)) // [1, 2 F L, N]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::backend::NdArray;
+    use nalgebra::{Point3, Vector3};
+    use sslcounter_geometry::{Aabb, Distortion, Intrinsics, Pose};
+
+    type TestBackend = NdArray;
+
+    fn values<const D: usize>(t: Tensor<TestBackend, D>) -> Vec<f32> {
+        t.into_data().convert::<f32>().to_vec().unwrap()
+    }
+
+    #[test]
+    fn fusion_is_masked_mean_and_variance() {
+        let d = Default::default();
+        // Two views, one channel, three voxels: seen by both, by the first only, by none.
+        let samples =
+            Tensor::<TestBackend, 1>::from_floats([1.0, 5.0, 7.0, 3.0, 9.0, 11.0], &d).reshape([2, 3, 1]);
+        let mask =
+            Tensor::<TestBackend, 1>::from_floats([1.0, 1.0, 0.0, 1.0, 0.0, 0.0], &d).reshape([2, 3, 1]);
+        let (stats, seen) = fuse_views(samples, mask);
+        // Per voxel: (mean, variance).
+        assert_eq!(values(stats), vec![2.0, 1.0, 5.0, 0.0, 0.0, 0.0]);
+        assert_eq!(values(seen), vec![1.0, 1.0, 0.0]);
+    }
+
+    #[test]
+    fn plan_maps_a_projected_pixel_centre_to_its_grid_coordinate() {
+        let d = Default::default();
+        let aabb = Aabb::new(Point3::new(-2.0, -2.0, 0.0), Point3::new(2.0, 2.0, 1.0)).unwrap();
+        let grid = VoxelGrid::new(aabb, [4, 4, 2]).unwrap();
+        let k = Intrinsics::new(60.0, 60.0, 31.5, 23.5).unwrap();
+        let pose = Pose::look_at(Point3::new(0.0, -8.0, 5.0), Point3::origin(), Vector3::z()).unwrap();
+        let cam = Camera::new(k, Distortion::None, pose, 64, 48).unwrap();
+        let plan = LiftingPlan::<TestBackend>::new(std::slice::from_ref(&cam), &grid, [48, 64], &d).unwrap();
+        assert_eq!(plan.levels.len(), 3);
+        assert_eq!(plan.levels[0].size, [12, 16]);
+        let g = values(plan.levels[0].sample_points.clone());
+        let centre = grid.centre(1, 2, 0);
+        let idx = grid.flat_index(1, 2, 0);
+        let px = cam.resized(16, 12).unwrap().project(&centre).unwrap();
+        assert!((g[3 * idx] - ((px.x + 0.5) / 16.0 * 2.0 - 1.0) as f32).abs() < 1e-4);
+        assert!((g[3 * idx + 1] - ((px.y + 0.5) / 12.0 * 2.0 - 1.0) as f32).abs() < 1e-4);
+        let c = values(plan.centres_normalised.clone());
+        assert_eq!(&c[3 * idx..3 * idx + 3], &[-0.25, 0.25, -0.5]);
+        assert!(LiftingPlan::<TestBackend>::new(&[], &grid, [48, 64], &d).is_err());
+    }
+
+    #[test]
+    fn both_samplers_agree_inside_the_feature_map() {
+        use burn::tensor::Distribution;
+        let d = Default::default();
+        let (v, f, h, w, n) = (2, 3, 5, 7, 40);
+        let features = Tensor::<TestBackend, 4>::random([v, f, h, w], Distribution::Normal(0.0, 1.0), &d);
+        // Points between the outermost cell centres, where both paddings agree.
+        let gx = Tensor::<TestBackend, 3>::random(
+            [v, n, 1],
+            Distribution::Uniform(-1.0 + 1.0 / w as f64, 1.0 - 1.0 / w as f64),
+            &d,
+        );
+        let gy = Tensor::<TestBackend, 3>::random(
+            [v, n, 1],
+            Distribution::Uniform(-1.0 + 1.0 / h as f64, 1.0 - 1.0 / h as f64),
+            &d,
+        );
+        let level = LevelPlan {
+            sample_points: Tensor::cat(vec![gx.clone(), gy, gx.zeros_like()], 2),
+            mask: Tensor::ones([v, n, 1], &d),
+            size: [h, w],
+        };
+        let a = sample_level(features.clone(), &level, FeatureSampler::Trilinear).unwrap();
+        let b = sample_level(features, &level, FeatureSampler::GridSample).unwrap();
+        assert_eq!(a.dims(), [v, n, f]);
+        assert_eq!(b.dims(), [v, n, f]);
+        let worst = values(a).iter().zip(values(b)).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 1e-5, "samplers differ by {worst}");
+    }
+}

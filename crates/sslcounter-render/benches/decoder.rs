@@ -1,0 +1,239 @@
+//! Decoder benchmark: `cargo bench -p sslcounter-render --bench decoder [-- OUT.json] [--quick]`.
+//!
+//! Writes the JSON report described in `sslcounter_render::bench` to `OUT.json` (default
+//! `bench/decoder.json` at the workspace root) and prints it. `--quick` shrinks repetitions and
+//! the sweep for a smoke run. Backends: burn's ndarray (f32) under autodiff (with SIMD and
+//! threads under `--features ndarray-threads`), and burn-flex too under `--features flex`.
+#![allow(missing_docs)]
+
+use std::path::PathBuf;
+
+use burn::tensor::backend::AutodiffBackend;
+use serde::Serialize;
+use sslcounter_render::bench::{
+    bench_inputs, decoder_step, decoder_step_chunked, loglog_slope, lookup_step, random_points,
+    random_volume, time_runs, BenchDecoder, DecoderShape, Timing,
+};
+use sslcounter_render::trilinear::TrilinearMethod;
+
+#[derive(Serialize)]
+struct MethodTiming {
+    method: TrilinearMethod,
+    #[serde(flatten)]
+    timing: Timing,
+    samples_per_s: f64,
+}
+
+#[derive(Serialize)]
+struct ChunkedTiming {
+    chunk_rays: usize,
+    #[serde(flatten)]
+    timing: Timing,
+    samples_per_s: f64,
+}
+
+#[derive(Serialize)]
+struct LookupTiming {
+    method: TrilinearMethod,
+    #[serde(flatten)]
+    timing: Timing,
+    points_per_s: f64,
+}
+
+#[derive(Serialize)]
+struct SweepPoint {
+    rays: usize,
+    samples: usize,
+    samples_per_step: usize,
+    median_ms: f64,
+    samples_per_s: f64,
+}
+
+#[derive(Serialize)]
+struct Sweep {
+    method: TrilinearMethod,
+    warmup: usize,
+    repetitions: usize,
+    points: Vec<SweepPoint>,
+    loglog_slope: Option<f64>,
+}
+
+#[derive(Serialize)]
+struct BackendRun {
+    backend: &'static str,
+    decoder: Vec<MethodTiming>,
+    decoder_chunked: Vec<ChunkedTiming>,
+    lookup_points: usize,
+    lookup: Vec<LookupTiming>,
+    sweep: Sweep,
+}
+
+#[derive(Serialize)]
+struct Report {
+    schema: &'static str,
+    optimised: bool,
+    available_parallelism: usize,
+    shape: DecoderShape,
+    runs: Vec<BackendRun>,
+}
+
+const METHODS: [TrilinearMethod; 2] = [TrilinearMethod::Gather, TrilinearMethod::GridSampleSlices];
+
+struct Plan {
+    warmup: usize,
+    repetitions: usize,
+    sweep_warmup: usize,
+    sweep_repetitions: usize,
+    sweep_rays: &'static [usize],
+    sweep_samples: &'static [usize],
+    chunk_rays: &'static [usize],
+}
+
+fn run<B: AutodiffBackend>(
+    backend: &'static str,
+    shape: DecoderShape,
+    plan: &Plan,
+) -> Result<BackendRun, Box<dyn std::error::Error>> {
+    let device = B::Device::default();
+    eprintln!("== {backend}");
+
+    // The decoder at the fixed shape, with both lookups.
+    let inputs = bench_inputs::<B>(&shape, 7, &device)?;
+    let decoder = BenchDecoder::<B>::new(&shape, &device);
+    let mut decoder_timings = Vec::new();
+    for method in METHODS {
+        let timing = time_runs(plan.warmup, plan.repetitions, |i| {
+            decoder_step(&decoder, &inputs, shape.samples, method, i as u64)
+        })?;
+        let samples_per_s = shape.samples_per_step() as f64 / (timing.median_ms * 1e-3);
+        eprintln!("decoder {method:?}: {:.2} ms/step, {:.0} samples/s", timing.median_ms, samples_per_s);
+        decoder_timings.push(MethodTiming { method, timing, samples_per_s });
+    }
+
+    // The same step in chunks of rays.
+    let mut decoder_chunked = Vec::new();
+    for &chunk_rays in plan.chunk_rays {
+        let timing = time_runs(plan.warmup, plan.repetitions, |i| {
+            decoder_step_chunked(
+                &decoder,
+                &inputs,
+                shape.samples,
+                TrilinearMethod::default(),
+                i as u64,
+                chunk_rays,
+            )
+        })?;
+        let samples_per_s = shape.samples_per_step() as f64 / (timing.median_ms * 1e-3);
+        eprintln!("decoder in chunks of {chunk_rays} rays: {:.2} ms/step", timing.median_ms);
+        decoder_chunked.push(ChunkedTiming { chunk_rays, timing, samples_per_s });
+    }
+
+    // The lookup alone (forward + backward into the volume) at the same number of points.
+    let n = shape.samples_per_step();
+    let volume = random_volume::<B>(&shape, &device);
+    let points = random_points::<B>(n, 5, &device);
+    let mut lookup = Vec::new();
+    for method in METHODS {
+        let timing = time_runs(plan.warmup, plan.repetitions, |_| lookup_step(&volume, &points, method))?;
+        let points_per_s = n as f64 / (timing.median_ms * 1e-3);
+        eprintln!("lookup {method:?}: {:.2} ms", timing.median_ms);
+        lookup.push(LookupTiming { method, timing, points_per_s });
+    }
+
+    // Cost against K x M with the default lookup.
+    let method = TrilinearMethod::default();
+    let mut points_out = Vec::new();
+    for &k in plan.sweep_rays {
+        let sweep_shape = DecoderShape { rays: k, ..shape };
+        let inputs = bench_inputs::<B>(&sweep_shape, 11, &device)?;
+        for &m in plan.sweep_samples {
+            let timing = time_runs(plan.sweep_warmup, plan.sweep_repetitions, |i| {
+                decoder_step(&decoder, &inputs, m, method, i as u64)
+            })?;
+            let samples_per_step = k * m;
+            let samples_per_s = samples_per_step as f64 / (timing.median_ms * 1e-3);
+            eprintln!("sweep K={k} M={m}: {:.2} ms", timing.median_ms);
+            points_out.push(SweepPoint {
+                rays: k,
+                samples: m,
+                samples_per_step,
+                median_ms: timing.median_ms,
+                samples_per_s,
+            });
+        }
+    }
+    let fit: Vec<(f64, f64)> = points_out.iter().map(|p| (p.samples_per_step as f64, p.median_ms)).collect();
+    Ok(BackendRun {
+        backend,
+        decoder: decoder_timings,
+        decoder_chunked,
+        lookup_points: n,
+        lookup,
+        sweep: Sweep {
+            method,
+            warmup: plan.sweep_warmup,
+            repetitions: plan.sweep_repetitions,
+            loglog_slope: loglog_slope(&fit),
+            points: points_out,
+        },
+    })
+}
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let quick = args.iter().any(|a| a == "--quick");
+    let out =
+        args.iter().find(|a| !a.starts_with("--")).map(PathBuf::from).unwrap_or_else(|| {
+            PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../bench/decoder.json"))
+        });
+    let plan = if quick {
+        Plan {
+            warmup: 1,
+            repetitions: 3,
+            sweep_warmup: 0,
+            sweep_repetitions: 1,
+            sweep_rays: &[256, 512],
+            sweep_samples: &[8, 16],
+            chunk_rays: &[256],
+        }
+    } else {
+        Plan {
+            warmup: 3,
+            repetitions: 15,
+            sweep_warmup: 1,
+            sweep_repetitions: 3,
+            sweep_rays: &[512, 1024, 2048, 4096],
+            sweep_samples: &[16, 32, 64],
+            chunk_rays: &[64, 128, 256, 512],
+        }
+    };
+    let shape = DecoderShape::default();
+    let ndarray_name = if cfg!(feature = "ndarray-threads") {
+        "ndarray (simd, multi-threads): Autodiff<NdArray<f32>>"
+    } else {
+        "ndarray: Autodiff<NdArray<f32>>"
+    };
+    let ndarray = run::<burn::backend::Autodiff<burn::backend::NdArray>>(ndarray_name, shape, &plan)?;
+    #[cfg(not(feature = "flex"))]
+    let runs = vec![ndarray];
+    #[cfg(feature = "flex")]
+    let runs = vec![
+        ndarray,
+        run::<burn::backend::Autodiff<burn::backend::Flex>>("flex: Autodiff<Flex<f32>>", shape, &plan)?,
+    ];
+    let report = Report {
+        schema: "sslcounter-render/decoder-bench/v3",
+        optimised: !cfg!(debug_assertions),
+        available_parallelism: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        shape,
+        runs,
+    };
+    let json = serde_json::to_string_pretty(&report)?;
+    if let Some(dir) = out.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    std::fs::write(&out, format!("{json}\n"))?;
+    println!("{json}");
+    eprintln!("wrote {}", out.display());
+    Ok(())
+}

@@ -1,0 +1,37 @@
+//! The differentiable decoder's rendering side (SSLCounter section 2.2): rays from the views,
+//! points along them, features from the scene volume, and NeuS-style compositing of per-point
+//! SDF, colour and density into per-ray depth `Z_r`, colour `C_r` and image-level density `D_r`.
+//!
+//! Data flows through typed carriers, each tensor's shape documented on its field:
+//!
+//! 1. [`pixels::sample_pixels`] picks pixels (uniform or weighted by a [`pixels::WeightMap`]),
+//!    [`rays::HostRays`] turns them into rays clipped to the scene box (f64, host), uploaded as a
+//!    [`rays::RayBatch`] (`K` rays; rays that miss the box are kept but masked).
+//! 2. [`sampling::stratified_samples`] places `M` points per ray ([`sampling::RaySamples`]);
+//!    [`sampling::upsample`] adds weight-guided samples (inverse-CDF, no gradient).
+//! 3. [`trilinear::trilinear`] reads features `[B, N, C]` from a volume `[B, C, Z, Y, X]` at
+//!    normalised points (border-clamped, `align_corners = false`).
+//! 4. The model predicts SDF, colour and density per point; [`composite::composite`] turns them
+//!    into a [`composite::Composited`] with the NeuS opacity of [`neus`] and a learnable
+//!    [`neus::Sharpness`].
+//!
+//! Everything is generic over `B: Backend`. Randomness (pixels, sample offsets) comes from
+//! seeded host streams uploaded with `from_data`, so a seed means the same samples on every
+//! backend. [`mod@bench`] holds the fixed-shape decoder benchmark used by `benches/decoder.rs`.
+
+pub mod bench;
+pub mod composite;
+pub mod error;
+pub mod neus;
+pub mod pixels;
+pub mod rays;
+pub mod sampling;
+pub mod trilinear;
+
+pub use composite::{composite, Composited};
+pub use error::{RenderError, Result};
+pub use neus::{neus_alpha, Sharpness, SharpnessConfig};
+pub use pixels::{sample_pixels, PixelSample, PixelSampling, ViewSize, WeightMap};
+pub use rays::{HostRay, HostRays, RayBatch};
+pub use sampling::{stratified_samples, RaySamples, StratifiedConfig};
+pub use trilinear::{trilinear, TrilinearMethod};

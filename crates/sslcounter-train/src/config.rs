@@ -1,0 +1,241 @@
+//! The training configuration: one serialisable tree, saved once per run.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::TrainError;
+
+/// How the depth term compares rendered depth with the prior. Chosen from the prior's kind,
+/// never guessed: a relative (affine-invariant) prior must be compared up to scale and shift.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DepthLoss {
+    /// The prior is relative disparity (Depth Anything, the synthetic generator): align
+    /// `1 / Z_r` to it per view with a closed-form scale and shift, then MSE.
+    SsiDisparity,
+    /// The prior is metric depth: plain MSE between `Z_r` and it, as the paper writes it.
+    MetricMse,
+}
+
+/// Weights of every loss term (0 turns a term off).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LossWeights {
+    /// Supervised image density: `MSE(D_bar, D_hat)` on labeled frames.
+    pub image_density: f64,
+    /// Supervised point density: `MSE(d_i, d_bar_i)` at the ray samples, on labeled frames.
+    pub point_density: f64,
+    /// Supervised dense volume term at every voxel centre (what the scene count is read from).
+    pub volume_density: f64,
+    /// Self-supervised density consistency `D_r` vs the encoder's image density.
+    pub ssl_density: f64,
+    /// Self-supervised depth `Z_r` vs the depth prior.
+    pub ssl_depth: f64,
+    /// Self-supervised colour `C_r` vs the input pixel.
+    pub ssl_colour: f64,
+}
+
+impl Default for LossWeights {
+    fn default() -> Self {
+        Self {
+            image_density: 1.0,
+            point_density: 1.0,
+            volume_density: 1.0,
+            ssl_density: 0.1,
+            ssl_depth: 0.1,
+            ssl_colour: 1.0,
+        }
+    }
+}
+
+/// Everything that defines a training run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Model preset: `tiny`, `small` or `paper`.
+    pub model: String,
+    /// Optimiser steps (one multi-view frame per step).
+    pub steps: usize,
+    /// Peak learning rate (AdamW).
+    pub learning_rate: f64,
+    /// Linear warm-up steps.
+    pub warmup_steps: usize,
+    /// Final learning rate as a fraction of the peak (cosine decay).
+    pub final_lr_fraction: f64,
+    /// AdamW weight decay.
+    pub weight_decay: f64,
+    /// Per-parameter gradient norm clip (burn's `GradientClipping::Norm`); 0 disables.
+    pub grad_clip: f64,
+    /// Fraction of training frames that keep their labels, in `(0, 1]`.
+    pub labeled_fraction: f64,
+    /// Self-supervised terms on the (labeled and unlabeled) training frames.
+    pub ssl_on_train: bool,
+    /// Self-supervised terms also on the validation frames, without their labels (transductive).
+    pub ssl_on_val: bool,
+    /// Loss weights.
+    pub weights: LossWeights,
+    /// How the depth term compares depth with the prior.
+    pub depth_loss: DepthLoss,
+    /// Ground-truth density maps and volumes are multiplied by this for training; predictions
+    /// are divided by it before counting.
+    pub density_scale: f64,
+    /// Rays per view per step.
+    pub rays_per_view: usize,
+    /// Samples per ray.
+    pub samples_per_ray: usize,
+    /// Write a checkpoint every this many steps (and at the end).
+    pub checkpoint_every: usize,
+    /// Log metrics every this many steps.
+    pub log_every: usize,
+    /// Master seed: model initialisation, labeled subset, data order, rays.
+    pub seed: u64,
+}
+
+impl TrainConfig {
+    /// A configuration for the `tiny` presets: seconds per run, for tests.
+    pub fn tiny() -> Self {
+        Self {
+            model: "tiny".into(),
+            steps: 20,
+            learning_rate: 2e-3,
+            warmup_steps: 4,
+            final_lr_fraction: 0.1,
+            weight_decay: 1e-4,
+            grad_clip: 1.0,
+            labeled_fraction: 0.7,
+            ssl_on_train: true,
+            ssl_on_val: false,
+            weights: LossWeights::default(),
+            depth_loss: DepthLoss::SsiDisparity,
+            density_scale: 100.0,
+            rays_per_view: 64,
+            samples_per_ray: 16,
+            checkpoint_every: 10,
+            log_every: 1,
+            seed: 0,
+        }
+    }
+
+    /// A configuration for the `small` presets: a few CPU minutes.
+    pub fn small() -> Self {
+        Self {
+            model: "small".into(),
+            steps: 600,
+            learning_rate: 1e-3,
+            warmup_steps: 30,
+            rays_per_view: 256,
+            samples_per_ray: 32,
+            checkpoint_every: 100,
+            log_every: 10,
+            ..Self::tiny()
+        }
+    }
+
+    /// The same run without any self-supervised term (the paper's "no SSL" rows).
+    pub fn without_ssl(mut self) -> Self {
+        self.ssl_on_train = false;
+        self.ssl_on_val = false;
+        self
+    }
+
+    /// Checks every value; names the field on error.
+    pub fn validate(&self) -> Result<(), TrainError> {
+        if !(self.labeled_fraction > 0.0 && self.labeled_fraction <= 1.0) {
+            return Err(TrainError::config(
+                "labeled_fraction",
+                format!("must be in (0, 1], got {}", self.labeled_fraction),
+            ));
+        }
+        if self.steps == 0 {
+            return Err(TrainError::config("steps", "must be at least 1"));
+        }
+        for (name, v) in [("learning_rate", self.learning_rate), ("density_scale", self.density_scale)] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(TrainError::config(name, format!("must be finite and > 0, got {v}")));
+            }
+        }
+        for (name, v) in [
+            ("weight_decay", self.weight_decay),
+            ("grad_clip", self.grad_clip),
+            ("final_lr_fraction", self.final_lr_fraction),
+            ("weights.image_density", self.weights.image_density),
+            ("weights.point_density", self.weights.point_density),
+            ("weights.volume_density", self.weights.volume_density),
+            ("weights.ssl_density", self.weights.ssl_density),
+            ("weights.ssl_depth", self.weights.ssl_depth),
+            ("weights.ssl_colour", self.weights.ssl_colour),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(TrainError::config(name, format!("must be finite and >= 0, got {v}")));
+            }
+        }
+        if self.rays_per_view == 0 || self.samples_per_ray < 2 {
+            return Err(TrainError::config(
+                "rays_per_view / samples_per_ray",
+                "need at least 1 ray and 2 samples",
+            ));
+        }
+        if self.checkpoint_every == 0 || self.log_every == 0 {
+            return Err(TrainError::config("checkpoint_every / log_every", "must be at least 1"));
+        }
+        if !["tiny", "small", "paper"].contains(&self.model.as_str()) {
+            return Err(TrainError::config(
+                "model",
+                format!("unknown preset '{}' (tiny, small, paper)", self.model),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Whether any self-supervised term can run.
+    pub fn any_ssl(&self) -> bool {
+        (self.ssl_on_train || self.ssl_on_val)
+            && (self.weights.ssl_density > 0.0
+                || self.weights.ssl_depth > 0.0
+                || self.weights.ssl_colour > 0.0)
+    }
+
+    /// A stable hash of the config (FNV-1a over its JSON), naming the run in its directory.
+    pub fn hash(&self) -> String {
+        let text = serde_json::to_string(self).unwrap_or_default();
+        let mut h: u64 = 0xcbf29ce484222325;
+        for b in text.bytes() {
+            h ^= u64::from(b);
+            h = h.wrapping_mul(0x100000001b3);
+        }
+        format!("{h:016x}")
+    }
+
+    /// Parses a config from JSON, rejecting unknown keys with the file name.
+    pub fn from_json_file(path: &std::path::Path) -> Result<Self, TrainError> {
+        let config: Self = crate::run_dir::read_json(path)?;
+        config.validate()?;
+        Ok(config)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rejects_bad_fraction_and_unknown_keys() {
+        let mut c = TrainConfig::tiny();
+        c.labeled_fraction = 1.5;
+        assert!(c.validate().unwrap_err().to_string().contains("labeled_fraction"));
+        c.labeled_fraction = 0.0;
+        assert!(c.validate().is_err());
+        let mut json = serde_json::to_value(TrainConfig::tiny()).unwrap();
+        json["learnig_rate"] = serde_json::json!(1.0);
+        let err = serde_json::from_value::<TrainConfig>(json).unwrap_err().to_string();
+        assert!(err.contains("unknown field `learnig_rate`"), "{err}");
+    }
+
+    #[test]
+    fn hash_changes_with_the_config() {
+        let a = TrainConfig::tiny();
+        let b = TrainConfig { seed: 1, ..TrainConfig::tiny() };
+        assert_ne!(a.hash(), b.hash());
+        assert_eq!(a.hash(), TrainConfig::tiny().hash());
+        assert!(TrainConfig::tiny().validate().is_ok() && TrainConfig::small().validate().is_ok());
+    }
+}

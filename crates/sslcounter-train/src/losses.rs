@@ -1,0 +1,126 @@
+//! The paper's loss terms (section 2.3) as small tensor functions.
+//!
+//! Gradient flow of the consistency terms, and why:
+//! - **density consistency** `MSE(D_r, D_bar_r)`: the encoder's image density `D_bar` is the
+//!   target and is detached. The point of the term is to teach the *volume* (through the decoder)
+//!   a spatially meaningful density from the 2D branch, which is the better-supervised one on
+//!   labeled frames and the only one with a direct image-space signal on unlabeled ones; letting
+//!   gradient flow into the 2D head as well would let both sides collapse to agree on zero.
+//! - **depth prior** `Z_r` vs `Z_bar`: the prior is a fixed input (no parameters).
+//! - **colour** `C_r` vs the input pixel: the pixel is data.
+
+use burn::tensor::backend::Backend;
+use burn::tensor::Tensor;
+
+/// Mean squared error over all elements: `mean((a - b)^2)`. Shapes must match.
+pub fn mse<B: Backend, const D: usize>(prediction: Tensor<B, D>, target: Tensor<B, D>) -> Tensor<B, 1> {
+    (prediction - target).powi_scalar(2).mean()
+}
+
+/// Mean squared error over the elements where `weights > 0`, weighted: `sum(w (a - b)^2) /
+/// max(sum(w), 1e-6)`. `prediction`, `target` and `weights` share one shape (`weights` is 0 or
+/// 1 for a mask). Returns 0 (with a live graph) when every weight is 0.
+pub fn masked_mse<B: Backend, const D: usize>(
+    prediction: Tensor<B, D>,
+    target: Tensor<B, D>,
+    weights: Tensor<B, D>,
+) -> Tensor<B, 1> {
+    let denom = weights.clone().sum().clamp_min(1e-6);
+    ((prediction - target).powi_scalar(2) * weights).sum() / denom
+}
+
+/// The closed-form scale and shift `(w, q)` minimising `sum m (w x + q - y)^2` (MiDaS /
+/// MonoSDF `compute_scale_and_shift`), for one image. `x`, `y`, `m` are `[K]`. Returns
+/// `(w, q)` as `[1]` tensors; a degenerate system (fewer than two distinct masked `x`) gives
+/// `w = 0, q = 0` instead of NaN.
+pub fn scale_and_shift<B: Backend>(
+    x: Tensor<B, 1>,
+    y: Tensor<B, 1>,
+    m: Tensor<B, 1>,
+) -> (Tensor<B, 1>, Tensor<B, 1>) {
+    let a00 = (m.clone() * x.clone() * x.clone()).sum();
+    let a01 = (m.clone() * x.clone()).sum();
+    let a11 = m.clone().sum();
+    let b0 = (m.clone() * x * y.clone()).sum();
+    let b1 = (m * y).sum();
+    let det = a00.clone() * a11.clone() - a01.clone() * a01.clone();
+    let ok = det.clone().abs().greater_elem(1e-9);
+    let safe_det = det.mask_fill(ok.clone().bool_not(), 1.0);
+    let w = ((a11 * b0.clone() - a01.clone() * b1.clone()) / safe_det.clone())
+        .mask_fill(ok.clone().bool_not(), 0.0);
+    let q = ((a00 * b1 - a01 * b0) / safe_det).mask_fill(ok.bool_not(), 0.0);
+    (w, q)
+}
+
+/// Scale-and-shift-invariant MSE (REFERENCE.md section 3): aligns `x` to `y` with the
+/// closed-form `(w, q)` of [`scale_and_shift`] and returns `masked_mse(w x + q, y, m)`.
+///
+/// The alignment itself is computed from detached statistics, so gradient reaches `x` only
+/// through the aligned residual (the MiDaS convention); `y` is the prior and carries no gradient.
+/// All inputs `[K]`.
+pub fn ssi_mse<B: Backend>(x: Tensor<B, 1>, y: Tensor<B, 1>, m: Tensor<B, 1>) -> Tensor<B, 1> {
+    let (w, q) = scale_and_shift(x.clone().detach(), y.clone(), m.clone());
+    let aligned = x * w + q;
+    masked_mse(aligned, y, m)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::backend::{Autodiff, NdArray};
+    use burn::tensor::TensorData;
+
+    type B = NdArray<f32>;
+
+    fn t(values: &[f32]) -> Tensor<B, 1> {
+        Tensor::from_data(TensorData::new(values.to_vec(), [values.len()]), &Default::default())
+    }
+
+    fn scalar(x: Tensor<B, 1>) -> f32 {
+        x.into_data().convert::<f32>().to_vec::<f32>().unwrap()[0]
+    }
+
+    #[test]
+    fn ssi_is_zero_for_an_affine_copy() {
+        let x = t(&[1.0, 2.0, 3.5, 7.0, 0.25]);
+        let y = x.clone() * 3.0 - 2.0;
+        let m = t(&[1.0; 5]);
+        let (w, q) = scale_and_shift(x.clone(), y.clone(), m.clone());
+        assert!((scalar(w) - 3.0).abs() < 1e-4);
+        assert!((scalar(q) + 2.0).abs() < 1e-4);
+        assert!(scalar(ssi_mse(x, y, m)) < 1e-8);
+    }
+
+    #[test]
+    fn ssi_ignores_masked_outliers_and_survives_degenerate_input() {
+        let x = t(&[1.0, 2.0, 3.0, 100.0]);
+        let y = t(&[2.0, 4.0, 6.0, -50.0]);
+        let m = t(&[1.0, 1.0, 1.0, 0.0]);
+        assert!(scalar(ssi_mse(x, y.clone(), m.clone())) < 1e-6);
+        let flat = t(&[5.0, 5.0, 5.0, 5.0]);
+        let loss = scalar(ssi_mse(flat, y, m));
+        assert!(loss.is_finite());
+    }
+
+    #[test]
+    fn masked_mse_weights_and_empty_mask() {
+        let a = t(&[1.0, 2.0, 3.0]);
+        let b = t(&[1.0, 0.0, 0.0]);
+        assert!((scalar(masked_mse(a.clone(), b.clone(), t(&[1.0, 1.0, 0.0]))) - 2.0).abs() < 1e-6);
+        assert_eq!(scalar(masked_mse(a.clone(), b.clone(), t(&[0.0, 0.0, 0.0]))), 0.0);
+        assert!((scalar(mse(a, b)) - 13.0 / 3.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn ssi_gradient_flows_to_the_rendered_side_only() {
+        type A = Autodiff<NdArray<f32>>;
+        let device = Default::default();
+        let x = Tensor::<A, 1>::from_data(TensorData::new(vec![1.0f32, 2.0, 4.0, 3.0], [4]), &device)
+            .require_grad();
+        let y = Tensor::<A, 1>::from_data(TensorData::new(vec![1.0f32, 2.5, 3.0, 3.5], [4]), &device);
+        let m = Tensor::<A, 1>::ones([4], &device);
+        let grads = ssi_mse(x.clone(), y, m).backward();
+        let g: Vec<f32> = x.grad(&grads).unwrap().into_data().convert::<f32>().to_vec().unwrap();
+        assert!(g.iter().all(|v| v.is_finite()) && g.iter().any(|v| v.abs() > 1e-6));
+    }
+}

@@ -1,0 +1,93 @@
+//! Counting metrics, with the field's conventions (REFERENCE.md section 5).
+//!
+//! - **MAE** = mean over frames of `|p - g|`.
+//! - **NAE** follows CountFormer: mean over frames of `min(|p - g| / (g + 1e-3), 1)`. The cap
+//!   keeps empty frames (`g = 0`) from dominating; this is the convention every NAE in this
+//!   project's tables uses.
+//! - Scene count = sum of the predicted scene density volume (clamped at 0); ground truth = the
+//!   number of annotated people inside the scene box.
+//! - Camera-view count = sum of a view's predicted image density map; ground truth = the number of
+//!   heads whose pixel lies inside that view. Reported per view and averaged over views.
+
+use serde::{Deserialize, Serialize};
+
+/// The NAE denominator offset of CountFormer's convention.
+pub const NAE_EPSILON: f64 = 1e-3;
+
+/// MAE and NAE over a set of frames.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+pub struct CountErrors {
+    /// Mean absolute error, people.
+    pub mae: f64,
+    /// Normalised absolute error (CountFormer convention, capped at 1 per frame).
+    pub nae: f64,
+    /// Number of frames the means are over.
+    pub frames: usize,
+}
+
+impl CountErrors {
+    /// Computes MAE and NAE from `(predicted, ground_truth)` pairs; zero frames give zeros.
+    pub fn from_pairs(pairs: &[(f64, f64)]) -> Self {
+        if pairs.is_empty() {
+            return Self::default();
+        }
+        let n = pairs.len() as f64;
+        let mae = pairs.iter().map(|(p, g)| (p - g).abs()).sum::<f64>() / n;
+        let nae = pairs.iter().map(|(p, g)| ((p - g).abs() / (g + NAE_EPSILON)).min(1.0)).sum::<f64>() / n;
+        Self { mae, nae, frames: pairs.len() }
+    }
+}
+
+/// Scene-level and per-view errors of one evaluation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct Evaluation {
+    /// Scene-level counting errors.
+    pub scene: CountErrors,
+    /// Per-view counting errors, in the dataset's view order.
+    pub per_view: Vec<CountErrors>,
+    /// Mean of the per-view MAEs and NAEs.
+    pub view_mean: CountErrors,
+    /// `(predicted, ground truth)` scene counts per evaluated frame.
+    pub scene_counts: Vec<(f64, f64)>,
+}
+
+impl Evaluation {
+    /// Builds the evaluation from scene pairs and per-view pairs (`view_pairs[v]` holds one pair
+    /// per frame for view `v`).
+    pub fn new(scene_counts: Vec<(f64, f64)>, view_pairs: &[Vec<(f64, f64)>]) -> Self {
+        let per_view: Vec<CountErrors> = view_pairs.iter().map(|p| CountErrors::from_pairs(p)).collect();
+        let view_mean = if per_view.is_empty() {
+            CountErrors::default()
+        } else {
+            let n = per_view.len() as f64;
+            CountErrors {
+                mae: per_view.iter().map(|e| e.mae).sum::<f64>() / n,
+                nae: per_view.iter().map(|e| e.nae).sum::<f64>() / n,
+                frames: per_view.first().map_or(0, |e| e.frames),
+            }
+        };
+        Self { scene: CountErrors::from_pairs(&scene_counts), per_view, view_mean, scene_counts }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn mae_and_capped_nae() {
+        let e = CountErrors::from_pairs(&[(10.0, 12.0), (5.0, 0.0), (20.0, 20.0)]);
+        assert!((e.mae - 7.0 / 3.0).abs() < 1e-12);
+        // 2/12.001 + min(5/0.001, 1) + 0
+        assert!((e.nae - (2.0 / 12.001 + 1.0) / 3.0).abs() < 1e-12);
+        assert_eq!(e.frames, 3);
+    }
+
+    #[test]
+    fn view_means_average_views() {
+        let ev = Evaluation::new(vec![(1.0, 2.0)], &[vec![(1.0, 1.0)], vec![(3.0, 1.0)]]);
+        assert!((ev.view_mean.mae - 1.0).abs() < 1e-12);
+        assert_eq!(ev.per_view.len(), 2);
+        assert!((ev.scene.mae - 1.0).abs() < 1e-12);
+    }
+}

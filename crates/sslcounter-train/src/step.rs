@@ -1,0 +1,201 @@
+//! One frame's forward pass and loss terms (paper section 2.3).
+
+use crate::system::System;
+use burn::tensor::backend::Backend;
+use burn::tensor::Tensor;
+use sslcounter_data::{Frame, Labels};
+use sslcounter_geometry::VoxelGrid;
+use sslcounter_render::{composite, trilinear, trilinear::normalise_points_in_box, TrilinearMethod};
+
+use crate::batch::{frame_inputs, frame_targets, sample_rays, RaySpec};
+use crate::config::{DepthLoss, TrainConfig};
+use crate::error::TrainError;
+use crate::losses::{masked_mse, mse, ssi_mse};
+
+/// The loss terms of one frame, each a `[1]` tensor (absent terms are not computed).
+#[derive(Debug, Clone)]
+pub struct LossTerms<B: Backend> {
+    /// `(name, weighted value)` of every computed term.
+    pub terms: Vec<(&'static str, Tensor<B, 1>)>,
+}
+
+impl<B: Backend> LossTerms<B> {
+    /// The weighted sum of all terms (`[1]`), or `None` when no term ran.
+    pub fn total(&self) -> Option<Tensor<B, 1>> {
+        self.terms.iter().map(|(_, t)| t.clone()).reduce(|a, b| a + b)
+    }
+}
+
+/// What a step does with a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StepKind {
+    /// Compute the supervised terms (the frame's labels are given).
+    pub supervised: bool,
+    /// Compute the self-supervised terms.
+    pub ssl: bool,
+    /// Seed of the step's pixels and sample offsets.
+    pub seed: u64,
+}
+
+/// Runs the model on `frame` and computes the loss terms `kind` asks for. `labels` must be
+/// given when `kind.supervised` is set; unlabeled frames never pass their labels here.
+pub fn frame_losses<B: Backend>(
+    system: &System<B>,
+    config: &TrainConfig,
+    frame: &Frame,
+    labels: Option<&Labels>,
+    grid: &VoxelGrid,
+    kind: StepKind,
+    device: &B::Device,
+) -> Result<LossTerms<B>, TrainError> {
+    let w = &config.weights;
+    let inputs = frame_inputs::<B>(frame, device)?;
+    let model = &system.network;
+    let out = model.forward(inputs.images, &inputs.cameras, grid).map_err(TrainError::model)?;
+    let mut terms = Vec::new();
+    let scale = config.density_scale as f32;
+    let targets = match (kind.supervised, labels) {
+        (true, Some(l)) => Some(frame_targets::<B>(l, &frame.scene_box, scale, device)?),
+        (true, None) => return Err(TrainError::config("labels", "a supervised step needs labels")),
+        _ => None,
+    };
+    if let Some(t) = &targets {
+        if t.density_maps.dims() != out.image_density.dims() {
+            return Err(TrainError::config(
+                "density maps",
+                format!(
+                    "model predicts {:?}, labels hold {:?}",
+                    out.image_density.dims(),
+                    t.density_maps.dims()
+                ),
+            ));
+        }
+        if w.image_density > 0.0 {
+            terms.push((
+                "image_density",
+                mse(out.image_density.clone(), t.density_maps.clone()) * w.image_density,
+            ));
+        }
+        if w.volume_density > 0.0 {
+            terms.push((
+                "volume_density",
+                mse(out.scene_density.clone(), t.volume.clone()) * w.volume_density,
+            ));
+        }
+    }
+    let need_rays = (targets.is_some() && w.point_density > 0.0)
+        || (kind.ssl && (w.ssl_density > 0.0 || w.ssl_depth > 0.0 || w.ssl_colour > 0.0));
+    if !need_rays {
+        return Ok(LossTerms { terms });
+    }
+    let [_, _, mh, mw] = out.image_density.dims();
+    let spec = RaySpec {
+        rays_per_view: config.rays_per_view,
+        samples_per_ray: config.samples_per_ray,
+        map_stride: (frame.views[0].image.height as usize).div_ceil(mh).max(1),
+        map_hw: [mh, mw],
+    };
+    let rays = sample_rays::<B>(frame, &spec, kind.seed, device)?;
+    let [k, m, _] = rays.samples.points.dims();
+    let points = normalise_points_in_box(rays.samples.points.clone().reshape([k * m, 3]), &frame.scene_box)
+        .map_err(TrainError::render)?;
+    let dirs = rays.samples.expanded_directions().reshape([k * m, 3]);
+    let fields = model.query_fields(out.volume.clone(), points.clone(), dirs).map_err(TrainError::model)?;
+    let density = fields.density.reshape([k, m]);
+    if let Some(t) = &targets {
+        if w.point_density > 0.0 {
+            let gt = trilinear(t.volume.clone(), points.unsqueeze_dim::<3>(0), TrilinearMethod::Gather)
+                .map_err(TrainError::render)?
+                .reshape([k, m]);
+            let mask = rays.valid.clone().unsqueeze_dim::<2>(1).expand([k, m]);
+            terms.push(("point_density", masked_mse(density.clone(), gt, mask) * w.point_density));
+        }
+    }
+    if kind.ssl {
+        let comp = composite(
+            &rays.samples,
+            fields.sdf.reshape([k, m]),
+            fields.rgb.reshape([k, m, 3]),
+            density,
+            system.sharpness.beta(),
+        )
+        .map_err(TrainError::render)?;
+        if w.ssl_colour > 0.0 {
+            let mask = rays.valid.clone().unsqueeze_dim::<2>(1).expand([k, 3]);
+            terms
+                .push(("ssl_colour", masked_mse(comp.colour.clone(), rays.rgb.clone(), mask) * w.ssl_colour));
+        }
+        if w.ssl_depth > 0.0 {
+            let depth_term =
+                per_view_depth_loss(config.depth_loss, comp.depth.clone(), &rays, config.rays_per_view);
+            terms.push(("ssl_depth", depth_term * w.ssl_depth));
+        }
+        if w.ssl_density > 0.0 {
+            // The encoder's density at each ray's cell is the target (detached, see losses.rs).
+            let [v, _, _, _] = out.image_density.dims();
+            let flat = out.image_density.clone().detach().reshape([v * mh * mw]);
+            let target = flat.select(0, rays.density_cell.clone());
+            terms.push((
+                "ssl_density",
+                density_consistency(comp.density, target, &rays, config.rays_per_view) * w.ssl_density,
+            ));
+        }
+    }
+    Ok(LossTerms { terms })
+}
+
+/// Depth term, per view (the prior's unknown scale and shift differ between images).
+fn per_view_depth_loss<B: Backend>(
+    kind: DepthLoss,
+    depth: Tensor<B, 1>,
+    rays: &crate::batch::RayTargets<B>,
+    per_view: usize,
+) -> Tensor<B, 1> {
+    let k = depth.dims()[0];
+    let views = k / per_view;
+    let mut total: Option<Tensor<B, 1>> = None;
+    for v in 0..views {
+        let d = depth.clone().narrow(0, v * per_view, per_view);
+        let y = rays.prior.clone().narrow(0, v * per_view, per_view);
+        let m = rays.prior_mask.clone().narrow(0, v * per_view, per_view);
+        let term = match kind {
+            DepthLoss::SsiDisparity => ssi_mse(d.clamp_min(1e-3).recip(), y, m),
+            DepthLoss::MetricMse => masked_mse(d, y, m),
+        };
+        total = Some(match total {
+            Some(t) => t + term,
+            None => term,
+        });
+    }
+    total.map(|t| t / views.max(1) as f64).unwrap_or_else(|| depth.sum() * 0.0)
+}
+
+/// Density consistency, per view: composited point density (people per voxel at the surface a
+/// ray meets) and image density (people per map cell) are different units related by a
+/// depth-dependent footprint, so the rendered side is aligned to the target by a closed-form
+/// least-squares scale per view (no shift: zero density must stay zero) before the MSE. The
+/// term then asks for the same spatial pattern, which is what the paper's regulariser is for.
+fn density_consistency<B: Backend>(
+    rendered: Tensor<B, 1>,
+    target: Tensor<B, 1>,
+    rays: &crate::batch::RayTargets<B>,
+    per_view: usize,
+) -> Tensor<B, 1> {
+    let k = rendered.dims()[0];
+    let views = k / per_view;
+    let mut total: Option<Tensor<B, 1>> = None;
+    for v in 0..views {
+        let r = rendered.clone().narrow(0, v * per_view, per_view);
+        let t = target.clone().narrow(0, v * per_view, per_view);
+        let m = rays.valid.clone().narrow(0, v * per_view, per_view);
+        let rd = r.clone().detach();
+        let scale =
+            (rd.clone() * t.clone() * m.clone()).sum() / (rd.clone() * rd * m.clone()).sum().clamp_min(1e-6);
+        let term = masked_mse(r * scale.clamp_min(0.0), t, m);
+        total = Some(match total {
+            Some(x) => x + term,
+            None => term,
+        });
+    }
+    total.map(|t| t / views.max(1) as f64).unwrap_or_else(|| rendered.sum() * 0.0)
+}

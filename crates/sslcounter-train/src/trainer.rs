@@ -1,0 +1,389 @@
+//! The semi-supervised training loop, checkpoints and resume.
+//!
+//! Each step takes one multi-view frame from a pool built from the protocol:
+//! - labeled training frames (the seeded `labeled_fraction` subset): supervised terms, plus the
+//!   self-supervised ones when `ssl_on_train`;
+//! - the other training frames, as [`UnlabeledFrame`]s (their labels are unreachable by type):
+//!   self-supervised terms only, when `ssl_on_train`;
+//! - validation frames, unlabeled, when `ssl_on_val` (transductive).
+//!
+//! The pool is visited in a fresh seeded permutation each epoch, and a step's rays are seeded by
+//! `(seed, step)`, so a resumed run sees exactly the frames and rays an uninterrupted one would.
+
+use std::path::{Path, PathBuf};
+
+use burn::module::{AutodiffModule, Module};
+use burn::optim::{AdamWConfig, GradientsParams, Optimizer};
+use burn::record::{FullPrecisionSettings, NamedMpkFileRecorder, Recorder};
+use burn::tensor::backend::AutodiffBackend;
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use sslcounter_data::{Dataset, Frame, Labels, TrainingSet, UnlabeledFrame};
+use sslcounter_geometry::VoxelGrid;
+use sslcounter_model::SslCounterConfig;
+
+use crate::system::System;
+
+use crate::config::TrainConfig;
+use crate::error::TrainError;
+use crate::run_dir::{read_json, write_json_atomic, RunDir};
+use crate::schedule::WarmupCosine;
+use crate::step::{frame_losses, StepKind};
+
+/// Which part of the protocol a pool entry belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PoolKind {
+    /// A labeled training frame.
+    Labeled,
+    /// An unlabeled training frame.
+    Unlabeled,
+    /// A validation frame used without labels.
+    Validation,
+}
+
+/// One logged step.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StepLog {
+    /// 1-based step number.
+    pub step: usize,
+    /// Learning rate used.
+    pub lr: f64,
+    /// Total loss.
+    pub loss: f64,
+    /// Each weighted term.
+    pub terms: Vec<(String, f64)>,
+    /// The kind of frame the step used.
+    pub kind: PoolKind,
+}
+
+/// What a checkpoint records besides the model and optimiser.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CheckpointState {
+    /// Steps completed.
+    pub step: usize,
+    /// Hash of the training config that produced it.
+    pub config_hash: String,
+    /// The model preset.
+    pub model: String,
+}
+
+/// The network config of a run: the named preset, fitted to the dataset.
+///
+/// Two things depend on the data: the volume network's grid height (the dataset's voxel grid),
+/// and the initial outputs of both density heads, set to the mean scaled density of the
+/// labeled training targets (people per map cell and per voxel, times `density_scale`). The
+/// heads end in a softplus; starting them at the data's mean keeps them out of its flat tail,
+/// where a from-scratch run would otherwise spend thousands of steps just raising a bias.
+/// The result is saved in the run directory (`model.json`) and read back from there.
+pub fn model_config(config: &TrainConfig, dataset: &Dataset) -> Result<SslCounterConfig, TrainError> {
+    let mut model = SslCounterConfig::preset(&config.model).map_err(TrainError::model)?;
+    let [nx, ny, nz] = dataset.density.volume_cells;
+    model.volume.depth = nz;
+    model.grid_dims = [nx, ny, nz];
+    let set = dataset.training_set(config.labeled_fraction, config.seed)?;
+    let (mut image_sum, mut image_cells, mut voxel_sum, mut voxels) = (0.0f64, 0usize, 0.0f64, 0usize);
+    for l in &set.labeled {
+        for v in &l.labels().views {
+            image_sum += v.density.sum();
+            image_cells += v.density.data.len();
+        }
+        voxel_sum += l.labels().volume_density.sum();
+        voxels += l.labels().volume_density.data.len();
+    }
+    let mean = |sum: f64, n: usize| (config.density_scale * sum / n.max(1) as f64).max(1e-3);
+    model.encoder.density.init_density = mean(image_sum, image_cells);
+    model.fields.init_density = mean(voxel_sum, voxels);
+    Ok(model)
+}
+
+/// Serialises seeding and initialisation: burn's CPU backends draw initial weights from one
+/// process-wide generator, so two runs initialising at once (parallel tests, several runs in one
+/// process) would otherwise interleave their draws and lose determinism.
+static INIT_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// A freshly initialised system (network and renderer sharpness) from a network config, its
+/// weights drawn from the backend's generator seeded with `seed`.
+pub fn init_system<B: burn::tensor::backend::Backend>(
+    model: &SslCounterConfig,
+    seed: u64,
+    device: &B::Device,
+) -> Result<System<B>, TrainError> {
+    let _guard = INIT_LOCK.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    B::seed(device, seed);
+    let system = System::new(model, device)?;
+    // burn initialises parameters lazily, on first access; draw them all now, under the lock.
+    system.visit(&mut Materialise);
+    Ok(system)
+}
+
+/// Touches every parameter so that lazily initialised ones are drawn.
+struct Materialise;
+
+impl<B: burn::tensor::backend::Backend> burn::module::ModuleVisitor<B> for Materialise {
+    fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<burn::tensor::Tensor<B, D>>) {
+        let _ = param.val();
+    }
+}
+
+/// Reads the network config a run was trained with (`RUN/model.json`).
+pub fn read_model_config(run_root: &Path) -> Result<SslCounterConfig, TrainError> {
+    let path = run_root.join("model.json");
+    let text = std::fs::read_to_string(&path).map_err(|e| TrainError::io(&path, e))?;
+    serde_json::from_str(&text).map_err(|e| TrainError::invalid(&path, "json", e.to_string()))
+}
+
+/// The voxel grid of a frame: the dataset's density-volume cells over the frame's scene box.
+pub fn frame_grid(dataset: &Dataset, frame: &Frame) -> Result<VoxelGrid, TrainError> {
+    Ok(VoxelGrid::new(frame.scene_box, dataset.density.volume_cells)?)
+}
+
+enum Entry<'a> {
+    Labeled(&'a Frame, &'a Labels),
+    Unlabeled(&'a UnlabeledFrame),
+    Validation(&'a UnlabeledFrame),
+}
+
+fn build_pool<'a>(set: &'a TrainingSet, config: &TrainConfig) -> Vec<Entry<'a>> {
+    let mut pool: Vec<Entry<'a>> =
+        set.labeled.iter().map(|l| Entry::Labeled(l.frame(), l.labels())).collect();
+    if config.any_ssl() && config.ssl_on_train {
+        pool.extend(set.unlabeled.iter().map(Entry::Unlabeled));
+    }
+    if config.any_ssl() && config.ssl_on_val {
+        pool.extend(set.val_unlabeled.iter().map(Entry::Validation));
+    }
+    pool
+}
+
+/// The pool index used at (0-based) `step`: a seeded permutation per epoch.
+fn pool_index(pool_len: usize, seed: u64, step: usize) -> usize {
+    let epoch = step / pool_len;
+    let mut order: Vec<usize> = (0..pool_len).collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xe90c_u64.wrapping_mul(epoch as u64 + 1));
+    order.shuffle(&mut rng);
+    order[step % pool_len]
+}
+
+fn recorder() -> NamedMpkFileRecorder<FullPrecisionSettings> {
+    NamedMpkFileRecorder::<FullPrecisionSettings>::new()
+}
+
+/// The latest complete checkpoint directory of a run, if any.
+pub fn latest_checkpoint(run: &RunDir) -> Result<Option<(usize, PathBuf)>, TrainError> {
+    let dir = run.checkpoints();
+    if !dir.exists() {
+        return Ok(None);
+    }
+    let mut best: Option<(usize, PathBuf)> = None;
+    for entry in std::fs::read_dir(&dir).map_err(|e| TrainError::io(&dir, e))? {
+        let entry = entry.map_err(|e| TrainError::io(&dir, e))?;
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if let Some(step) = name.strip_prefix("step-").and_then(|s| s.parse::<usize>().ok()) {
+            if best.as_ref().is_none_or(|(b, _)| step > *b) {
+                best = Some((step, entry.path()));
+            }
+        }
+    }
+    Ok(best)
+}
+
+/// Loads a system from a checkpoint directory, checking that it was written for `config`
+/// (`model` is the run's network config, [`read_model_config`]).
+pub fn load_model<B: burn::tensor::backend::Backend>(
+    checkpoint: &Path,
+    config: &TrainConfig,
+    model: &SslCounterConfig,
+    device: &B::Device,
+) -> Result<System<B>, TrainError> {
+    let state: CheckpointState = read_json(&checkpoint.join("state.json"))?;
+    if state.model != config.model || state.config_hash != config.hash() {
+        return Err(TrainError::Checkpoint {
+            path: checkpoint.to_path_buf(),
+            detail: format!(
+                "written for model '{}' with config {}, not for model '{}' with config {}",
+                state.model,
+                state.config_hash,
+                config.model,
+                config.hash()
+            ),
+        });
+    }
+    let system = init_system::<B>(model, config.seed, device)?;
+    system
+        .load_file(checkpoint.join("model"), &recorder(), device)
+        .map_err(|e| TrainError::Checkpoint { path: checkpoint.join("model.mpk"), detail: e.to_string() })
+}
+
+/// How a call to [`train`] runs.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct TrainOptions {
+    /// Continue from the run's last complete checkpoint (a fresh start when there is none).
+    pub resume: bool,
+    /// Stop after this many completed steps (an interruption at a step boundary, e.g. a time
+    /// budget); `None` runs to `config.steps`.
+    pub stop_after: Option<usize>,
+}
+
+/// Trains SSLCounter on `dataset` into `run`. `on_step` sees every step (progress bars).
+/// Returns the trained system.
+pub fn train<B: AutodiffBackend>(
+    config: &TrainConfig,
+    dataset: &Dataset,
+    run: &RunDir,
+    options: &TrainOptions,
+    device: &B::Device,
+    on_step: &mut dyn FnMut(&StepLog),
+) -> Result<System<B>, TrainError> {
+    config.validate()?;
+    let set = dataset.training_set(config.labeled_fraction, config.seed)?;
+    let pool = build_pool(&set, config);
+    if pool.is_empty() {
+        return Err(TrainError::config("labeled_fraction", "no training frame is available"));
+    }
+    let model_path = run.path("model.json");
+    let network = if options.resume && model_path.exists() {
+        read_model_config(run.root())?
+    } else {
+        let network = model_config(config, dataset)?;
+        let text = serde_json::to_string_pretty(&network)
+            .map_err(|e| TrainError::invalid(&model_path, "json", e.to_string()))?;
+        crate::run_dir::write_atomic(&model_path, text.as_bytes())?;
+        network
+    };
+    let mut model: System<B> = init_system::<B>(&network, config.seed, device)?;
+    let mut optim = AdamWConfig::new()
+        .with_weight_decay(config.weight_decay as f32)
+        .with_grad_clipping(
+            (config.grad_clip > 0.0)
+                .then_some(burn::grad_clipping::GradientClippingConfig::Norm(config.grad_clip as f32)),
+        )
+        .init::<B, System<B>>();
+    let mut start = 0;
+    if options.resume {
+        if let Some((step, dir)) = latest_checkpoint(run)? {
+            model = load_model::<B>(&dir, config, &network, device)?;
+            let record = recorder()
+                .load(dir.join("optim"), device)
+                .map_err(|e| TrainError::Checkpoint { path: dir.join("optim.mpk"), detail: e.to_string() })?;
+            optim = optim.load_record(record);
+            start = step;
+            run.truncate_metrics(step)?;
+        }
+    }
+    let schedule = WarmupCosine {
+        peak: config.learning_rate,
+        warmup_steps: config.warmup_steps,
+        total_steps: config.steps,
+        final_fraction: config.final_lr_fraction,
+    };
+    let end = options.stop_after.map_or(config.steps, |s| s.min(config.steps));
+    for step in start..end {
+        let lr = schedule.at(step);
+        let step_seed = config.seed.wrapping_mul(0x9e37_79b9).wrapping_add(step as u64);
+        let entry = &pool[pool_index(pool.len(), config.seed, step)];
+        let (frame, labels, kind, pool_kind) = match entry {
+            Entry::Labeled(f, l) => (
+                *f,
+                Some(*l),
+                StepKind { supervised: true, ssl: config.any_ssl() && config.ssl_on_train, seed: step_seed },
+                PoolKind::Labeled,
+            ),
+            Entry::Unlabeled(u) => (
+                u.frame(),
+                None,
+                StepKind { supervised: false, ssl: true, seed: step_seed },
+                PoolKind::Unlabeled,
+            ),
+            Entry::Validation(u) => (
+                u.frame(),
+                None,
+                StepKind { supervised: false, ssl: true, seed: step_seed },
+                PoolKind::Validation,
+            ),
+        };
+        let grid = frame_grid(dataset, frame)?;
+        let losses = frame_losses(&model, config, frame, labels, &grid, kind, device)?;
+        let Some(total) = losses.total() else { continue };
+        let values: Vec<(String, f64)> = losses
+            .terms
+            .iter()
+            .map(|(n, t)| (n.to_string(), f64::from(t.clone().into_scalar().to_f32_lossy())))
+            .collect();
+        let loss_value: f64 = values.iter().map(|(_, v)| v).sum();
+        if !loss_value.is_finite() {
+            let terms = values.iter().map(|(n, v)| format!("{n} = {v}")).collect::<Vec<_>>().join(", ");
+            return Err(TrainError::NonFinite { step: step + 1, terms });
+        }
+        let grads = GradientsParams::from_grads(total.backward(), &model);
+        model = optim.step(lr, model, grads);
+        let log = StepLog { step: step + 1, lr, loss: loss_value, terms: values, kind: pool_kind };
+        if (step + 1) % config.log_every == 0 || step + 1 == config.steps {
+            run.append_metrics(&log)?;
+        }
+        on_step(&log);
+        if (step + 1) % config.checkpoint_every == 0 || step + 1 == config.steps {
+            save_checkpoint(run, config, step + 1, &model, &optim)?;
+        }
+    }
+    Ok(model)
+}
+
+trait ToF32Lossy {
+    fn to_f32_lossy(self) -> f32;
+}
+
+impl<E: burn::tensor::ElementConversion> ToF32Lossy for E {
+    fn to_f32_lossy(self) -> f32 {
+        self.elem::<f32>()
+    }
+}
+
+/// Writes `checkpoints/step-NNNNNN/` through a temporary directory renamed when complete, and
+/// keeps the two newest checkpoints.
+fn save_checkpoint<B: AutodiffBackend, O: Optimizer<System<B>, B>>(
+    run: &RunDir,
+    config: &TrainConfig,
+    step: usize,
+    model: &System<B>,
+    optim: &O,
+) -> Result<(), TrainError> {
+    let root = run.checkpoints();
+    std::fs::create_dir_all(&root).map_err(|e| TrainError::io(&root, e))?;
+    let name = format!("step-{step:06}");
+    let tmp = root.join(format!(".tmp-{name}"));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
+    let ck =
+        |e: burn::record::RecorderError| TrainError::Checkpoint { path: tmp.clone(), detail: e.to_string() };
+    model.clone().valid().save_file(tmp.join("model"), &recorder()).map_err(ck)?;
+    recorder().record(optim.to_record(), tmp.join("optim")).map_err(ck)?;
+    write_json_atomic(
+        &tmp.join("state.json"),
+        &CheckpointState { step, config_hash: config.hash(), model: config.model.clone() },
+    )?;
+    let dest = root.join(&name);
+    if dest.exists() {
+        std::fs::remove_dir_all(&dest).map_err(|e| TrainError::io(&dest, e))?;
+    }
+    std::fs::rename(&tmp, &dest).map_err(|e| TrainError::io(&dest, e))?;
+    // Keep the two newest.
+    let mut steps: Vec<(usize, PathBuf)> = std::fs::read_dir(&root)
+        .map_err(|e| TrainError::io(&root, e))?
+        .filter_map(Result::ok)
+        .filter_map(|e| {
+            let n = e.file_name().to_string_lossy().into_owned();
+            n.strip_prefix("step-").and_then(|s| s.parse().ok()).map(|s| (s, e.path()))
+        })
+        .collect();
+    steps.sort();
+    for (_, old) in steps.iter().rev().skip(2) {
+        std::fs::remove_dir_all(old).map_err(|e| TrainError::io(old, e))?;
+    }
+    Ok(())
+}

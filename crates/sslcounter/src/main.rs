@@ -1,0 +1,399 @@
+//! `sslcounter`: synthesise multi-view crowd data, train SSLCounter, evaluate it.
+//!
+//! A thin layer over the library crates; the only place (with benches and tests) that names a
+//! concrete burn backend, chosen at run time with `--backend`.
+
+mod backend;
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use burn::module::AutodiffModule;
+use burn::tensor::backend::AutodiffBackend;
+use clap::{Args, Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use sslcounter_data::{generate, read_dataset, write_synthetic, Dataset, Preset, Size, Split, SynthConfig};
+use sslcounter_train::{
+    constant_baseline, evaluate, latest_checkpoint, load_model, read_model_config, train, Evaluation, RunDir,
+    TrainConfig, TrainOptions,
+};
+
+use backend::{dispatch, BackendChoice, BackendJob};
+
+/// Multi-view crowd counting with self-supervised neural rendering (SSLCounter).
+#[derive(Parser)]
+#[command(version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Generate a synthetic multi-view crowd dataset in the on-disk format.
+    Synth(SynthArgs),
+    /// Train SSLCounter (or, with --no-ssl, the supervised-only baseline) into a run directory.
+    Train(TrainArgs),
+    /// Evaluate a trained run on a split; writes RUN/eval-<split>.json.
+    Eval(EvalArgs),
+    /// The main job: synthesise a small CityStreet-like set, train SSLCounter with 70 % labels
+    /// and SSL on, train the supervised-only baseline, and compare both with the constant
+    /// baseline on the test split.
+    Demo(DemoArgs),
+    /// List the backends compiled into this binary.
+    Backends,
+}
+
+#[derive(Args)]
+struct SynthArgs {
+    /// Which benchmark to imitate: pets, citystreet or cvcs.
+    #[arg(long, default_value = "citystreet")]
+    preset: Preset,
+    /// Dataset size: tiny (tests), small (CPU reproduction) or full.
+    #[arg(long, default_value = "small")]
+    size: Size,
+    /// Master seed; everything is deterministic given it.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output directory (created; must not hold another dataset).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args, Clone)]
+struct DataSource {
+    /// A dataset directory in the on-disk format (see the README). Without it, a synthetic
+    /// dataset is generated in memory from --preset and --size.
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// Synthetic preset when --data is absent: pets, citystreet or cvcs.
+    #[arg(long, default_value = "citystreet")]
+    preset: Preset,
+    /// Synthetic size when --data is absent: tiny, small or full.
+    #[arg(long, default_value = "tiny")]
+    size: Size,
+    /// Seed of the synthetic dataset.
+    #[arg(long, default_value_t = 0)]
+    data_seed: u64,
+}
+
+impl DataSource {
+    fn load(&self) -> Result<Dataset> {
+        match &self.data {
+            Some(dir) => read_dataset(dir).with_context(|| format!("reading dataset {}", dir.display())),
+            None => Ok(generate(&SynthConfig::preset(self.preset, self.size, self.data_seed))?),
+        }
+    }
+}
+
+#[derive(Args, Clone)]
+struct TrainArgs {
+    #[command(flatten)]
+    data: DataSource,
+    /// Run directory (created; refused if it holds another run).
+    #[arg(long)]
+    out: PathBuf,
+    /// A JSON training config (unknown keys are errors). Flags below override its values.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Model preset: tiny, small or paper (default: matches --size).
+    #[arg(long)]
+    model: Option<String>,
+    /// Optimiser steps.
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Fraction of training frames whose labels are used, in (0, 1].
+    #[arg(long)]
+    labeled_fraction: Option<f64>,
+    /// Train without any self-supervised term (the supervised-only baseline).
+    #[arg(long)]
+    no_ssl: bool,
+    /// Also run the self-supervised terms on the validation frames (transductive).
+    #[arg(long)]
+    ssl_on_val: bool,
+    /// Master seed of the run.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Continue from the run's last checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// Backend: ndarray (default build), flex or wgpu (when compiled in).
+    #[arg(long, default_value = "ndarray")]
+    backend: BackendChoice,
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    #[command(flatten)]
+    data: DataSource,
+    /// Run directory written by `train`.
+    #[arg(long)]
+    run: PathBuf,
+    /// Split to evaluate: train, val or test.
+    #[arg(long, default_value = "test")]
+    split: SplitArg,
+    /// Backend.
+    #[arg(long, default_value = "ndarray")]
+    backend: BackendChoice,
+}
+
+#[derive(Args)]
+struct DemoArgs {
+    /// Output directory for the demo's dataset, runs and results.
+    #[arg(long, default_value = "demo-output")]
+    out: PathBuf,
+    /// Synthetic size: small (the README's numbers) or tiny (a quick look).
+    #[arg(long, default_value = "small")]
+    size: Size,
+    /// Optimiser steps per model (default: the size's config).
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Backend.
+    #[arg(long, default_value = "ndarray")]
+    backend: BackendChoice,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum SplitArg {
+    Train,
+    Val,
+    Test,
+}
+
+impl From<SplitArg> for Split {
+    fn from(s: SplitArg) -> Split {
+        match s {
+            SplitArg::Train => Split::Train,
+            SplitArg::Val => Split::Val,
+            SplitArg::Test => Split::Test,
+        }
+    }
+}
+
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    if let Err(e) = run(Cli::parse()) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Synth(a) => {
+            let config = SynthConfig::preset(a.preset, a.size, a.seed);
+            let start = Instant::now();
+            let manifest = write_synthetic(&config, &a.out)?;
+            println!("wrote {} in {:.1} s", manifest.display(), start.elapsed().as_secs_f64());
+            Ok(())
+        }
+        Command::Train(a) => {
+            let backend = a.backend;
+            dispatch(backend, TrainJob { args: a }).map(|_| ())
+        }
+        Command::Eval(a) => {
+            let backend = a.backend;
+            dispatch(backend, EvalJob { args: a })
+        }
+        Command::Demo(a) => {
+            let backend = a.backend;
+            dispatch(backend, DemoJob { args: a })
+        }
+        Command::Backends => {
+            for b in BackendChoice::compiled() {
+                println!("{}", b.name());
+            }
+            Ok(())
+        }
+    }
+}
+
+fn train_config(a: &TrainArgs) -> Result<TrainConfig> {
+    let mut config = match &a.config {
+        Some(path) => TrainConfig::from_json_file(path)?,
+        None => match a.model.as_deref().unwrap_or(a.data.size.name()) {
+            "tiny" => TrainConfig::tiny(),
+            _ => TrainConfig::small(),
+        },
+    };
+    if let Some(m) = &a.model {
+        config.model = m.clone();
+    }
+    if let Some(s) = a.steps {
+        config.steps = s;
+    }
+    if let Some(f) = a.labeled_fraction {
+        config.labeled_fraction = f;
+    }
+    if let Some(s) = a.seed {
+        config.seed = s;
+    }
+    if a.no_ssl {
+        config = config.without_ssl();
+    }
+    if a.ssl_on_val {
+        config.ssl_on_val = true;
+    }
+    config.validate()?;
+    Ok(config)
+}
+
+fn progress_bar(steps: usize, label: &str) -> ProgressBar {
+    let bar = ProgressBar::new(steps as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{prefix} [{elapsed_precise}] {bar:30} {pos}/{len} {per_sec} eta {eta} {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_prefix(label.to_string());
+    bar
+}
+
+/// Trains into `out` and returns the trained model on the inner backend.
+fn train_run<B: AutodiffBackend>(
+    config: &TrainConfig,
+    dataset: &Dataset,
+    out: &Path,
+    resume: bool,
+    device: &B::Device,
+    label: &str,
+) -> Result<sslcounter_train::System<B::InnerBackend>> {
+    let run = RunDir::open(out, &config.hash())?;
+    sslcounter_train::run_dir::write_json_atomic(&run.path("config.json"), config)?;
+    let bar = progress_bar(config.steps, label);
+    let options = TrainOptions { resume, stop_after: None };
+    let model = train::<B>(config, dataset, &run, &options, device, &mut |log| {
+        bar.set_position(log.step as u64);
+        bar.set_message(format!("loss {:.4}", log.loss));
+    })?;
+    bar.finish();
+    Ok(model.valid())
+}
+
+struct TrainJob {
+    args: TrainArgs,
+}
+
+impl BackendJob for TrainJob {
+    type Output = ();
+    fn run<B: AutodiffBackend>(self, device: B::Device, backend_name: &str) -> Result<()> {
+        let config = train_config(&self.args)?;
+        let dataset = self.args.data.load()?;
+        tracing::info!(backend = backend_name, frames = dataset.samples.len(), "training");
+        train_run::<B>(&config, &dataset, &self.args.out, self.args.resume, &device, "train")?;
+        println!("trained {} steps into {}", config.steps, self.args.out.display());
+        Ok(())
+    }
+}
+
+struct EvalJob {
+    args: EvalArgs,
+}
+
+impl BackendJob for EvalJob {
+    type Output = ();
+    fn run<B: AutodiffBackend>(self, device: B::Device, _backend_name: &str) -> Result<()> {
+        let device = device.clone();
+        let config = TrainConfig::from_json_file(&self.args.run.join("config.json"))?;
+        let run = RunDir::open(&self.args.run, &config.hash())?;
+        let (_, checkpoint) = latest_checkpoint(&run)?
+            .with_context(|| format!("{} holds no checkpoint", self.args.run.display()))?;
+        let network = read_model_config(&self.args.run)?;
+        let model = load_model::<B::InnerBackend>(&checkpoint, &config, &network, &device)?;
+        let dataset = self.args.data.load()?;
+        let split: Split = self.args.split.into();
+        let eval = evaluate(&model, &dataset, split, config.density_scale, &device)?;
+        let name = format!("eval-{}.json", split_name(split));
+        sslcounter_train::run_dir::write_json_atomic(&run.path(&name), &eval)?;
+        print_table(&[("model", &eval)]);
+        Ok(())
+    }
+}
+
+fn split_name(split: Split) -> &'static str {
+    match split {
+        Split::Train => "train",
+        Split::Val => "val",
+        Split::Test => "test",
+    }
+}
+
+struct DemoJob {
+    args: DemoArgs,
+}
+
+impl BackendJob for DemoJob {
+    type Output = ();
+    fn run<B: AutodiffBackend>(self, device: B::Device, backend_name: &str) -> Result<()> {
+        let a = self.args;
+        let start = Instant::now();
+        let synth = SynthConfig::preset(Preset::CityStreet, a.size, 0);
+        let data_dir = a.out.join("data");
+        if !data_dir.join("manifest.json").exists() {
+            write_synthetic(&synth, &data_dir)?;
+        }
+        let dataset = read_dataset(&data_dir)?;
+        println!(
+            "dataset: {} frames of {} views ({}x{}), backend {backend_name}",
+            dataset.samples.len(),
+            dataset.samples.first().map_or(0, |s| s.frame().views.len()),
+            synth.width,
+            synth.height
+        );
+        let mut config = if a.size == Size::Tiny { TrainConfig::tiny() } else { TrainConfig::small() };
+        if let Some(s) = a.steps {
+            config.steps = s;
+        }
+        config.labeled_fraction = 0.7;
+        let ssl = config.clone();
+        let no_ssl = config.clone().without_ssl();
+        let inner = device.clone();
+        let ssl_model = train_run::<B>(&ssl, &dataset, &a.out.join("run-ssl"), true, &device, "SSLCounter")?;
+        let ssl_eval = evaluate(&ssl_model, &dataset, Split::Test, ssl.density_scale, &inner)?;
+        let base_model =
+            train_run::<B>(&no_ssl, &dataset, &a.out.join("run-no-ssl"), true, &device, "no SSL")?;
+        let base_eval = evaluate(&base_model, &dataset, Split::Test, no_ssl.density_scale, &inner)?;
+        let constant = constant_baseline(&dataset, config.labeled_fraction, config.seed, Split::Test)?;
+        let results = serde_json::json!({
+            "sslcounter": ssl_eval, "no_ssl": base_eval, "constant": constant,
+            "steps": config.steps, "labeled_fraction": config.labeled_fraction,
+            "backend": backend_name, "seconds": start.elapsed().as_secs_f64(),
+        });
+        sslcounter_train::run_dir::write_json_atomic(&a.out.join("results.json"), &results)?;
+        println!("\ntest split, {} labels, {} steps each:", config.labeled_fraction, config.steps);
+        print_table(&[
+            ("SSLCounter", &ssl_eval),
+            ("no SSL (supervised only)", &base_eval),
+            ("constant (mean count)", &constant),
+        ]);
+        println!(
+            "\nwrote {} in {:.0} s",
+            a.out.join("results.json").display(),
+            start.elapsed().as_secs_f64()
+        );
+        Ok(())
+    }
+}
+
+fn print_table(rows: &[(&str, &Evaluation)]) {
+    let views = rows.first().map_or(0, |(_, e)| e.per_view.len());
+    let mut header = format!("{:<28} {:>14}", "method", "scene MAE/NAE");
+    for v in 0..views {
+        header.push_str(&format!(" {:>14}", format!("view {} MAE/NAE", v + 1)));
+    }
+    println!("{header}");
+    for (name, e) in rows {
+        let mut line = format!("{:<28} {:>14}", name, format!("{:.2}/{:.3}", e.scene.mae, e.scene.nae));
+        for v in &e.per_view {
+            line.push_str(&format!(" {:>14}", format!("{:.2}/{:.3}", v.mae, v.nae)));
+        }
+        println!("{line}");
+    }
+}

@@ -1,0 +1,82 @@
+//! The command line end to end on the tiny preset, and its refusals of bad input.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test helpers may panic
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn sslcounter(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_sslcounter")).args(args).env("RUST_LOG", "warn").output().expect("runs")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn path(p: &Path) -> &str {
+    p.to_str().expect("utf-8 path")
+}
+
+#[test]
+fn synth_train_eval_on_tiny() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let run = dir.path().join("run");
+    let o = sslcounter(&["synth", "--preset", "pets", "--size", "tiny", "--out", path(&data)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(data.join("manifest.json").exists());
+    let o =
+        sslcounter(&["train", "--data", path(&data), "--out", path(&run), "--steps", "3", "--model", "tiny"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for f in ["run.json", "config.json", "model.json", "metrics.jsonl"] {
+        assert!(run.join(f).exists(), "{f} written");
+    }
+    let o = sslcounter(&["eval", "--data", path(&data), "--run", path(&run), "--split", "test"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(text.contains("scene MAE/NAE"), "{text}");
+    let eval: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("eval-test.json")).unwrap()).unwrap();
+    assert!(eval["scene"]["mae"].as_f64().is_some_and(f64::is_finite));
+}
+
+#[test]
+fn refuses_bad_input_with_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    // A labeled fraction outside (0, 1].
+    let o = sslcounter(&["train", "--size", "tiny", "--out", path(&run), "--labeled-fraction", "1.5"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("labeled_fraction: must be in (0, 1]"), "{}", stderr(&o));
+    assert!(!run.join("run.json").exists(), "nothing written for a refused run");
+    // A config with an unknown key, named with its file.
+    let config = dir.path().join("config.json");
+    let mut value = serde_json::to_value(sslcounter_train::TrainConfig::tiny()).unwrap();
+    value["learnig_rate"] = serde_json::json!(0.1);
+    std::fs::write(&config, value.to_string()).unwrap();
+    let o = sslcounter(&["train", "--size", "tiny", "--out", path(&run), "--config", path(&config)]);
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(e.contains("config.json") && e.contains("unknown field `learnig_rate`"), "{e}");
+    // An output directory that already holds another run.
+    let o = sslcounter(&["train", "--size", "tiny", "--out", path(&run), "--steps", "1"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = sslcounter(&["train", "--size", "tiny", "--out", path(&run), "--steps", "2"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("holds another run"), "{}", stderr(&o));
+    // A dataset directory that does not exist.
+    let o = sslcounter(&["train", "--data", "/nonexistent/dataset", "--out", path(&dir.path().join("r2"))]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("/nonexistent/dataset"), "{}", stderr(&o));
+}
+
+#[test]
+fn a_backend_that_was_not_compiled_in_is_a_clear_error() {
+    let compiled = String::from_utf8_lossy(&sslcounter(&["backends"]).stdout).into_owned();
+    assert!(compiled.lines().any(|l| l == "ndarray"), "{compiled}");
+    if !compiled.lines().any(|l| l == "flex") {
+        let dir = tempfile::tempdir().unwrap();
+        let o = sslcounter(&["train", "--size", "tiny", "--backend", "flex", "--out", path(dir.path())]);
+        assert!(!o.status.success());
+        assert!(stderr(&o).contains("the flex backend was not compiled into this binary"), "{}", stderr(&o));
+    }
+}

@@ -1,0 +1,9 @@
+//! Shared helpers of the end-to-end tests in `tests/` and the programs in `examples/`.
+//!
+//! The backend the tests and examples run on is named here, once.
+
+/// The CPU backend the end-to-end tests and examples use.
+pub type TestBackend = burn::backend::NdArray<f32>;
+
+/// [`TestBackend`] with automatic differentiation, for training.
+pub type TrainBackend = burn::backend::Autodiff<TestBackend>;
