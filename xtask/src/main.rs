@@ -1,1 +1,180 @@
-fn main() {}
+//! Project tasks, run as `cargo xtask <task>` (an alias in `.cargo/config.toml`).
+//!
+//! - `bench`: runs the benchmark harnesses in release mode (the decoder of `sslcounter-render`,
+//!   the synthetic generator of `sslcounter-data`), writes their JSON under `bench/` and
+//!   `bench/results.md`, a table of the numbers with the machine they ran on.
+//!
+//! Tasks call `cargo` rather than reimplementing it.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use serde_json::Value;
+
+#[derive(Parser)]
+#[command(about = "SSLCounter-rs project tasks")]
+struct Cli {
+    #[command(subcommand)]
+    task: Task,
+}
+
+#[derive(Subcommand)]
+enum Task {
+    /// Run the benchmarks (release build) and write bench/*.json and bench/results.md.
+    Bench {
+        /// Fewer repetitions and a smaller sweep: a smoke run, not numbers to quote.
+        #[arg(long)]
+        quick: bool,
+        /// Also measure burn-flex (compiles it: several minutes on 2 cores).
+        #[arg(long)]
+        flex: bool,
+        /// Only rewrite bench/results.md from the JSON already in bench/.
+        #[arg(long)]
+        report_only: bool,
+    },
+}
+
+fn main() -> Result<()> {
+    match Cli::parse().task {
+        Task::Bench { quick, flex, report_only } => bench(quick, flex, report_only),
+    }
+}
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| PathBuf::from("."))
+}
+
+fn bench(quick: bool, flex: bool, report_only: bool) -> Result<()> {
+    let root = root();
+    let dir = root.join("bench");
+    std::fs::create_dir_all(&dir)?;
+    let decoder_json = dir.join("decoder.json");
+    if !report_only {
+        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+        let mut cmd = Command::new(cargo);
+        cmd.current_dir(&root).args(["bench", "-p", "sslcounter-render", "--bench", "decoder"]);
+        if flex {
+            cmd.args(["--features", "flex"]);
+        }
+        cmd.arg("--").arg(&decoder_json);
+        if quick {
+            cmd.arg("--quick");
+        }
+        let status = cmd.status().context("running cargo bench")?;
+        if !status.success() {
+            bail!("the decoder benchmark failed ({status})");
+        }
+        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+        let mut cmd = Command::new(cargo);
+        cmd.current_dir(&root).args(["bench", "-p", "sslcounter-data", "--bench", "generator", "--"]);
+        cmd.arg(dir.join("generator.json"));
+        if quick {
+            cmd.arg("--quick");
+        }
+        let status = cmd.status().context("running cargo bench")?;
+        if !status.success() {
+            bail!("the generator benchmark failed ({status})");
+        }
+        // Recorded when the numbers are measured, so a later report names the right machine.
+        std::fs::write(dir.join("machine.txt"), machine())?;
+    }
+    let report = report(&decoder_json)?;
+    std::fs::write(dir.join("results.md"), &report)?;
+    print!("{report}");
+    Ok(())
+}
+
+/// The machine a report describes: CPU model, logical cores, date.
+fn machine() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into());
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0);
+    let date = Command::new("date")
+        .arg("-u")
+        .arg("+%Y-%m-%d %H:%M UTC")
+        .output()
+        .ok()
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_default();
+    format!("{cpu}, {cores} logical cores, {date}")
+}
+
+fn report(decoder_json: &Path) -> Result<String> {
+    let text = std::fs::read_to_string(decoder_json)
+        .with_context(|| format!("reading {}", decoder_json.display()))?;
+    let v: Value =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", decoder_json.display()))?;
+    let mut out = String::new();
+    out.push_str("# Benchmark results\n\n");
+    let machine_file = decoder_json.with_file_name("machine.txt");
+    let measured_on = std::fs::read_to_string(&machine_file).unwrap_or_else(|_| "not recorded".into());
+    out.push_str(&format!(
+        "Written by `cargo xtask bench` from `bench/decoder.json`; measured on: {}. \
+         Medians after warm-up; a concurrent build on the same machine inflates every number.\n\n",
+        measured_on.trim()
+    ));
+    let s = &v["shape"];
+    out.push_str(&format!(
+        "## Decoder step (forward + backward)\n\nK = {} rays, M = {} samples, C = {} channels, volume {} x {} x {}, \
+         three 2x{} MLP heads, NeuS compositing, MSE losses.\n\n",
+        s["rays"], s["samples"], s["channels"], s["z"], s["y"], s["x"], s["hidden"]
+    ));
+    out.push_str("| backend | variant | median ms | samples / s |\n|---|---|---|---|\n");
+    let runs = v["runs"].as_array().cloned().unwrap_or_default();
+    for run in &runs {
+        let backend = run["backend"].as_str().unwrap_or("?");
+        for d in run["decoder"].as_array().into_iter().flatten() {
+            out.push_str(&format!(
+                "| {backend} | lookup {} | {:.1} | {:.0} |\n",
+                d["method"].as_str().unwrap_or("?"),
+                d["median_ms"].as_f64().unwrap_or(f64::NAN),
+                d["samples_per_s"].as_f64().unwrap_or(f64::NAN)
+            ));
+        }
+        for d in run["decoder_chunked"].as_array().into_iter().flatten() {
+            out.push_str(&format!(
+                "| {backend} | gather, chunks of {} rays | {:.1} | {:.0} |\n",
+                d["chunk_rays"],
+                d["median_ms"].as_f64().unwrap_or(f64::NAN),
+                d["samples_per_s"].as_f64().unwrap_or(f64::NAN)
+            ));
+        }
+    }
+    out.push_str("\n## Scaling with rays x samples\n\n| backend | log-log slope (1 = linear) |\n|---|---|\n");
+    for run in &runs {
+        out.push_str(&format!(
+            "| {} | {} |\n",
+            run["backend"].as_str().unwrap_or("?"),
+            run["sweep"]["loglog_slope"].as_f64().map_or("n/a".into(), |x| format!("{x:.2}"))
+        ));
+    }
+    let generator_json = decoder_json.with_file_name("generator.json");
+    if let Ok(text) = std::fs::read_to_string(&generator_json) {
+        let g: Value =
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", generator_json.display()))?;
+        out.push_str("\n## Synthetic generator (`bench/generator.json`)\n\n| preset | size | image | views | frames / s |\n|---|---|---|---|---|\n");
+        for r in g["results"].as_array().into_iter().flatten() {
+            out.push_str(&format!(
+                "| {} | {} | {}x{} | {} | {:.2} |\n",
+                r["preset"].as_str().unwrap_or("?"),
+                r["size"].as_str().unwrap_or("?"),
+                r["image_size"][0],
+                r["image_size"][1],
+                r["views_per_frame"],
+                r["frames_per_second"].as_f64().unwrap_or(f64::NAN)
+            ));
+        }
+    }
+    Ok(out)
+}

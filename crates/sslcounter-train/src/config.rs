@@ -119,7 +119,7 @@ impl TrainConfig {
     pub fn small() -> Self {
         Self {
             model: "small".into(),
-            steps: 600,
+            steps: 300,
             learning_rate: 1e-3,
             warmup_steps: 30,
             rays_per_view: 256,

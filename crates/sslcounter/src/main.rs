@@ -97,7 +97,8 @@ struct TrainArgs {
     /// A JSON training config (unknown keys are errors). Flags below override its values.
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Model preset: tiny, small or paper (default: matches --size).
+    /// Model and training preset: tiny, small or paper (default: small with --data, else the
+    /// one matching --size).
     #[arg(long)]
     model: Option<String>,
     /// Optimiser steps.
@@ -217,7 +218,13 @@ fn run(cli: Cli) -> Result<()> {
 fn train_config(a: &TrainArgs) -> Result<TrainConfig> {
     let mut config = match &a.config {
         Some(path) => TrainConfig::from_json_file(path)?,
-        None => match a.model.as_deref().unwrap_or(a.data.size.name()) {
+        // With a dataset directory the `small` preset is the default; with a synthetic set, the
+        // preset matching its size.
+        None => match a.model.as_deref().unwrap_or(if a.data.data.is_some() {
+            "small"
+        } else {
+            a.data.size.name()
+        }) {
             "tiny" => TrainConfig::tiny(),
             _ => TrainConfig::small(),
         },
