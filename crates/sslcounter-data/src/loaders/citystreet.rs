@@ -32,6 +32,8 @@ use crate::loaders::{
 };
 use crate::sample::{Dataset, Splits};
 
+use super::hold_out_validation;
+
 /// Camera directory names, in view order.
 pub const CAMERAS: [&str; 3] = ["camera1", "camera3", "camera4"];
 /// Last frame number of the training range.
@@ -154,8 +156,7 @@ pub fn load_citystreet(root: &Path, options: &LoadOptions) -> Result<Dataset, Da
             splits.test.push(fi)
         }
     }
-    let k = options.val_count.min(splits.train.len());
-    splits.val = splits.train.split_off(splits.train.len() - k);
+    hold_out_validation(&mut splits, options.val_count);
     Ok(Dataset {
         name: "citystreet".into(),
         source: format!("CityStreet layout at {}", root.display()),

@@ -109,6 +109,13 @@ impl LoadOptions {
     }
 }
 
+/// Moves the last `count` training frames (in time order) to the validation split: the temporal
+/// hold-out the single-sequence benchmarks (CityStreet, PETS2009) use.
+pub(crate) fn hold_out_validation(splits: &mut crate::sample::Splits, count: usize) {
+    let k = count.min(splits.train.len());
+    splits.val = splits.train.split_off(splits.train.len() - k);
+}
+
 /// Head points per image file name of a VIA (VGG Image Annotator) project file.
 ///
 /// Accepts VIA 1 (`regions` as an object) and VIA 2 (`regions` as a list) exports; points are

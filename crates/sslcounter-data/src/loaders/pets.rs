@@ -32,6 +32,8 @@ use crate::loaders::{
 };
 use crate::sample::{Dataset, Splits};
 
+use super::hold_out_validation;
+
 /// The benchmark's training sequences.
 pub const TRAIN_SEQUENCES: [&str; 4] =
     ["S1/L3/Time_14-17", "S1/L3/Time_14-33", "S2/L2/Time_14-55", "S2/L3/Time_14-41"];
@@ -189,8 +191,7 @@ pub fn load_pets_views(root: &Path, views: &[&str], options: &LoadOptions) -> Re
             splits.test.push(fi)
         }
     }
-    let k = options.val_count.min(splits.train.len());
-    splits.val = splits.train.split_off(splits.train.len() - k);
+    hold_out_validation(&mut splits, options.val_count);
     Ok(Dataset {
         name: "pets2009".into(),
         source: format!("PETS2009 layout at {}", root.display()),
