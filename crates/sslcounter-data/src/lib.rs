@@ -17,6 +17,8 @@
 //! - [`density`]: normalised Gaussian density maps (image, ground plane, 3D volume).
 //! - [`format`](mod@format): [`write_dataset`] / [`read_dataset`] (and the streaming [`DatasetWriter`],
 //!   [`DatasetReader`]) for the on-disk format below; [`npy`] is a strict `.npy` reader/writer.
+//! - [`rig`]: a scene's cameras and box from a JSON file, and a [`Frame`] from one image per
+//!   camera (prediction on new images).
 //! - [`loaders`]: CityStreet, PETS2009 and CVCS in their released layouts.
 //!
 //! # Counts
@@ -104,6 +106,7 @@ pub mod error;
 pub mod format;
 pub mod loaders;
 pub mod npy;
+pub mod rig;
 pub mod sample;
 pub mod synth;
 
@@ -114,6 +117,7 @@ pub use format::{
     read_dataset, write_dataset, write_synthetic, DatasetReader, DatasetWriter, FORMAT_VERSION,
 };
 pub use loaders::{load_citystreet, load_cvcs, load_pets, LoadOptions};
+pub use rig::Rig;
 pub use sample::{
     Dataset, Frame, HeadObservation, LabeledFrame, Labels, Split, Splits, TrainingSet, UnlabeledFrame, View,
     ViewLabels,

@@ -53,6 +53,14 @@ pub enum TrainError {
     /// An error from the geometry crate.
     #[error(transparent)]
     Geometry(#[from] sslcounter_geometry::GeometryError),
+    /// A figure could not be drawn or encoded.
+    #[error("{}: figure: {detail}", path.display())]
+    Figure {
+        /// The PNG being written.
+        path: PathBuf,
+        /// What failed.
+        detail: String,
+    },
     /// A checkpoint could not be loaded.
     #[error("{}: checkpoint: {detail}", path.display())]
     Checkpoint {

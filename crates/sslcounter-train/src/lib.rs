@@ -7,6 +7,10 @@
 //! - [`trainer`]: the semi-supervised protocol (labeled fraction, SSL on training and on
 //!   validation frames), AdamW with warm-up and cosine decay, checkpoints and `--resume`.
 //! - [`eval`] and [`metrics`]: scene-level and camera-view MAE / NAE, and the constant baseline.
+//! - [`fusion`]: the MVMS-style late-fusion baseline (per-view maps projected to the ground
+//!   plane at person height and fused).
+//! - [`inspect`] and [`figures`]: full-image renders of a view and bird's-eye maps through a
+//!   trained model, and PNG figures (titled panel strips, loss curves).
 //! - [`run_dir`]: the run directory (locked, atomically written, JSON-lines metrics log).
 #![deny(missing_docs)]
 
@@ -14,6 +18,9 @@ pub mod batch;
 pub mod config;
 pub mod error;
 pub mod eval;
+pub mod figures;
+pub mod fusion;
+pub mod inspect;
 pub mod losses;
 pub mod metrics;
 pub mod run_dir;
@@ -25,6 +32,8 @@ pub mod trainer;
 pub use config::{DepthLoss, LossWeights, TrainConfig};
 pub use error::TrainError;
 pub use eval::{constant_baseline, evaluate, predict_counts, FrameCounts};
+pub use fusion::{evaluate_late_fusion, fuse_density_maps, DEFAULT_PLANE_HEIGHT};
+pub use inspect::{predicted_birds_eye, render_view, true_birds_eye, BirdsEye, RenderSettings, ViewRender};
 pub use metrics::{CountErrors, Evaluation};
 pub use run_dir::RunDir;
 pub use system::System;

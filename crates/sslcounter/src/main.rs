@@ -4,6 +4,7 @@
 //! concrete burn backend, chosen at run time with `--backend`.
 
 mod backend;
+mod inspect;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -14,10 +15,7 @@ use burn::tensor::backend::AutodiffBackend;
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use sslcounter_data::{generate, read_dataset, write_synthetic, Dataset, Preset, Size, Split, SynthConfig};
-use sslcounter_train::{
-    constant_baseline, evaluate, latest_checkpoint, load_model, read_model_config, train, Evaluation, RunDir,
-    TrainConfig, TrainOptions,
-};
+use sslcounter_train::{constant_baseline, evaluate, train, Evaluation, RunDir, TrainConfig, TrainOptions};
 
 use backend::{dispatch, BackendChoice, BackendJob};
 
@@ -37,6 +35,13 @@ enum Command {
     Train(TrainArgs),
     /// Evaluate a trained run on a split; writes RUN/eval-<split>.json.
     Eval(EvalArgs),
+    /// Count people in one multi-view frame (one image per camera of a rig file) with a trained
+    /// run; prints the scene and per-view counts and writes a bird's-eye density PNG.
+    Predict(inspect::PredictArgs),
+    /// Render a frame through a trained run: for each view the reference image, rendered
+    /// colour, depth and density side by side, and a bird's-eye panel of ground truth and
+    /// prediction (PNG files).
+    Render(inspect::RenderArgs),
     /// The main job: synthesise a small CityStreet-like set, train SSLCounter with 70 % labels
     /// and SSL on, train the supervised-only baseline, and compare both with the constant
     /// baseline on the test split.
@@ -202,6 +207,14 @@ fn run(cli: Cli) -> Result<()> {
             let backend = a.backend;
             dispatch(backend, EvalJob { args: a })
         }
+        Command::Predict(a) => {
+            let backend = a.backend;
+            dispatch(backend, inspect::PredictJob { args: a })
+        }
+        Command::Render(a) => {
+            let backend = a.backend;
+            dispatch(backend, inspect::RenderJob { args: a })
+        }
         Command::Demo(a) => {
             let backend = a.backend;
             dispatch(backend, DemoJob { args: a })
@@ -281,7 +294,22 @@ fn train_run<B: AutodiffBackend>(
         bar.set_message(format!("loss {:.4}", log.loss));
     })?;
     bar.finish();
+    write_loss_curve(&run);
     Ok(model.valid())
+}
+
+/// Draws `RUN/loss_curve.png` from the run's metrics log. A figure that cannot be drawn is
+/// reported and does not fail the run, whose checkpoints are already written.
+fn write_loss_curve(run: &RunDir) {
+    let path = run.path("loss_curve.png");
+    let logs: Result<Vec<sslcounter_train::StepLog>> = run
+        .read_metrics()
+        .map_err(anyhow::Error::from)
+        .and_then(|v| v.into_iter().map(|x| serde_json::from_value(x).map_err(Into::into)).collect());
+    match logs.and_then(|logs| Ok(sslcounter_train::figures::loss_curve_png(&logs, &path)?)) {
+        Ok(()) => tracing::info!(path = %path.display(), "wrote the loss curve"),
+        Err(e) => tracing::warn!("could not draw {}: {e:#}", path.display()),
+    }
 }
 
 struct TrainJob {
@@ -307,13 +335,9 @@ struct EvalJob {
 impl BackendJob for EvalJob {
     type Output = ();
     fn run<B: AutodiffBackend>(self, device: B::Device, _backend_name: &str) -> Result<()> {
-        let device = device.clone();
-        let config = TrainConfig::from_json_file(&self.args.run.join("config.json"))?;
-        let run = RunDir::open(&self.args.run, &config.hash())?;
-        let (_, checkpoint) = latest_checkpoint(&run)?
-            .with_context(|| format!("{} holds no checkpoint", self.args.run.display()))?;
-        let network = read_model_config(&self.args.run)?;
-        let model = load_model::<B::InnerBackend>(&checkpoint, &config, &network, &device)?;
+        let loaded = inspect::load_run::<B::InnerBackend>(&self.args.run, &device)?;
+        let (config, model, run) = (loaded.config, loaded.system, loaded.run);
+        tracing::info!(step = loaded.step, "evaluating the last checkpoint");
         let dataset = self.args.data.load()?;
         let split: Split = self.args.split.into();
         let eval = evaluate(&model, &dataset, split, config.density_scale, &device)?;
@@ -367,9 +391,20 @@ impl BackendJob for DemoJob {
         let base_model =
             train_run::<B>(&no_ssl, &dataset, &a.out.join("run-no-ssl"), true, &device, "no SSL")?;
         let base_eval = evaluate(&base_model, &dataset, Split::Test, no_ssl.density_scale, &inner)?;
+        // The late-fusion baseline reads the supervised-only model's per-view density maps.
+        let fusion_eval = sslcounter_train::evaluate_late_fusion(
+            &base_model,
+            &dataset,
+            Split::Test,
+            sslcounter_train::DEFAULT_PLANE_HEIGHT,
+            no_ssl.density_scale,
+            &inner,
+        )?;
         let constant = constant_baseline(&dataset, config.labeled_fraction, config.seed, Split::Test)?;
+        let figures =
+            demo_figures(&dataset, &ssl_model, &base_model, &config, &a.out.join("figures"), &inner)?;
         let results = serde_json::json!({
-            "sslcounter": ssl_eval, "no_ssl": base_eval, "constant": constant,
+            "sslcounter": ssl_eval, "no_ssl": base_eval, "late_fusion": fusion_eval, "constant": constant,
             "steps": config.steps, "labeled_fraction": config.labeled_fraction,
             "backend": backend_name, "seconds": start.elapsed().as_secs_f64(),
         });
@@ -378,8 +413,12 @@ impl BackendJob for DemoJob {
         print_table(&[
             ("SSLCounter", &ssl_eval),
             ("no SSL (supervised only)", &base_eval),
+            ("late fusion (MVMS-style)", &fusion_eval),
             ("constant (mean count)", &constant),
         ]);
+        for f in &figures {
+            println!("figure: {}", f.display());
+        }
         println!(
             "\nwrote {} in {:.0} s",
             a.out.join("results.json").display(),
@@ -387,6 +426,43 @@ impl BackendJob for DemoJob {
         );
         Ok(())
     }
+}
+
+/// The demo's figures for the first test frame: SSLCounter's renders of every view, and the
+/// bird's-eye maps of ground truth, SSLCounter, the supervised-only model and late fusion.
+fn demo_figures<B: burn::tensor::backend::Backend>(
+    dataset: &Dataset,
+    ssl: &sslcounter_train::System<B>,
+    base: &sslcounter_train::System<B>,
+    config: &TrainConfig,
+    out: &Path,
+    device: &B::Device,
+) -> Result<Vec<PathBuf>> {
+    let Some(sample) = dataset.split(Split::Test).next() else { return Ok(Vec::new()) };
+    let frame = sample.frame();
+    let grid = sslcounter_train::trainer::frame_grid(dataset, frame)?;
+    let views: Vec<usize> = (0..frame.views.len()).collect();
+    let settings = sslcounter_train::RenderSettings::default();
+    let mut written = inspect::write_view_figures(ssl, frame, &grid, &views, &settings, out, device)?;
+    let scale = config.density_scale;
+    let predictions = [
+        ("SSLCounter", sslcounter_train::predicted_birds_eye(ssl, frame, &grid, scale, device)?),
+        ("no SSL", sslcounter_train::predicted_birds_eye(base, frame, &grid, scale, device)?),
+        (
+            "late fusion",
+            sslcounter_train::fusion::late_fusion_birds_eye(
+                base,
+                frame,
+                &grid,
+                dataset.density.ground_cell_m,
+                sslcounter_train::DEFAULT_PLANE_HEIGHT,
+                scale,
+                device,
+            )?,
+        ),
+    ];
+    written.push(inspect::write_birds_eye(frame, Some(sample.labels()), &predictions, out)?);
+    Ok(written)
 }
 
 fn print_table(rows: &[(&str, &Evaluation)]) {
