@@ -4,7 +4,12 @@
 //!   the synthetic generator of `sslcounter-data`), writes their JSON under `bench/` and
 //!   `bench/results.md`, a table of the numbers with the machine they ran on.
 //!
+//! - `reproduce-tables`: the paper's six tables and two figures from the project's own code
+//!   (see [`tables`]), under `results/<profile>/`.
+//!
 //! Tasks call `cargo` rather than reimplementing it.
+
+mod tables;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -34,12 +39,52 @@ enum Task {
         #[arg(long)]
         report_only: bool,
     },
+    /// Regenerate the paper's tables and figures under results/<profile>/ (cached per cell,
+    /// resumable).
+    ReproduceTables {
+        /// smoke (tiny, one seed, a few steps: CI), cpu (small presets, 3 seeds, about two
+        /// hours on 2 cores) or gpu (full presets, paper-sized model, wgpu).
+        #[arg(long, default_value = "smoke")]
+        profile: String,
+        /// Only these parts, comma-separated: table1 .. table6, figures.
+        #[arg(long, value_delimiter = ',')]
+        only: Vec<String>,
+    },
 }
 
 fn main() -> Result<()> {
     match Cli::parse().task {
         Task::Bench { quick, flex, report_only } => bench(quick, flex, report_only),
+        Task::ReproduceTables { profile, only } => {
+            let binary = build_cli(&tables::Profile::named(&profile)?)?;
+            tables::reproduce(&root(), &profile, &only, binary)
+        }
     }
+}
+
+/// Builds the `sslcounter` binary for a profile and returns its path.
+fn build_cli(profile: &tables::Profile) -> Result<PathBuf> {
+    let root = root();
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let mut cmd = Command::new(cargo);
+    cmd.current_dir(&root).args(["build", "-p", "sslcounter"]);
+    if profile.release {
+        cmd.arg("--release");
+    }
+    if !profile.features.is_empty() {
+        cmd.args(["--features", &profile.features.join(",")]);
+    }
+    let status = cmd.status().context("running cargo build")?;
+    if !status.success() {
+        bail!("building sslcounter failed ({status})");
+    }
+    let target = std::env::var_os("CARGO_TARGET_DIR").map_or_else(|| root.join("target"), PathBuf::from);
+    let target = if target.is_absolute() { target } else { root.join(target) };
+    let binary = target.join(if profile.release { "release" } else { "debug" }).join("sslcounter");
+    if !binary.exists() {
+        bail!("{} was not built", binary.display());
+    }
+    Ok(binary)
 }
 
 fn root() -> PathBuf {

@@ -129,7 +129,11 @@ impl<B: Backend> LiftingPlan<B> {
             let gx = (u + 0.5) * (2.0 / w as f64) - 1.0;
             let gy = (vv + 0.5) * (2.0 / h as f64) - 1.0;
             let gz = gx.zeros_like();
-            let sample_points = Tensor::cat(vec![gx, gy, gz], 2).clamp(-2.0, 2.0); // [V, N, 3]
+            // Points that do not project (behind a camera, beyond its lens model) may come back
+            // as NaN or infinity; they are masked out, and parked outside the map so that the
+            // lookup stays finite.
+            let sample_points = Tensor::cat(vec![gx, gy, gz], 2);
+            let sample_points = sample_points.clone().mask_fill(sample_points.is_nan(), 2.0).clamp(-2.0, 2.0); // [V, N, 3]
             let mask = visible.float().reshape([v, n, 1]); // [V, N, 1]
             levels.push(LevelPlan { sample_points, mask, size });
         }

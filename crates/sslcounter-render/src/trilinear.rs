@@ -105,7 +105,9 @@ fn axis_corners<B: Backend>(
     n: usize,
 ) -> (Tensor<B, 2, Int>, Tensor<B, 2, Int>, Tensor<B, 2>) {
     let last = (n - 1) as f64;
-    let pos = ((u + 1.0) * (n as f64 * 0.5) - 0.5).clamp(0.0, last); // [B, N]
+    let pos = (u + 1.0) * (n as f64 * 0.5) - 0.5;
+    // NaN survives `clamp` and cannot be cast to an index; it reads the border cell instead.
+    let pos = pos.clone().mask_fill(pos.is_nan(), 0.0).clamp(0.0, last); // [B, N]
     let lo = pos.clone().floor().int().clamp(0, (n - 1) as i64); // [B, N]
     let hi = (lo.clone() + 1).clamp_max((n - 1) as i64); // [B, N]
     let frac = pos - lo.clone().float(); // [B, N], in [0, 1)
@@ -335,6 +337,14 @@ mod tests {
                 assert!((out[2 * i] - w).abs() < 1e-4, "{method:?} {i}: {} vs {w}", out[2 * i]);
             }
         }
+    }
+
+    #[test]
+    fn nan_and_infinite_points_read_border_cells_instead_of_panicking() {
+        let vol = linear_volume(2, 3, 4);
+        let p = points(&[[f32::NAN, 0.0, 0.0], [f32::INFINITY, f32::NEG_INFINITY, f32::NAN]]);
+        let out = to_vec(trilinear(vol, p, TrilinearMethod::Gather).unwrap());
+        assert!(out.iter().all(|v| v.is_finite()), "{out:?}");
     }
 
     #[test]

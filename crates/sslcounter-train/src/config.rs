@@ -26,7 +26,9 @@ pub struct LossWeights {
     pub point_density: f64,
     /// Supervised dense volume term at every voxel centre (what the scene count is read from).
     pub volume_density: f64,
-    /// Self-supervised density consistency `D_r` vs the encoder's image density.
+    /// Self-supervised density consistency `D_r` vs the encoder's image density. The default,
+    /// 0.01, was chosen on the validation split of the `small` citystreet demo set (scene MAE
+    /// 15.4 at 0.1, 0.97 at 0.01, 1.00 at 0); see the README.
     pub ssl_density: f64,
     /// Self-supervised depth `Z_r` vs the depth prior.
     pub ssl_depth: f64,
@@ -40,7 +42,7 @@ impl Default for LossWeights {
             image_density: 1.0,
             point_density: 1.0,
             volume_density: 1.0,
-            ssl_density: 0.1,
+            ssl_density: 0.01,
             ssl_depth: 0.1,
             ssl_colour: 1.0,
         }

@@ -207,7 +207,9 @@ mod tests {
         let stride = dataset.density.image_stride;
         let hw = [cam.height.div_ceil(stride) as usize, cam.width.div_ceil(stride) as usize];
         let map = vec![0.01f32; hw[0] * hw[1]];
-        let fused = fuse_density_maps(std::slice::from_ref(&cam), std::slice::from_ref(&map), hw, &ground, 1.75).unwrap();
+        let fused =
+            fuse_density_maps(std::slice::from_ref(&cam), std::slice::from_ref(&map), hw, &ground, 1.75)
+                .unwrap();
         let total = map.iter().map(|v| f64::from(*v)).sum::<f64>();
         let landed = fused.sum();
         assert!(landed > 0.0 && landed <= total + 1e-6, "{landed} of {total}");

@@ -126,6 +126,10 @@ pub struct RenderArgs {
     /// Output directory (default: RUN/figures).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// A baseline run (e.g. trained with --no-ssl) whose bird's-eye prediction, and the late
+    /// fusion of its per-view maps, join the bird's-eye panel.
+    #[arg(long)]
+    pub baseline: Option<PathBuf>,
     /// Backend.
     #[arg(long, default_value = "ndarray")]
     pub backend: BackendChoice,
@@ -162,7 +166,23 @@ impl BackendJob for RenderJob {
         };
         let written = write_view_figures(&loaded.system, frame, &grid, &views, &settings, &out, &device)?;
         let pred = predicted_birds_eye(&loaded.system, frame, &grid, loaded.config.density_scale, &device)?;
-        let bev = write_birds_eye(frame, Some(sample.labels()), &[("SSLCounter", pred)], &out)?;
+        let mut predictions = vec![("SSLCounter", pred)];
+        if let Some(base) = &a.baseline {
+            let base = load_run::<B::InnerBackend>(base, &device)?;
+            let scale = base.config.density_scale;
+            predictions.push(("no SSL", predicted_birds_eye(&base.system, frame, &grid, scale, &device)?));
+            let fused = sslcounter_train::fusion::late_fusion_birds_eye(
+                &base.system,
+                frame,
+                &grid,
+                dataset.density.ground_cell_m,
+                sslcounter_train::DEFAULT_PLANE_HEIGHT,
+                scale,
+                &device,
+            )?;
+            predictions.push(("late fusion", fused));
+        }
+        let bev = write_birds_eye(frame, Some(sample.labels()), &predictions, &out)?;
         for p in written.iter().chain(std::iter::once(&bev)) {
             println!("wrote {}", p.display());
         }

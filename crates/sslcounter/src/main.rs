@@ -139,6 +139,10 @@ struct EvalArgs {
     /// Split to evaluate: train, val or test.
     #[arg(long, default_value = "test")]
     split: SplitArg,
+    /// Also evaluate the late-fusion baseline (MVMS-style) built on this run's per-view density
+    /// maps; writes RUN/eval-<split>-late-fusion.json.
+    #[arg(long)]
+    late_fusion: bool,
     /// Backend.
     #[arg(long, default_value = "ndarray")]
     backend: BackendChoice,
@@ -343,7 +347,21 @@ impl BackendJob for EvalJob {
         let eval = evaluate(&model, &dataset, split, config.density_scale, &device)?;
         let name = format!("eval-{}.json", split_name(split));
         sslcounter_train::run_dir::write_json_atomic(&run.path(&name), &eval)?;
-        print_table(&[("model", &eval)]);
+        if self.args.late_fusion {
+            let fusion = sslcounter_train::evaluate_late_fusion(
+                &model,
+                &dataset,
+                split,
+                sslcounter_train::DEFAULT_PLANE_HEIGHT,
+                config.density_scale,
+                &device,
+            )?;
+            let name = format!("eval-{}-late-fusion.json", split_name(split));
+            sslcounter_train::run_dir::write_json_atomic(&run.path(&name), &fusion)?;
+            print_table(&[("model", &eval), ("late fusion (MVMS-style)", &fusion)]);
+        } else {
+            print_table(&[("model", &eval)]);
+        }
         Ok(())
     }
 }
