@@ -35,6 +35,18 @@ pub enum DataError {
         /// The parser error (it carries line and column).
         source: serde_json::Error,
     },
+    /// A JSON file could not be parsed; `near` quotes the line the parser stopped on.
+    #[error("{}: invalid JSON: {source}, near `{near}`{hint}", path.display())]
+    JsonAt {
+        /// The JSON file.
+        path: PathBuf,
+        /// The line (trimmed, shortened) where the parser stopped: it names the field.
+        near: String,
+        /// A hint for common mistakes (empty when none applies).
+        hint: String,
+        /// The parser error (it carries line and column).
+        source: serde_json::Error,
+    },
     /// The manifest was written by an unknown version of the format.
     #[error(
         "{}: format_version: unknown format version {found} (this build reads version {supported})",

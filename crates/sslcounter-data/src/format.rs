@@ -459,8 +459,27 @@ fn parse_manifest(path: &Path) -> Result<Manifest, DataError> {
         return Err(DataError::MissingFile { path: path.to_path_buf(), field: "manifest".into() });
     }
     let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
-    let value: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| DataError::Json { path: path.to_path_buf(), source: e })?;
+    parse_manifest_text(&text, path)
+}
+
+/// A JSON error at a line and column of `text`, quoting that line: the quoted line shows the
+/// field even when the error is a syntax one (such as the `NaN` that Python's `json` writes).
+pub(crate) fn json_error(path: &Path, text: &str, source: serde_json::Error) -> DataError {
+    let line = text.lines().nth(source.line().saturating_sub(1)).unwrap_or("").trim();
+    let mut near: String = line.chars().take(120).collect();
+    if near.len() < line.len() {
+        near.push_str("...");
+    }
+    let hint = if ["NaN", "Infinity"].iter().any(|w| line.contains(w)) {
+        "; JSON has no NaN or infinity: every number must be finite"
+    } else {
+        ""
+    };
+    DataError::JsonAt { path: path.to_path_buf(), near, hint: hint.to_string(), source }
+}
+
+fn parse_manifest_text(text: &str, path: &Path) -> Result<Manifest, DataError> {
+    let value: serde_json::Value = serde_json::from_str(text).map_err(|e| json_error(path, text, e))?;
     match value.get("format_version") {
         None => return Err(DataError::invalid(path, "format_version", "missing")),
         Some(v) => match v.as_u64() {
@@ -481,7 +500,7 @@ fn parse_manifest(path: &Path) -> Result<Manifest, DataError> {
             }
         },
     }
-    serde_json::from_str(&text).map_err(|e| DataError::Json { path: path.to_path_buf(), source: e })
+    serde_json::from_str(text).map_err(|e| json_error(path, text, e))
 }
 
 impl DatasetReader {
@@ -490,6 +509,18 @@ impl DatasetReader {
     pub fn open(dir: &Path) -> Result<Self, DataError> {
         let manifest_path = dir.join(MANIFEST);
         let manifest = parse_manifest(&manifest_path)?;
+        Self::validated(dir, manifest_path, manifest)
+    }
+
+    /// Validates a manifest given as text, as [`DatasetReader::open`] does for
+    /// `dir/manifest.json` (without reading it); frames are loaded from `dir`.
+    pub fn from_manifest_text(dir: &Path, text: &str) -> Result<Self, DataError> {
+        let manifest_path = dir.join(MANIFEST);
+        let manifest = parse_manifest_text(text, &manifest_path)?;
+        Self::validated(dir, manifest_path, manifest)
+    }
+
+    fn validated(dir: &Path, manifest_path: PathBuf, manifest: Manifest) -> Result<Self, DataError> {
         let mp = &manifest_path;
         manifest.density.validate().map_err(|e| DataError::invalid(mp, "density", e.to_string()))?;
         let mut scenes = BTreeMap::new();
@@ -527,6 +558,13 @@ impl DatasetReader {
                     format!("unknown scene '{}'", f.scene),
                 ));
             };
+            if f.views.is_empty() {
+                return Err(DataError::invalid(
+                    mp,
+                    format!("{field}.views"),
+                    format!("frame '{}' has no views; a frame needs at least one", f.id),
+                ));
+            }
             for (vi, v) in f.views.iter().enumerate() {
                 if !cams.contains_key(&v.camera) {
                     return Err(DataError::invalid(

@@ -102,6 +102,8 @@ pub mod array;
 pub mod density;
 pub mod error;
 pub mod format;
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod loaders;
 pub mod npy;
 pub mod sample;

@@ -38,6 +38,8 @@ pub mod calib;
 mod camera;
 mod distortion;
 mod error;
+#[doc(hidden)]
+pub mod fuzzing;
 mod intrinsics;
 mod pose;
 pub mod tensor;

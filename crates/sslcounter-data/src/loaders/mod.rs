@@ -121,10 +121,17 @@ pub(crate) fn hold_out_validation(splits: &mut crate::sample::Splits, count: usi
 /// Accepts VIA 1 (`regions` as an object) and VIA 2 (`regions` as a list) exports; points are
 /// regions whose `shape_attributes` have `cx` and `cy` (point, circle or ellipse shapes).
 pub fn read_via(path: &Path) -> Result<BTreeMap<String, Vec<Point2<f64>>>, DataError> {
-    let value = read_json(path)?;
+    parse_via(&read_json(path)?, path)
+}
+
+/// The head points of a parsed VIA project (see [`read_via`]); `path` names the file in errors.
+pub fn parse_via(
+    value: &serde_json::Value,
+    path: &Path,
+) -> Result<BTreeMap<String, Vec<Point2<f64>>>, DataError> {
     let entries = match value.get("_via_img_metadata") {
         Some(v) => v,
-        None => &value,
+        None => value,
     };
     let obj = entries
         .as_object()
@@ -171,7 +178,7 @@ pub(crate) fn read_json(path: &Path) -> Result<serde_json::Value, DataError> {
         return Err(DataError::MissingFile { path: path.to_path_buf(), field: "layout".into() });
     }
     let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
-    serde_json::from_str(&text).map_err(|e| DataError::Json { path: path.to_path_buf(), source: e })
+    serde_json::from_str(&text).map_err(|e| crate::format::json_error(path, &text, e))
 }
 
 /// A loaded view image with its final camera and the factors from calibration pixels to the
