@@ -208,7 +208,12 @@ impl TrainConfig {
     /// Parses a config from JSON, rejecting unknown keys with the file name.
     pub fn from_json_file(path: &std::path::Path) -> Result<Self, TrainError> {
         let config: Self = crate::run_dir::read_json(path)?;
-        config.validate()?;
+        config.validate().map_err(|e| match e {
+            TrainError::Config { field, detail } => {
+                TrainError::Invalid { path: path.to_path_buf(), field, detail }
+            }
+            other => other,
+        })?;
         Ok(config)
     }
 }

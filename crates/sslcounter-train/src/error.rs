@@ -31,13 +31,17 @@ pub enum TrainError {
         /// The process id recorded in the lock.
         holder: String,
     },
-    /// A loss or gradient became NaN or infinite.
-    #[error("non-finite loss at step {step}: {terms}; the last good checkpoint is kept")]
+    /// A loss or gradient became NaN or infinite; training stopped before applying the step.
+    #[error("non-finite {what} at step {step} (loss terms: {terms}); training stopped, {kept}")]
     NonFinite {
         /// The step at which it happened.
         step: usize,
+        /// What was non-finite: `loss`, or `gradient of <parameter>`.
+        what: String,
         /// Every loss term with its value.
         terms: String,
+        /// Which checkpoint is kept (the last good one), or that there is none yet.
+        kept: String,
     },
     /// A configuration value is out of range.
     #[error("config: {field}: {detail}")]

@@ -14,6 +14,7 @@ pub mod batch;
 pub mod config;
 pub mod error;
 pub mod eval;
+pub mod finite;
 pub mod losses;
 pub mod metrics;
 pub mod run_dir;

@@ -202,9 +202,10 @@ pub fn load_model<B: burn::tensor::backend::Backend>(
     let state: CheckpointState = read_json(&checkpoint.join("state.json"))?;
     if state.model != config.model || state.config_hash != config.hash() {
         return Err(TrainError::Checkpoint {
-            path: checkpoint.to_path_buf(),
+            path: checkpoint.join("state.json"),
             detail: format!(
-                "written for model '{}' with config {}, not for model '{}' with config {}",
+                "config_hash / model: written by another run (model '{}', config {}), not by this one \
+                 (model '{}', config {})",
                 state.model,
                 state.config_hash,
                 config.model,
@@ -244,6 +245,18 @@ pub fn train<B: AutodiffBackend>(
     if pool.is_empty() {
         return Err(TrainError::config("labeled_fraction", "no training frame is available"));
     }
+    if !options.resume {
+        if let Some((step, _)) = latest_checkpoint(run)? {
+            return Err(TrainError::invalid(
+                &run.checkpoints(),
+                "checkpoints",
+                format!(
+                    "the run already holds a checkpoint at step {step}; pass --resume to continue it, \
+                     or choose a new output directory"
+                ),
+            ));
+        }
+    }
     let model_path = run.path("model.json");
     let network = if options.resume && model_path.exists() {
         read_model_config(run.root())?
@@ -271,8 +284,9 @@ pub fn train<B: AutodiffBackend>(
                 .map_err(|e| TrainError::Checkpoint { path: dir.join("optim.mpk"), detail: e.to_string() })?;
             optim = optim.load_record(record);
             start = step;
-            run.truncate_metrics(step)?;
         }
+        // Steps logged after the last checkpoint (or before the first) are run again.
+        run.truncate_metrics(start)?;
     }
     let schedule = WarmupCosine {
         peak: config.learning_rate,
@@ -315,10 +329,12 @@ pub fn train<B: AutodiffBackend>(
             .collect();
         let loss_value: f64 = values.iter().map(|(_, v)| v).sum();
         if !loss_value.is_finite() {
-            let terms = values.iter().map(|(n, v)| format!("{n} = {v}")).collect::<Vec<_>>().join(", ");
-            return Err(TrainError::NonFinite { step: step + 1, terms });
+            return Err(non_finite(run, step + 1, "loss".into(), &values));
         }
         let grads = GradientsParams::from_grads(total.backward(), &model);
+        if let Some(param) = crate::finite::non_finite_gradient(&model, &grads) {
+            return Err(non_finite(run, step + 1, format!("gradient of {param}"), &values));
+        }
         model = optim.step(lr, model, grads);
         let log = StepLog { step: step + 1, lr, loss: loss_value, terms: values, kind: pool_kind };
         if (step + 1) % config.log_every == 0 || step + 1 == config.steps {
@@ -330,6 +346,18 @@ pub fn train<B: AutodiffBackend>(
         }
     }
     Ok(model)
+}
+
+/// The error for a non-finite loss or gradient at `step`, naming every loss term and the
+/// checkpoint that is kept (nothing of the failed step is applied or written).
+fn non_finite(run: &RunDir, step: usize, what: String, values: &[(String, f64)]) -> TrainError {
+    let terms = values.iter().map(|(n, v)| format!("{n} = {v}")).collect::<Vec<_>>().join(", ");
+    let kept = match latest_checkpoint(run) {
+        Ok(Some((_, dir))) => format!("the last good checkpoint {} is kept", dir.display()),
+        Ok(None) => "no checkpoint had been written yet".into(),
+        Err(e) => format!("checkpoints unreadable: {e}"),
+    };
+    TrainError::NonFinite { step, what, terms, kept }
 }
 
 trait ToF32Lossy {
@@ -353,11 +381,9 @@ fn save_checkpoint<B: AutodiffBackend, O: Optimizer<System<B>, B>>(
 ) -> Result<(), TrainError> {
     let root = run.checkpoints();
     std::fs::create_dir_all(&root).map_err(|e| TrainError::io(&root, e))?;
+    remove_leftovers(&root)?;
     let name = format!("step-{step:06}");
     let tmp = root.join(format!(".tmp-{name}"));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
-    }
     std::fs::create_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
     let ck =
         |e: burn::record::RecorderError| TrainError::Checkpoint { path: tmp.clone(), detail: e.to_string() };
@@ -369,7 +395,9 @@ fn save_checkpoint<B: AutodiffBackend, O: Optimizer<System<B>, B>>(
     )?;
     let dest = root.join(&name);
     if dest.exists() {
-        std::fs::remove_dir_all(&dest).map_err(|e| TrainError::io(&dest, e))?;
+        // Moved aside first: a crash while deleting never leaves a partial `step-*`.
+        let old = root.join(format!(".del-{name}"));
+        std::fs::rename(&dest, &old).map_err(|e| TrainError::io(&dest, e))?;
     }
     std::fs::rename(&tmp, &dest).map_err(|e| TrainError::io(&dest, e))?;
     // Keep the two newest.
@@ -382,8 +410,20 @@ fn save_checkpoint<B: AutodiffBackend, O: Optimizer<System<B>, B>>(
         })
         .collect();
     steps.sort();
-    for (_, old) in steps.iter().rev().skip(2) {
-        std::fs::remove_dir_all(old).map_err(|e| TrainError::io(old, e))?;
+    for (s, old) in steps.iter().rev().skip(2) {
+        let aside = root.join(format!(".del-step-{s:06}"));
+        std::fs::rename(old, &aside).map_err(|e| TrainError::io(old, e))?;
+    }
+    remove_leftovers(&root)
+}
+
+/// Deletes what earlier saves (or a killed process) left under temporary names in `root`.
+fn remove_leftovers(root: &Path) -> Result<(), TrainError> {
+    for entry in std::fs::read_dir(root).map_err(|e| TrainError::io(root, e))?.filter_map(Result::ok) {
+        let n = entry.file_name().to_string_lossy().into_owned();
+        if n.starts_with(".del-") || n.starts_with(".tmp-") {
+            std::fs::remove_dir_all(entry.path()).map_err(|e| TrainError::io(&entry.path(), e))?;
+        }
     }
     Ok(())
 }
