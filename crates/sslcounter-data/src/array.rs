@@ -46,6 +46,15 @@ impl Map2 {
     pub fn sum(&self) -> f64 {
         self.data.iter().map(|&v| v as f64).sum()
     }
+
+    /// The map resampled bilinearly to `[height, width]` (pixel-centre convention, edges
+    /// clamped); a copy when the size already matches, zeros when the map is empty.
+    pub fn resampled(&self, height: usize, width: usize) -> Map2 {
+        if self.data.is_empty() || self.data.len() != self.height * self.width {
+            return Map2::zeros(height, width);
+        }
+        crate::loaders::resample(self, height, width)
+    }
 }
 
 /// A single-channel `f32` volume, row-major `[Z, Y, X]` (the 3D density over the scene box).

@@ -49,7 +49,7 @@ pub enum DataError {
     },
     /// The manifest was written by an unknown version of the format.
     #[error(
-        "{}: format_version: unknown format version {found} (this build reads version {supported})",
+        "{}: format_version: unknown format version {found} (this build reads versions 1 to {supported})",
         path.display()
     )]
     UnknownFormatVersion {

@@ -1,4 +1,5 @@
-//! The on-disk dataset format (version 1): a JSON manifest, PNG images and `.npy` maps.
+//! The on-disk dataset format (version 2; version 1 still reads): a JSON manifest, PNG images
+//! and `.npy` maps, and optional prior sets beside them ([`crate::prior`]).
 //!
 //! The layout, the manifest's fields and what is validated on read are documented in the crate
 //! docs ([`crate`], section "On-disk format").
@@ -14,10 +15,14 @@ use crate::array::{InstanceMask, Map2, RgbImage};
 use crate::density::DensitySpec;
 use crate::error::DataError;
 use crate::npy;
+use crate::prior::{DepthPriorKind, PriorSet};
 use crate::sample::{Dataset, Frame, HeadObservation, LabeledFrame, Labels, Split, Splits, View, ViewLabels};
 
-/// The format version this build writes and reads.
-pub const FORMAT_VERSION: u64 = 1;
+/// The format version this build writes (it also reads version 1, whose manifests have no
+/// `depth_prior_kind`: their priors are relative disparity).
+pub const FORMAT_VERSION: u64 = 2;
+/// The oldest format version this build reads.
+pub const OLDEST_FORMAT_VERSION: u64 = 1;
 /// The manifest's file name inside a dataset directory.
 pub const MANIFEST: &str = "manifest.json";
 
@@ -181,6 +186,13 @@ pub struct Manifest {
     pub scenes: Vec<SceneRecord>,
     /// Splits.
     pub splits: SplitsRecord,
+    /// What the views' `depth_prior` files mean (absent in version 1: relative disparity).
+    #[serde(default)]
+    pub depth_prior_kind: DepthPriorKind,
+    /// A prior set (a directory relative to the dataset holding `prior.json`, see
+    /// [`crate::prior`]) whose files replace the views' `depth_prior`; its own kind applies.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prior_set: Option<String>,
     /// Frames.
     pub frames: Vec<FrameRecord>,
 }
@@ -204,7 +216,7 @@ pub fn camera_sees_box(camera: &Camera, scene_box: &Aabb) -> bool {
 }
 
 /// Makes a string safe as one path component.
-fn safe_component(s: &str) -> String {
+pub(crate) fn safe_component(s: &str) -> String {
     s.chars()
         .map(|c| if c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.') { c } else { '_' })
         .collect()
@@ -253,10 +265,17 @@ impl DatasetWriter {
                 density,
                 scenes: Vec::new(),
                 splits: SplitsRecord::default(),
+                depth_prior_kind: DepthPriorKind::default(),
+                prior_set: None,
                 frames: Vec::new(),
             },
             scene_index: BTreeMap::new(),
         })
+    }
+
+    /// Declares what the views' depth priors mean (default: relative disparity).
+    pub fn set_depth_prior_kind(&mut self, kind: DepthPriorKind) {
+        self.manifest.depth_prior_kind = kind;
     }
 
     /// Registers the frame's scene and cameras, checking consistency with earlier frames.
@@ -414,6 +433,7 @@ pub fn write_dataset(dataset: &Dataset, dir: &Path) -> Result<PathBuf, DataError
         }
     }
     let mut writer = DatasetWriter::create(dir, &dataset.name, &dataset.source, dataset.density)?;
+    writer.set_depth_prior_kind(dataset.depth_prior);
     for (i, sample) in dataset.samples.iter().enumerate() {
         let split = split_of[i].ok_or_else(|| DataError::config(format!("sample {i}"), "is in no split"))?;
         writer.add(sample, split)?;
@@ -452,6 +472,18 @@ pub struct DatasetReader {
     /// Per scene: box and cameras by id.
     scenes: BTreeMap<String, (Aabb, BTreeMap<String, Camera>)>,
     splits: Splits,
+    priors: PriorSource,
+}
+
+/// Where a reader takes the views' depth priors from.
+#[derive(Debug, Clone)]
+enum PriorSource {
+    /// The manifest's per-view `depth_prior` files.
+    Inline,
+    /// A prior set.
+    Set(PriorSet),
+    /// Nowhere: views load without priors.
+    Skip,
 }
 
 fn parse_manifest(path: &Path) -> Result<Manifest, DataError> {
@@ -483,7 +515,7 @@ fn parse_manifest_text(text: &str, path: &Path) -> Result<Manifest, DataError> {
     match value.get("format_version") {
         None => return Err(DataError::invalid(path, "format_version", "missing")),
         Some(v) => match v.as_u64() {
-            Some(FORMAT_VERSION) => {}
+            Some(OLDEST_FORMAT_VERSION..=FORMAT_VERSION) => {}
             Some(found) => {
                 return Err(DataError::UnknownFormatVersion {
                     path: path.to_path_buf(),
@@ -607,7 +639,53 @@ impl DatasetReader {
                 out.push(i);
             }
         }
-        Ok(Self { dir: dir.to_path_buf(), manifest_path, manifest, scenes, splits })
+        let priors = match &manifest.prior_set {
+            None => PriorSource::Inline,
+            Some(rel) => PriorSource::Set(PriorSet::open(&dir.join(rel)).map_err(|e| {
+                DataError::invalid(mp, "prior_set", format!("cannot open prior set '{rel}': {e}"))
+            })?),
+        };
+        Ok(Self { dir: dir.to_path_buf(), manifest_path, manifest, scenes, splits, priors })
+    }
+
+    /// Takes the views' priors from `set` instead of the manifest's files (or active prior set).
+    pub fn with_prior_set(mut self, set: PriorSet) -> Self {
+        self.priors = PriorSource::Set(set);
+        self
+    }
+
+    /// Loads views without any prior (e.g. to compute new ones).
+    pub fn without_priors(mut self) -> Self {
+        self.priors = PriorSource::Skip;
+        self
+    }
+
+    /// What the loaded priors mean: the prior set's kind, else the manifest's
+    /// `depth_prior_kind`.
+    pub fn depth_prior_kind(&self) -> DepthPriorKind {
+        match &self.priors {
+            PriorSource::Set(s) => s.kind(),
+            PriorSource::Inline | PriorSource::Skip => self.manifest.depth_prior_kind,
+        }
+    }
+
+    /// The dataset directory.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Reads every frame into memory, validating everything (see the crate docs).
+    pub fn read_all(&self) -> Result<Dataset, DataError> {
+        let samples = (0..self.len()).map(|i| self.load(i)).collect::<Result<Vec<_>, _>>()?;
+        let m = &self.manifest;
+        Ok(Dataset {
+            name: m.name.clone(),
+            source: m.source.clone(),
+            density: m.density,
+            depth_prior: self.depth_prior_kind(),
+            samples,
+            splits: self.splits.clone(),
+        })
     }
 
     /// The manifest.
@@ -671,9 +749,14 @@ impl DatasetReader {
                 Some(spec.image_map_shape(w, h)),
             )?;
             let hw = [h as usize, w as usize];
-            let depth_prior = match &v.depth_prior {
-                Some(p) => Some(read_prior(&self.dir.join(p), &format!("{vf}.depth_prior"), hw)?),
-                None => None,
+            let depth_prior = match (&self.priors, &v.depth_prior) {
+                (PriorSource::Inline, Some(p)) => {
+                    Some(read_prior(&self.dir.join(p), &format!("{vf}.depth_prior"), hw)?)
+                }
+                (PriorSource::Set(set), _) => {
+                    Some(set.read(&f.id, vi, &v.camera, (w, h), &format!("{vf} prior (prior set)"))?)
+                }
+                _ => None,
             };
             let depth = match &v.depth {
                 Some(p) => Some(npy::read_map2(&self.dir.join(p), &format!("{vf}.depth"), Some(hw))?),
@@ -746,17 +829,26 @@ impl DatasetReader {
 }
 
 /// Reads a whole dataset directory into memory, validating everything (see the module docs).
+/// Priors come from the manifest's active prior set when it names one.
 pub fn read_dataset(dir: &Path) -> Result<Dataset, DataError> {
-    let reader = DatasetReader::open(dir)?;
-    let samples = (0..reader.len()).map(|i| reader.load(i)).collect::<Result<Vec<_>, _>>()?;
-    let m = reader.manifest();
-    Ok(Dataset {
-        name: m.name.clone(),
-        source: m.source.clone(),
-        density: m.density,
-        samples,
-        splits: reader.splits.clone(),
-    })
+    DatasetReader::open(dir)?.read_all()
+}
+
+/// Makes the prior set at `dir/relative` the dataset's active one (the manifest's `prior_set`,
+/// which [`read_dataset`] and `sslcounter train --data` then use), after checking that it opens;
+/// the manifest is rewritten at the current format version, through a temporary file.
+pub fn activate_prior_set(dir: &Path, relative: &str) -> Result<PathBuf, DataError> {
+    let path = dir.join(MANIFEST);
+    let mut manifest = parse_manifest(&path)?;
+    PriorSet::open(&dir.join(relative))?;
+    manifest.prior_set = Some(relative.replace('\\', "/"));
+    manifest.format_version = FORMAT_VERSION;
+    let text = serde_json::to_string_pretty(&manifest)
+        .map_err(|e| DataError::Json { path: path.clone(), source: e })?;
+    let tmp = dir.join(format!(".{MANIFEST}.tmp"));
+    std::fs::write(&tmp, text).map_err(|e| DataError::io(&tmp, e))?;
+    std::fs::rename(&tmp, &path).map_err(|e| DataError::io(&path, e))?;
+    Ok(path)
 }
 
 /// Decodes an image file (format guessed from its content), mapping decoder failures (corrupt
@@ -829,20 +921,9 @@ pub fn read_prior(path: &Path, field: &str, hw: [usize; 2]) -> Result<Map2, Data
     if !is_png {
         return npy::read_map2(path, field, Some(hw));
     }
-    let img = decode_image(path, field)?;
-    let (w, h) = (img.width(), img.height());
-    if [h as usize, w as usize] != hw {
-        return Err(DataError::WrongImageSize {
-            path: path.to_path_buf(),
-            field: field.to_string(),
-            expected_width: hw[1] as u32,
-            expected_height: hw[0] as u32,
-            found_width: w,
-            found_height: h,
-        });
-    }
-    let data = img.to_luma16().into_raw().into_iter().map(|v| v as f32 / 65535.0).collect();
-    Ok(Map2 { height: hw[0], width: hw[1], data })
+    let mut map = crate::prior::read_grey16(path, field, hw, false)?;
+    map.data.iter_mut().for_each(|v| *v /= 65535.0);
+    Ok(map)
 }
 
 #[cfg(test)]
@@ -1016,6 +1097,60 @@ mod tests {
         assert!(err.to_string().contains("scene_count"), "{err}");
         std::fs::remove_file(dir.path().join(MANIFEST)).unwrap();
         assert!(matches!(read_dataset(dir.path()).unwrap_err(), DataError::MissingFile { .. }));
+    }
+
+    #[test]
+    fn version_1_manifests_read_as_relative_disparity_and_kinds_round_trip() {
+        let (dir, d) = written();
+        edit_manifest(dir.path(), |v| {
+            v["format_version"] = 1.into();
+            v.as_object_mut().unwrap().remove("depth_prior_kind");
+        });
+        let back = read_dataset(dir.path()).unwrap();
+        assert_eq!(back.depth_prior, DepthPriorKind::RelativeDisparity);
+        assert_eq!(back.samples[0].frame().views[0].depth_prior, d.samples[0].frame().views[0].depth_prior);
+        let metric = crate::prior::with_geometric_priors(&d).unwrap();
+        let dir2 = tempfile::tempdir().unwrap();
+        write_dataset(&metric, dir2.path()).unwrap();
+        let text = std::fs::read_to_string(dir2.path().join(MANIFEST)).unwrap();
+        assert!(text.contains("\"format_version\": 2") && text.contains("\"metric_depth\""), "{text}");
+        assert_eq!(read_dataset(dir2.path()).unwrap().depth_prior, DepthPriorKind::MetricDepth);
+    }
+
+    #[test]
+    fn an_active_prior_set_replaces_the_inline_priors() {
+        use crate::prior::{PriorSetManifest, PriorSetWriter};
+        let (dir, d) = written();
+        let set_dir = dir.path().join("priors/geometric");
+        let w = PriorSetWriter::create(&set_dir, PriorSetManifest::npy(DepthPriorKind::MetricDepth, "t"))
+            .unwrap();
+        let geo = crate::prior::with_geometric_priors(&d).unwrap();
+        for s in &geo.samples {
+            for (i, v) in s.frame().views.iter().enumerate() {
+                w.write(&s.frame().id, i, &v.camera_id, v.depth_prior.as_ref().unwrap()).unwrap();
+            }
+        }
+        w.finish().unwrap();
+        // A missing set is refused by name.
+        let err = activate_prior_set(dir.path(), "priors/nothing").unwrap_err();
+        assert!(matches!(err, DataError::MissingFile { .. }), "{err}");
+        activate_prior_set(dir.path(), "priors/geometric").unwrap();
+        let back = read_dataset(dir.path()).unwrap();
+        assert_eq!(back.depth_prior, DepthPriorKind::MetricDepth);
+        assert_eq!(back.samples[2].frame().views[1].depth_prior, geo.samples[2].frame().views[1].depth_prior);
+        let bare = DatasetReader::open(dir.path()).unwrap().without_priors().read_all().unwrap();
+        assert!(bare.samples.iter().all(|s| s.frame().views.iter().all(|v| v.depth_prior.is_none())));
+        // A prior file that goes missing afterwards is named with the manifest field.
+        let gone = set_dir.join(crate::prior::prior_file(
+            &d.samples[0].frame().id,
+            0,
+            &d.samples[0].frame().views[0].camera_id,
+            crate::prior::PriorEncoding::Npy,
+        ));
+        std::fs::remove_file(&gone).unwrap();
+        let err = read_dataset(dir.path()).unwrap_err();
+        assert!(matches!(err, DataError::MissingFile { .. }), "{err}");
+        assert!(err.to_string().contains("frames[0].views[0] prior"), "{err}");
     }
 
     #[test]

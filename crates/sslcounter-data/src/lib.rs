@@ -18,6 +18,9 @@
 //! - [`format`](mod@format): [`write_dataset`] / [`read_dataset`] (and the streaming [`DatasetWriter`],
 //!   [`DatasetReader`]) for the on-disk format below; [`npy`] is a strict `.npy` reader/writer.
 //! - [`loaders`]: CityStreet, PETS2009 and CVCS in their released layouts.
+//! - [`prior`]: what a depth prior means ([`DepthPriorKind`], declared per dataset), prior sets
+//!   beside a dataset ([`PriorSet`], [`PriorSetWriter`]) and the geometric prior from the
+//!   calibration alone ([`geometric_prior`], [`with_geometric_priors`]).
 //!
 //! # Counts
 //! - **View count** (camera-view metrics): heads whose centre projects inside that view's image
@@ -26,11 +29,14 @@
 //!   `cvcs` preset) only those also visible in at least one of the item's sampled views. The
 //!   ground-plane map and the 3D volume sum to it.
 //!
-//! # On-disk format (version 1)
+//! # On-disk format (version 2)
+//! Version 2 adds the depth prior's declared kind and prior sets; version 1 manifests still
+//! read (their priors are relative disparity).
 //! ## Layout
 //! ```text
 //! DIR/
 //!   manifest.json
+//!   priors/<set name>/                   optional prior sets (see "Prior sets" below)
 //!   frames/<frame id>/
 //!     ground_density.npy                 float32 [ny, nx]
 //!     volume_density.npy                 float32 [Z, Y, X]
@@ -47,9 +53,11 @@
 //! ## Manifest
 //! ```json
 //! {
-//!   "format_version": 1,
+//!   "format_version": 2,
 //!   "name": "synthetic-pets-tiny",
 //!   "source": "free text",
+//!   "depth_prior_kind": "relative_disparity" | "relative_depth" | "metric_depth",
+//!   "prior_set": "priors/<set name>",    (optional: the active prior set)
 //!   "density": { "image_stride": 4, "image_sigma_cells": 1.0, "ground_cell_m": 1.0,
 //!                "ground_sigma_cells": 1.0, "volume_cells": [20, 16, 4], "volume_sigma_cells": 1.0 },
 //!   "scenes": [{
@@ -90,6 +98,41 @@
 //! count (heads with `in_image`); `scene_count` is the number of heads the scene-level metrics
 //! count; the density maps are built as [`crate::density`] describes and should sum to those.
 //!
+//! `depth_prior_kind` declares what the views' `depth_prior` files mean (absent, as in
+//! version 1: `relative_disparity`); the training depth loss is chosen from it (metric depth:
+//! MSE; relative depth: scale-and-shift-invariant MSE in depth space; relative disparity: the
+//! same in disparity space). A value that is not finite and positive means "no prior" at that
+//! pixel.
+//!
+//! ## Prior sets
+//! Priors a user computes (a monocular network, `sslcounter depth-prior`, or a geometric prior
+//! from the calibration) live beside the dataset, one file per view per frame, with a small
+//! manifest ([`prior`]):
+//! ```text
+//! DIR/priors/<set name>/
+//!   prior.json
+//!   <frame id>/<view index, 2 digits>-<camera id>.npy   float32 [h, w]
+//!                                           or  .png    16-bit grey [h, w]
+//! ```
+//! ```json
+//! {
+//!   "prior_format_version": 1,
+//!   "kind": "relative_disparity",
+//!   "encoding": "npy" | "png16",
+//!   "scale": 1.0,
+//!   "resolution": "image" | { "fixed": { "width": 518, "height": 392 } },
+//!   "source": "free text"
+//! }
+//! ```
+//! A value is the stored number (the float, or the PNG's integer 0 ..= 65535) times `scale`
+//! (metres per unit for metric depth). With `"resolution": "image"` each file has its view's
+//! image size; with a fixed resolution every file has that size and is resampled bilinearly to
+//! the image on read. Frame and camera ids are made path-safe as in the layout above
+//! ([`prior::prior_file`]). The manifest's `prior_set` names the active set; its files then
+//! replace the views' `depth_prior` and its `kind` applies ([`format::activate_prior_set`],
+//! [`DatasetReader::with_prior_set`], [`PriorSet::apply`] for an in-memory dataset). A missing
+//! or mis-sized file, or one holding NaN or infinity, is an error naming the file and the view.
+//!
 //! ## Validation on read
 //! [`read_dataset`] fails with an error that names the file and the field for: an unknown
 //! `format_version`, malformed JSON or a missing field, a referenced file that does not exist,
@@ -106,6 +149,7 @@ pub mod format;
 pub mod fuzzing;
 pub mod loaders;
 pub mod npy;
+pub mod prior;
 pub mod sample;
 pub mod synth;
 
@@ -113,9 +157,14 @@ pub use array::{InstanceMask, Map2, RgbImage, Volume3};
 pub use density::DensitySpec;
 pub use error::DataError;
 pub use format::{
-    read_dataset, write_dataset, write_synthetic, DatasetReader, DatasetWriter, FORMAT_VERSION,
+    activate_prior_set, read_dataset, write_dataset, write_synthetic, DatasetReader, DatasetWriter,
+    FORMAT_VERSION,
 };
 pub use loaders::{load_citystreet, load_cvcs, load_pets, LoadOptions};
+pub use prior::{
+    geometric_prior, with_geometric_priors, DepthPriorKind, PriorEncoding, PriorResolution, PriorSet,
+    PriorSetManifest, PriorSetWriter,
+};
 pub use sample::{
     Dataset, Frame, HeadObservation, LabeledFrame, Labels, Split, Splits, TrainingSet, UnlabeledFrame, View,
     ViewLabels,

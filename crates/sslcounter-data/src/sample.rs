@@ -23,6 +23,7 @@ use sslcounter_geometry::{Aabb, Camera};
 use crate::array::{InstanceMask, Map2, RgbImage, Volume3};
 use crate::density::DensitySpec;
 use crate::error::DataError;
+use crate::prior::DepthPriorKind;
 
 /// One camera's input at one time instant.
 #[derive(Debug, Clone)]
@@ -33,8 +34,9 @@ pub struct View {
     pub camera: Camera,
     /// The RGB image, `[H, W, 3]`.
     pub image: RgbImage,
-    /// A monocular relative-disparity prior `[H, W]` (Depth Anything-like: unknown per-image
-    /// scale and shift, larger is nearer), when available.
+    /// A depth prior `[H, W]`, when available; what its values mean is the dataset's
+    /// [`Dataset::depth_prior`] (relative disparity, Depth Anything-like, unless declared
+    /// otherwise). Values that are not finite and positive mean "no prior here".
     pub depth_prior: Option<Map2>,
 }
 
@@ -195,6 +197,8 @@ pub struct Dataset {
     pub source: String,
     /// How the density maps of the labels were built.
     pub density: DensitySpec,
+    /// What the views' depth priors mean; the training depth loss is chosen from it.
+    pub depth_prior: DepthPriorKind,
     /// All frames with their labels.
     pub samples: Vec<LabeledFrame>,
     /// Which samples belong to which split.
@@ -362,6 +366,7 @@ pub(crate) mod tests {
                 volume_cells: [4, 4, 2],
                 volume_sigma_cells: 1.0,
             },
+            depth_prior: DepthPriorKind::RelativeDisparity,
             samples: (0..n).map(|i| dummy_sample(&format!("f{i}"))).collect(),
             splits: Splits { train: (0..n - 2).collect(), val: vec![n - 2], test: vec![n - 1] },
         }

@@ -161,6 +161,7 @@ pub fn load_citystreet(root: &Path, options: &LoadOptions) -> Result<Dataset, Da
         name: "citystreet".into(),
         source: format!("CityStreet layout at {}", root.display()),
         density: options.density,
+        depth_prior: options.prior_kind,
         samples,
         splits,
     })

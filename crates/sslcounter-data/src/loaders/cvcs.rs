@@ -270,6 +270,7 @@ pub fn load_cvcs(root: &Path, options: &LoadOptions) -> Result<Dataset, DataErro
         name: "cvcs".into(),
         source: format!("CVCS layout at {}", root.display()),
         density: options.density,
+        depth_prior: options.prior_kind,
         samples,
         splits,
     })

@@ -56,6 +56,8 @@ pub struct LoadOptions {
     pub merge_radius_m: f64,
     /// Directory of precomputed depth priors (layout per loader); `None` loads no priors.
     pub prior_dir: Option<PathBuf>,
+    /// What the priors in `prior_dir` mean (default: relative disparity, Depth Anything's output).
+    pub prior_kind: crate::prior::DepthPriorKind,
     /// The scene box; `None` derives it from the annotations.
     pub scene_box: Option<Aabb>,
     /// Margin added around the annotated heads when deriving the scene box, metres.
@@ -86,6 +88,7 @@ impl Default for LoadOptions {
             head_height_m: 1.75,
             merge_radius_m: 0.8,
             prior_dir: None,
+            prior_kind: crate::prior::DepthPriorKind::RelativeDisparity,
             scene_box: None,
             box_margin_m: 1.0,
             val_count: 0,

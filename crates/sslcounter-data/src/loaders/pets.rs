@@ -196,6 +196,7 @@ pub fn load_pets_views(root: &Path, views: &[&str], options: &LoadOptions) -> Re
         name: "pets2009".into(),
         source: format!("PETS2009 layout at {}", root.display()),
         density: options.density,
+        depth_prior: options.prior_kind,
         samples,
         splits,
     })

@@ -799,6 +799,7 @@ pub fn generate(config: &SynthConfig) -> Result<Dataset, DataError> {
         name: config.dataset_name(),
         source: g.source(),
         density: config.density,
+        depth_prior: crate::prior::DepthPriorKind::RelativeDisparity,
         samples,
         splits: g.splits(),
     })
