@@ -1,19 +1,47 @@
 //! The training configuration: one serialisable tree, saved once per run.
 
 use serde::{Deserialize, Serialize};
+use sslcounter_data::DepthPriorKind;
 
 use crate::error::TrainError;
 
-/// How the depth term compares rendered depth with the prior. Chosen from the prior's kind,
-/// never guessed: a relative (affine-invariant) prior must be compared up to scale and shift.
+/// How the depth term compares rendered depth with the prior. Chosen from the dataset's
+/// declared prior kind ([`DepthLoss::for_prior`]), never guessed: a relative (affine-invariant)
+/// prior must be compared up to scale and shift, in the space it is affine in.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum DepthLoss {
     /// The prior is relative disparity (Depth Anything, the synthetic generator): align
     /// `1 / Z_r` to it per view with a closed-form scale and shift, then MSE.
     SsiDisparity,
+    /// The prior is relative depth: align `Z_r` to it per view with a closed-form scale and
+    /// shift, then MSE.
+    SsiDepth,
     /// The prior is metric depth: plain MSE between `Z_r` and it, as the paper writes it.
     MetricMse,
+}
+
+impl DepthLoss {
+    /// The loss that matches a prior kind: metric depth -> [`DepthLoss::MetricMse`], relative
+    /// depth -> [`DepthLoss::SsiDepth`], relative disparity -> [`DepthLoss::SsiDisparity`].
+    pub fn for_prior(kind: DepthPriorKind) -> Self {
+        match kind {
+            DepthPriorKind::MetricDepth => DepthLoss::MetricMse,
+            DepthPriorKind::RelativeDepth => DepthLoss::SsiDepth,
+            DepthPriorKind::RelativeDisparity => DepthLoss::SsiDisparity,
+        }
+    }
+
+    /// Whether this loss can compare rendered depth with a prior of `kind`: the scale-and-shift
+    /// invariant forms need the prior affine in their space (a metric depth prior is affine in
+    /// depth, so [`DepthLoss::SsiDepth`] fits it too); plain MSE needs a metric prior.
+    pub fn fits(self, kind: DepthPriorKind) -> bool {
+        match self {
+            DepthLoss::MetricMse => kind == DepthPriorKind::MetricDepth,
+            DepthLoss::SsiDepth => kind != DepthPriorKind::RelativeDisparity,
+            DepthLoss::SsiDisparity => kind == DepthPriorKind::RelativeDisparity,
+        }
+    }
 }
 
 /// Weights of every loss term (0 turns a term off).
@@ -73,8 +101,11 @@ pub struct TrainConfig {
     pub ssl_on_val: bool,
     /// Loss weights.
     pub weights: LossWeights,
-    /// How the depth term compares depth with the prior.
-    pub depth_loss: DepthLoss,
+    /// How the depth term compares depth with the prior: absent (the default) follows the
+    /// dataset's declared prior kind ([`DepthLoss::for_prior`]); an explicit value overrides it
+    /// and must fit the kind ([`TrainConfig::depth_loss_for`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub depth_loss: Option<DepthLoss>,
     /// Ground-truth density maps and volumes are multiplied by this for training; predictions
     /// are divided by it before counting.
     pub density_scale: f64,
@@ -105,7 +136,7 @@ impl TrainConfig {
             ssl_on_train: true,
             ssl_on_val: false,
             weights: LossWeights::default(),
-            depth_loss: DepthLoss::SsiDisparity,
+            depth_loss: None,
             density_scale: 100.0,
             rays_per_view: 64,
             samples_per_ray: 16,
@@ -186,6 +217,29 @@ impl TrainConfig {
         Ok(())
     }
 
+    /// The depth loss for a dataset whose priors are of `kind`: the explicit `depth_loss` when
+    /// set (refused when it does not fit the kind), else [`DepthLoss::for_prior`].
+    pub fn depth_loss_for(&self, kind: DepthPriorKind) -> Result<DepthLoss, TrainError> {
+        match self.depth_loss {
+            None => Ok(DepthLoss::for_prior(kind)),
+            Some(loss) if loss.fits(kind) => Ok(loss),
+            Some(loss) => Err(TrainError::config(
+                "depth_loss",
+                format!(
+                    "{} does not fit the dataset's {kind} priors (use {} or leave depth_loss out)",
+                    serde_json::to_string(&loss).unwrap_or_default(),
+                    serde_json::to_string(&DepthLoss::for_prior(kind)).unwrap_or_default()
+                ),
+            )),
+        }
+    }
+
+    /// The same config with `depth_loss` resolved against a prior kind (what the training steps
+    /// use; the run keeps the config as given, so its hash does not change).
+    pub fn resolved_for(&self, kind: DepthPriorKind) -> Result<Self, TrainError> {
+        Ok(Self { depth_loss: Some(self.depth_loss_for(kind)?), ..self.clone() })
+    }
+
     /// Whether any self-supervised term can run.
     pub fn any_ssl(&self) -> bool {
         (self.ssl_on_train || self.ssl_on_val)
@@ -233,6 +287,25 @@ mod tests {
         json["learnig_rate"] = serde_json::json!(1.0);
         let err = serde_json::from_value::<TrainConfig>(json).unwrap_err().to_string();
         assert!(err.contains("unknown field `learnig_rate`"), "{err}");
+    }
+
+    #[test]
+    fn the_depth_loss_follows_the_prior_kind_unless_overridden() {
+        let c = TrainConfig::tiny();
+        assert_eq!(c.depth_loss_for(DepthPriorKind::MetricDepth).unwrap(), DepthLoss::MetricMse);
+        assert_eq!(c.depth_loss_for(DepthPriorKind::RelativeDepth).unwrap(), DepthLoss::SsiDepth);
+        assert_eq!(c.depth_loss_for(DepthPriorKind::RelativeDisparity).unwrap(), DepthLoss::SsiDisparity);
+        let ssi_depth = TrainConfig { depth_loss: Some(DepthLoss::SsiDepth), ..TrainConfig::tiny() };
+        assert_eq!(ssi_depth.depth_loss_for(DepthPriorKind::MetricDepth).unwrap(), DepthLoss::SsiDepth);
+        let metric = TrainConfig { depth_loss: Some(DepthLoss::MetricMse), ..TrainConfig::tiny() };
+        let err = metric.depth_loss_for(DepthPriorKind::RelativeDisparity).unwrap_err().to_string();
+        assert!(err.contains("depth_loss") && err.contains("relative_disparity"), "{err}");
+        // Configs written before the kind existed name the loss explicitly and still parse.
+        let mut old = serde_json::to_value(TrainConfig::tiny()).unwrap();
+        assert!(old.get("depth_loss").is_none());
+        old["depth_loss"] = serde_json::json!("ssi_disparity");
+        let parsed: TrainConfig = serde_json::from_value(old).unwrap();
+        assert_eq!(parsed.depth_loss, Some(DepthLoss::SsiDisparity));
     }
 
     #[test]

@@ -38,7 +38,9 @@ pub struct StepKind {
 }
 
 /// Runs the model on `frame` and computes the loss terms `kind` asks for. `labels` must be
-/// given when `kind.supervised` is set; unlabeled frames never pass their labels here.
+/// given when `kind.supervised` is set; unlabeled frames never pass their labels here. The depth
+/// term needs `config.depth_loss` resolved against the dataset's prior kind
+/// ([`TrainConfig::resolved_for`]); it is an error otherwise.
 pub fn frame_losses<B: Backend>(
     system: &System<B>,
     config: &TrainConfig,
@@ -126,8 +128,13 @@ pub fn frame_losses<B: Backend>(
                 .push(("ssl_colour", masked_mse(comp.colour.clone(), rays.rgb.clone(), mask) * w.ssl_colour));
         }
         if w.ssl_depth > 0.0 {
-            let depth_term =
-                per_view_depth_loss(config.depth_loss, comp.depth.clone(), &rays, config.rays_per_view);
+            let depth_loss = config.depth_loss.ok_or_else(|| {
+                TrainError::config(
+                    "depth_loss",
+                    "not resolved against the dataset's prior kind (TrainConfig::resolved_for)",
+                )
+            })?;
+            let depth_term = per_view_depth_loss(depth_loss, comp.depth.clone(), &rays, config.rays_per_view);
             terms.push(("ssl_depth", depth_term * w.ssl_depth));
         }
         if w.ssl_density > 0.0 {
@@ -160,6 +167,7 @@ fn per_view_depth_loss<B: Backend>(
         let m = rays.prior_mask.clone().narrow(0, v * per_view, per_view);
         let term = match kind {
             DepthLoss::SsiDisparity => ssi_mse(d.clamp_min(1e-3).recip(), y, m),
+            DepthLoss::SsiDepth => ssi_mse(d, y, m),
             DepthLoss::MetricMse => masked_mse(d, y, m),
         };
         total = Some(match total {

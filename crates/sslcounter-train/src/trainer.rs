@@ -242,6 +242,8 @@ pub fn train<B: AutodiffBackend>(
     config.validate()?;
     let set = dataset.training_set(config.labeled_fraction, config.seed)?;
     let pool = build_pool(&set, config);
+    // The depth term's form follows the dataset's declared prior kind (or the config's override).
+    let step_config = config.resolved_for(dataset.depth_prior)?;
     if pool.is_empty() {
         return Err(TrainError::config("labeled_fraction", "no training frame is available"));
     }
@@ -320,7 +322,7 @@ pub fn train<B: AutodiffBackend>(
             ),
         };
         let grid = frame_grid(dataset, frame)?;
-        let losses = frame_losses(&model, config, frame, labels, &grid, kind, device)?;
+        let losses = frame_losses(&model, &step_config, frame, labels, &grid, kind, device)?;
         let Some(total) = losses.total() else { continue };
         let values: Vec<(String, f64)> = losses
             .terms
