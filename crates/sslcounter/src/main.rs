@@ -4,6 +4,7 @@
 //! concrete burn backend, chosen at run time with `--backend`.
 
 mod backend;
+mod depth_prior;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -41,6 +42,9 @@ enum Command {
     /// and SSL on, train the supervised-only baseline, and compare both with the constant
     /// baseline on the test split.
     Demo(DemoArgs),
+    /// Write depth priors for a dataset directory, from a monocular depth network in an ONNX
+    /// file (run on the CPU) or from the calibration alone (--geometric).
+    DepthPrior(depth_prior::DepthPriorArgs),
     /// List the backends compiled into this binary.
     Backends,
 }
@@ -206,6 +210,7 @@ fn run(cli: Cli) -> Result<()> {
             let backend = a.backend;
             dispatch(backend, DemoJob { args: a })
         }
+        Command::DepthPrior(a) => depth_prior::run(a),
         Command::Backends => {
             for b in BackendChoice::compiled() {
                 println!("{}", b.name());
