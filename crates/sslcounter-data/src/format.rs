@@ -538,10 +538,21 @@ fn parse_manifest_text(text: &str, path: &Path) -> Result<Manifest, DataError> {
 impl DatasetReader {
     /// Opens `dir/manifest.json`, validating the format version, density spec, scene boxes,
     /// cameras (each must see part of its scene box), frame references and splits.
+    /// Views load with the manifest's active prior set when it names one (an error when that
+    /// set does not open), else with their `depth_prior` files.
     pub fn open(dir: &Path) -> Result<Self, DataError> {
         let manifest_path = dir.join(MANIFEST);
         let manifest = parse_manifest(&manifest_path)?;
-        Self::validated(dir, manifest_path, manifest)
+        Self::validated(dir, manifest_path, manifest)?.with_active_priors()
+    }
+
+    /// Opens and validates `dir/manifest.json` as [`DatasetReader::open`] does, but loads views
+    /// without any prior and leaves the manifest's prior set alone: for computing new priors,
+    /// even when the active set is missing or broken.
+    pub fn open_without_priors(dir: &Path) -> Result<Self, DataError> {
+        let manifest_path = dir.join(MANIFEST);
+        let manifest = parse_manifest(&manifest_path)?;
+        Ok(Self::validated(dir, manifest_path, manifest)?.without_priors())
     }
 
     /// Validates a manifest given as text, as [`DatasetReader::open`] does for
@@ -549,7 +560,7 @@ impl DatasetReader {
     pub fn from_manifest_text(dir: &Path, text: &str) -> Result<Self, DataError> {
         let manifest_path = dir.join(MANIFEST);
         let manifest = parse_manifest_text(text, &manifest_path)?;
-        Self::validated(dir, manifest_path, manifest)
+        Self::validated(dir, manifest_path, manifest)?.with_active_priors()
     }
 
     fn validated(dir: &Path, manifest_path: PathBuf, manifest: Manifest) -> Result<Self, DataError> {
@@ -639,13 +650,29 @@ impl DatasetReader {
                 out.push(i);
             }
         }
-        let priors = match &manifest.prior_set {
-            None => PriorSource::Inline,
-            Some(rel) => PriorSource::Set(PriorSet::open(&dir.join(rel)).map_err(|e| {
-                DataError::invalid(mp, "prior_set", format!("cannot open prior set '{rel}': {e}"))
-            })?),
-        };
-        Ok(Self { dir: dir.to_path_buf(), manifest_path, manifest, scenes, splits, priors })
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            manifest_path,
+            manifest,
+            scenes,
+            splits,
+            priors: PriorSource::Inline,
+        })
+    }
+
+    /// Takes the views' priors from the manifest's `prior_set` when it names one.
+    fn with_active_priors(mut self) -> Result<Self, DataError> {
+        if let Some(rel) = &self.manifest.prior_set {
+            let set = PriorSet::open(&self.dir.join(rel)).map_err(|e| {
+                DataError::invalid(
+                    &self.manifest_path,
+                    "prior_set",
+                    format!("cannot open prior set '{rel}': {e}"),
+                )
+            })?;
+            self.priors = PriorSource::Set(set);
+        }
+        Ok(self)
     }
 
     /// Takes the views' priors from `set` instead of the manifest's files (or active prior set).
@@ -1138,7 +1165,7 @@ mod tests {
         let back = read_dataset(dir.path()).unwrap();
         assert_eq!(back.depth_prior, DepthPriorKind::MetricDepth);
         assert_eq!(back.samples[2].frame().views[1].depth_prior, geo.samples[2].frame().views[1].depth_prior);
-        let bare = DatasetReader::open(dir.path()).unwrap().without_priors().read_all().unwrap();
+        let bare = DatasetReader::open_without_priors(dir.path()).unwrap().read_all().unwrap();
         assert!(bare.samples.iter().all(|s| s.frame().views.iter().all(|v| v.depth_prior.is_none())));
         // A prior file that goes missing afterwards is named with the manifest field.
         let gone = set_dir.join(crate::prior::prior_file(
@@ -1151,6 +1178,12 @@ mod tests {
         let err = read_dataset(dir.path()).unwrap_err();
         assert!(matches!(err, DataError::MissingFile { .. }), "{err}");
         assert!(err.to_string().contains("frames[0].views[0] prior"), "{err}");
+        // A set that is gone altogether is named by the manifest field, and new priors can
+        // still be computed from the images.
+        std::fs::remove_dir_all(&set_dir).unwrap();
+        let err = DatasetReader::open(dir.path()).unwrap_err().to_string();
+        assert!(err.contains("prior_set") && err.contains("priors/geometric"), "{err}");
+        assert_eq!(DatasetReader::open_without_priors(dir.path()).unwrap().len(), d.samples.len());
     }
 
     #[test]

@@ -55,7 +55,7 @@ pub fn write_prior_set(
     on_view: &mut dyn FnMut(),
 ) -> Result<PriorSet, PriorError> {
     spec.validate()?;
-    let reader = DatasetReader::open(dataset_dir)?.without_priors();
+    let reader = DatasetReader::open_without_priors(dataset_dir)?;
     let set_dir: PathBuf = dataset_dir.join(spec.relative_dir());
     let writer = PriorSetWriter::create(&set_dir, spec.manifest.clone())?;
     let m = &spec.manifest;
@@ -120,6 +120,6 @@ pub fn write_network_priors(
 
 /// The number of views in the dataset at `dataset_dir` (the length of a progress bar).
 pub fn count_views(dataset_dir: &Path) -> Result<usize, PriorError> {
-    let reader = DatasetReader::open(dataset_dir)?;
+    let reader = DatasetReader::open_without_priors(dataset_dir)?;
     Ok(reader.manifest().frames.iter().map(|f| f.views.len()).sum())
 }

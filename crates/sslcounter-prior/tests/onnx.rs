@@ -110,6 +110,12 @@ fn network_priors_are_written_as_a_prior_set_and_read_back() {
     assert_eq!(v.depth_prior.as_ref(), Some(&expected));
     assert!(set.path_of(&s.frame().id, 0, &v.camera_id).exists());
     assert_eq!(PriorSet::open(&dir.path().join("priors/tiny-net")).unwrap(), set);
+    // With the active set deleted the dataset no longer opens for training, but priors can be
+    // computed again.
+    std::fs::remove_dir_all(dir.path().join("priors/tiny-net")).unwrap();
+    assert!(read_dataset(dir.path()).unwrap_err().to_string().contains("prior_set"));
+    write_network_priors(dir.path(), &mut net, &spec, &mut || {}).unwrap();
+    assert_eq!(read_dataset(dir.path()).unwrap().samples.len(), data.samples.len());
     // A bad set name is refused before anything is written.
     let bad = PriorSetSpec { name: "../x".into(), ..spec };
     assert!(write_network_priors(dir.path(), &mut net, &bad, &mut || {})
