@@ -19,6 +19,7 @@ pub mod config;
 pub mod error;
 pub mod eval;
 pub mod figures;
+pub mod finite;
 pub mod fusion;
 pub mod inspect;
 pub mod losses;

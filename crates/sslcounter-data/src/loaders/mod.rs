@@ -56,6 +56,8 @@ pub struct LoadOptions {
     pub merge_radius_m: f64,
     /// Directory of precomputed depth priors (layout per loader); `None` loads no priors.
     pub prior_dir: Option<PathBuf>,
+    /// What the priors in `prior_dir` mean (default: relative disparity, Depth Anything's output).
+    pub prior_kind: crate::prior::DepthPriorKind,
     /// The scene box; `None` derives it from the annotations.
     pub scene_box: Option<Aabb>,
     /// Margin added around the annotated heads when deriving the scene box, metres.
@@ -86,6 +88,7 @@ impl Default for LoadOptions {
             head_height_m: 1.75,
             merge_radius_m: 0.8,
             prior_dir: None,
+            prior_kind: crate::prior::DepthPriorKind::RelativeDisparity,
             scene_box: None,
             box_margin_m: 1.0,
             val_count: 0,
@@ -121,10 +124,17 @@ pub(crate) fn hold_out_validation(splits: &mut crate::sample::Splits, count: usi
 /// Accepts VIA 1 (`regions` as an object) and VIA 2 (`regions` as a list) exports; points are
 /// regions whose `shape_attributes` have `cx` and `cy` (point, circle or ellipse shapes).
 pub fn read_via(path: &Path) -> Result<BTreeMap<String, Vec<Point2<f64>>>, DataError> {
-    let value = read_json(path)?;
+    parse_via(&read_json(path)?, path)
+}
+
+/// The head points of a parsed VIA project (see [`read_via`]); `path` names the file in errors.
+pub fn parse_via(
+    value: &serde_json::Value,
+    path: &Path,
+) -> Result<BTreeMap<String, Vec<Point2<f64>>>, DataError> {
     let entries = match value.get("_via_img_metadata") {
         Some(v) => v,
-        None => &value,
+        None => value,
     };
     let obj = entries
         .as_object()
@@ -171,7 +181,7 @@ pub(crate) fn read_json(path: &Path) -> Result<serde_json::Value, DataError> {
         return Err(DataError::MissingFile { path: path.to_path_buf(), field: "layout".into() });
     }
     let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
-    serde_json::from_str(&text).map_err(|e| DataError::Json { path: path.to_path_buf(), source: e })
+    serde_json::from_str(&text).map_err(|e| crate::format::json_error(path, &text, e))
 }
 
 /// A loaded view image with its final camera and the factors from calibration pixels to the
