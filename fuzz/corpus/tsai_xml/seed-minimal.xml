@@ -1,0 +1,1 @@
+<C><Geometry width="8" height="6" ncx="1" nfx="1" dx="1" dy="1" dpx="1" dpy="1"/><Intrinsic focal="4" kappa1="-0.5" cx="4" cy="3" sx="1"/><Extrinsic tx="0" ty="0" tz="10" rx="0" ry="0" rz="0"/></C>
