@@ -64,10 +64,10 @@ pub struct DepthPriorArgs {
     #[arg(long, default_value_t = DEPTH_ANYTHING_MULTIPLE)]
     multiple_of: u32,
     /// Per-channel mean of the [0, 1] RGB image (ImageNet's by default).
-    #[arg(long, num_args = 3, value_delimiter = ',', default_values_t = IMAGENET_MEAN)]
+    #[arg(long, value_name = "R,G,B", value_delimiter = ',', default_values_t = IMAGENET_MEAN)]
     mean: Vec<f32>,
     /// Per-channel standard deviation (ImageNet's by default).
-    #[arg(long, num_args = 3, value_delimiter = ',', default_values_t = IMAGENET_STD)]
+    #[arg(long, value_name = "R,G,B", value_delimiter = ',', default_values_t = IMAGENET_STD)]
     std: Vec<f32>,
     /// What the network's output means.
     #[arg(long, value_enum, default_value = "relative-disparity")]

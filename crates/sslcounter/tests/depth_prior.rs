@@ -41,8 +41,19 @@ fn an_onnx_network_writes_priors_that_train_uses() {
     let dir = tempfile::tempdir().unwrap();
     let data = tiny_dataset(dir.path());
     let model = fixture("tiny_depth.onnx");
-    let o =
-        sslcounter(&["depth-prior", "--model", path(&model), "--data", path(&data), "--input-size", "28"]);
+    let o = sslcounter(&[
+        "depth-prior",
+        "--model",
+        path(&model),
+        "--data",
+        path(&data),
+        "--input-size",
+        "28",
+        "--mean",
+        "0.5,0.5,0.5",
+        "--std",
+        "0.25,0.25,0.25",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert_eq!(json(&data.join("priors/tiny_depth/prior.json"))["kind"], "relative_disparity");
     assert_eq!(manifest(&data)["prior_set"], "priors/tiny_depth");
@@ -75,6 +86,10 @@ fn bad_models_and_arguments_are_refused_clearly() {
     assert!(!data.join("priors/wrong_input/prior.json").exists());
     let o = sslcounter(&["depth-prior", "--data", path(&data)]);
     assert!(!o.status.success(), "a provider is required");
+    let model = fixture("tiny_depth.onnx");
+    let o = sslcounter(&["depth-prior", "--model", path(&model), "--data", path(&data), "--mean", "0.5,0.5"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("--mean needs three values"), "{}", stderr(&o));
     let o = sslcounter(&["depth-prior", "--geometric", "--data", path(&dir.path().join("nothing"))]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("manifest.json"), "{}", stderr(&o));
