@@ -56,6 +56,20 @@ fn depth_anything_defaults_run_at_518() {
 }
 
 #[test]
+fn a_fixed_input_size_is_used_as_it_is() {
+    let mut net = DepthNet::load(&fixture("tiny_depth_fixed28.onnx"), DepthNetConfig::default()).unwrap();
+    assert_eq!(net.fixed_input(), Some([28, 28]));
+    assert_eq!(net.input_hw(40, 30), [28, 28], "the image is stretched to the model's size");
+    let map = net.predict(&gradient_image(40, 30), "fixed").unwrap();
+    assert_eq!(map.shape(), [30, 40]);
+    // The same size may be asked for; another is refused, naming both.
+    DepthNet::load(&fixture("tiny_depth_fixed28.onnx"), small()).unwrap();
+    let other = DepthNetConfig { input_size: Some(32), ..DepthNetConfig::default() };
+    let err = DepthNet::load(&fixture("tiny_depth_fixed28.onnx"), other).unwrap_err().to_string();
+    assert!(err.contains("[1, 3, 28, 28] (fixed)") && err.contains("input size of 32"), "{err}");
+}
+
+#[test]
 fn models_that_do_not_fit_are_refused_with_their_shapes() {
     let err = DepthNet::load(&fixture("wrong_input.onnx"), small()).unwrap_err();
     assert!(matches!(err, PriorError::InputShape { .. }), "{err}");
