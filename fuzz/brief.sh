@@ -15,7 +15,9 @@ for target in $(cargo fuzz list); do
     scratch=$(mktemp -d)
     log="$scratch/log"
     start=$(date +%s)
-    if ! cargo fuzz run -s none -a "$target" "$scratch" "corpus/$target" -- \
+    dict=()
+    if [ -f "dict/$target.dict" ]; then dict=(-dict="dict/$target.dict"); fi
+    if ! cargo fuzz run -s none -a "$target" "$scratch" "corpus/$target" -- "${dict[@]}" \
         -max_total_time="$seconds" -max_len=8192 -timeout=10 -rss_limit_mb=2048 >"$log" 2>&1; then
         tail -n 60 "$log"
         echo "fuzz: $target failed; the input is under fuzz/artifacts/$target/" >&2
