@@ -49,15 +49,18 @@ enum Task {
         /// Only these parts, comma-separated: table1 .. table6, figures.
         #[arg(long, value_delimiter = ',')]
         only: Vec<String>,
+        /// Train nothing: write the tables from the cells already under results/<profile>/.
+        #[arg(long)]
+        report_only: bool,
     },
 }
 
 fn main() -> Result<()> {
     match Cli::parse().task {
         Task::Bench { quick, flex, report_only } => bench(quick, flex, report_only),
-        Task::ReproduceTables { profile, only } => {
+        Task::ReproduceTables { profile, only, report_only } => {
             let binary = build_cli(&tables::Profile::named(&profile)?)?;
-            tables::reproduce(&root(), &profile, &only, binary)
+            tables::reproduce(&root(), &profile, &only, binary, report_only)
         }
     }
 }

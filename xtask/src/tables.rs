@@ -524,7 +524,16 @@ fn fmt_pm((m, s): (f64, f64), digits: usize, seeds: usize) -> String {
 }
 
 /// Runs the profile's cells (or `only`'s part of them) and writes the report.
-pub fn reproduce(root: &Path, profile: &str, only: &[String], binary: PathBuf) -> Result<()> {
+///
+/// With `report_only`, nothing is trained: the report is written from the cells already on disk
+/// (missing ones show as "not run"), and no figures are drawn.
+pub fn reproduce(
+    root: &Path,
+    profile: &str,
+    only: &[String],
+    binary: PathBuf,
+    report_only: bool,
+) -> Result<()> {
     let started = Instant::now();
     let profile = Profile::named(profile)?;
     let ctx = Context_ { root: root.to_path_buf(), profile, binary };
@@ -554,6 +563,9 @@ pub fn reproduce(root: &Path, profile: &str, only: &[String], binary: PathBuf) -
                 }
                 let config = variant.config(&ctx.profile.base, seed);
                 let fresh = !ctx.cell_path(table.benchmark, &variant, seed, &config).exists();
+                if fresh && report_only {
+                    continue;
+                }
                 let cell = ctx.cell(table.benchmark, &variant, seed)?;
                 ran += usize::from(fresh);
                 cells.insert(key, cell);
@@ -561,7 +573,7 @@ pub fn reproduce(root: &Path, profile: &str, only: &[String], binary: PathBuf) -
         }
     }
     let mut figures = Vec::new();
-    if wanted("figures") {
+    if wanted("figures") && !report_only {
         figures = make_figures(&ctx)?;
     }
     write_report(&ctx, &selected, &cells, &constants, &figures, ran, started.elapsed().as_secs_f64())
