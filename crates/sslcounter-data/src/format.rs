@@ -569,24 +569,9 @@ impl DatasetReader {
         let mut scenes = BTreeMap::new();
         for (si, s) in manifest.scenes.iter().enumerate() {
             let field = format!("scenes[{si}]");
-            let b = Aabb::new(Point3::from(s.scene_box.min), Point3::from(s.scene_box.max))
-                .map_err(|e| DataError::geometry(mp, format!("{field}.scene_box"), e))?;
-            let mut cams = BTreeMap::new();
-            for (ci, c) in s.cameras.iter().enumerate() {
-                let cfield = format!("{field}.cameras[{ci}] ('{}')", c.id);
-                let cam = c.to_camera().map_err(|e| DataError::geometry(mp, cfield.clone(), e))?;
-                if !camera_sees_box(&cam, &b) {
-                    return Err(DataError::CameraSeesNoSceneBox {
-                        path: mp.clone(),
-                        field: cfield,
-                        camera: c.id.clone(),
-                        scene: s.name.clone(),
-                    });
-                }
-                if cams.insert(c.id.clone(), cam).is_some() {
-                    return Err(DataError::invalid(mp, cfield, "duplicate camera id"));
-                }
-            }
+            // The same validation as a rig file's: box, cameras, visibility, unique ids.
+            let rig = crate::rig::Rig::from_record(s, mp, &field)?;
+            let (b, cams) = (rig.scene_box, rig.cameras.into_iter().collect::<BTreeMap<_, _>>());
             if scenes.insert(s.name.clone(), (b, cams)).is_some() {
                 return Err(DataError::invalid(mp, field, format!("duplicate scene name '{}'", s.name)));
             }

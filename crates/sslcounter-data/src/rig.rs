@@ -38,14 +38,12 @@ struct RigRecord {
 }
 
 impl Rig {
-    /// Validates a scene record read from `path` (`field` names it there): a proper box, valid
-    /// cameras with unique ids, each seeing part of the box, and at least one camera.
+    /// Validates a scene record read from `path` (`field` names it there): a proper box and
+    /// valid cameras with unique ids, each seeing part of the box. Dataset manifests validate
+    /// their scenes through this too.
     pub fn from_record(record: &SceneRecord, path: &Path, field: &str) -> Result<Self, DataError> {
         let scene_box = Aabb::new(Point3::from(record.scene_box.min), Point3::from(record.scene_box.max))
             .map_err(|e| DataError::geometry(path, format!("{field}.scene_box"), e))?;
-        if record.cameras.is_empty() {
-            return Err(DataError::invalid(path, format!("{field}.cameras"), "the rig has no camera"));
-        }
         let mut cameras: Vec<(String, Camera)> = Vec::with_capacity(record.cameras.len());
         for (ci, c) in record.cameras.iter().enumerate() {
             let cfield = format!("{field}.cameras[{ci}] ('{}')", c.id);
@@ -91,11 +89,21 @@ impl Rig {
                     ));
                 }
             };
-            return Self::from_record(&scenes[pick], path, &format!("scenes[{pick}]"));
+            return Self::from_record(&scenes[pick], path, &format!("scenes[{pick}]"))?
+                .with_cameras(path, &format!("scenes[{pick}]"));
         }
         let r: RigRecord = serde_json::from_value(value).map_err(json)?;
         let name = r.name.unwrap_or_else(|| "rig".to_string());
-        Self::from_record(&SceneRecord { name, scene_box: r.scene_box, cameras: r.cameras }, path, "rig")
+        Self::from_record(&SceneRecord { name, scene_box: r.scene_box, cameras: r.cameras }, path, "rig")?
+            .with_cameras(path, "rig")
+    }
+
+    /// A rig to predict with needs at least one camera.
+    fn with_cameras(self, path: &Path, field: &str) -> Result<Self, DataError> {
+        if self.cameras.is_empty() {
+            return Err(DataError::invalid(path, format!("{field}.cameras"), "the rig has no camera"));
+        }
+        Ok(self)
     }
 
     /// A frame of this rig from one image per camera, in camera order. Each image must have its
