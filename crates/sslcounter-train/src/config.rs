@@ -83,8 +83,13 @@ impl Default for LossWeights {
 pub struct TrainConfig {
     /// Model preset: `tiny`, `small` or `paper`.
     pub model: String,
-    /// Optimiser steps (one multi-view frame per step).
+    /// Optimiser steps (each on `batch_size` multi-view frames).
     pub steps: usize,
+    /// Frames per optimiser step, over all data-parallel peers together (each peer takes
+    /// `batch_size / peers` of them); the loss is their mean. Default 1, and left out of the JSON
+    /// (and so of [`TrainConfig::hash`]) when 1, so configs written before it keep their hash.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub batch_size: usize,
     /// Peak learning rate (AdamW).
     pub learning_rate: f64,
     /// Linear warm-up steps.
@@ -129,6 +134,7 @@ impl TrainConfig {
         Self {
             model: "tiny".into(),
             steps: 20,
+            batch_size: 1,
             learning_rate: 2e-3,
             warmup_steps: 4,
             final_lr_fraction: 0.1,
@@ -180,6 +186,9 @@ impl TrainConfig {
         }
         if self.steps == 0 {
             return Err(TrainError::config("steps", "must be at least 1"));
+        }
+        if self.batch_size == 0 {
+            return Err(TrainError::config("batch_size", "must be at least 1"));
         }
         for (name, v) in [("learning_rate", self.learning_rate), ("density_scale", self.density_scale)] {
             if !(v.is_finite() && v > 0.0) {
@@ -274,6 +283,14 @@ impl TrainConfig {
     }
 }
 
+fn one() -> usize {
+    1
+}
+
+fn is_one(n: &usize) -> bool {
+    *n == 1
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -317,5 +334,23 @@ mod tests {
         assert_ne!(a.hash(), b.hash());
         assert_eq!(a.hash(), TrainConfig::tiny().hash());
         assert!(TrainConfig::tiny().validate().is_ok() && TrainConfig::small().validate().is_ok());
+    }
+
+    /// `TrainConfig::tiny().hash()` before `batch_size` existed.
+    const TINY_HASH: &str = "cbf8e8422fc34342";
+
+    #[test]
+    fn batch_size_one_is_left_out_so_older_hashes_stay() {
+        let tiny = TrainConfig::tiny();
+        let json = serde_json::to_value(&tiny).unwrap();
+        assert!(json.get("batch_size").is_none(), "{json}");
+        // The hash of the tiny preset as it was before batch_size existed.
+        assert_eq!(tiny.hash(), TINY_HASH);
+        let parsed: TrainConfig = serde_json::from_value(json).unwrap();
+        assert_eq!(parsed.batch_size, 1);
+        let two = TrainConfig { batch_size: 2, ..TrainConfig::tiny() };
+        assert_ne!(two.hash(), tiny.hash());
+        assert_eq!(serde_json::to_value(&two).unwrap()["batch_size"], 2);
+        assert!(TrainConfig { batch_size: 0, ..TrainConfig::tiny() }.validate().is_err());
     }
 }

@@ -51,6 +51,17 @@ pub enum TrainError {
         /// What was expected.
         detail: String,
     },
+    /// A data-parallel peer could not go on: the others did not join or answer in time, or they
+    /// disagree on the run.
+    #[error("peer {rank} of {peers}: {detail}")]
+    Parallel {
+        /// This peer's global rank.
+        rank: usize,
+        /// The peers in the run.
+        peers: usize,
+        /// What happened.
+        detail: String,
+    },
     /// An error from the data crate.
     #[error(transparent)]
     Data(#[from] sslcounter_data::DataError),

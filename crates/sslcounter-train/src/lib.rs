@@ -11,6 +11,8 @@
 //!   plane at person height and fused).
 //! - [`inspect`] and [`figures`]: full-image renders of a view and bird's-eye maps through a
 //!   trained model, and PNG figures (titled panel strips, loss curves).
+//! - [`parallel`]: data-parallel training over several devices and processes on burn's
+//!   collective operations (one all-reduce of the gradients per step).
 //! - [`run_dir`]: the run directory (locked, atomically written, JSON-lines metrics log).
 #![deny(missing_docs)]
 
@@ -24,6 +26,7 @@ pub mod fusion;
 pub mod inspect;
 pub mod losses;
 pub mod metrics;
+pub mod parallel;
 pub mod run_dir;
 pub mod schedule;
 pub mod step;
@@ -36,6 +39,7 @@ pub use eval::{constant_baseline, evaluate, predict_counts, FrameCounts};
 pub use fusion::{evaluate_late_fusion, fuse_density_maps, DEFAULT_PLANE_HEIGHT};
 pub use inspect::{predicted_birds_eye, render_view, true_birds_eye, BirdsEye, RenderSettings, ViewRender};
 pub use metrics::{CountErrors, Evaluation};
+pub use parallel::{train_parallel, ParallelConfig, RunAccess};
 pub use run_dir::RunDir;
 pub use system::System;
 pub use trainer::{

@@ -12,6 +12,11 @@ use crate::config::{DepthLoss, TrainConfig};
 use crate::error::TrainError;
 use crate::losses::{masked_mse, mse, ssi_mse};
 
+/// Every loss term [`frame_losses`] can compute, in the order it computes them (the order the
+/// metrics log lists them in).
+pub const TERM_NAMES: [&str; 6] =
+    ["image_density", "volume_density", "point_density", "ssl_colour", "ssl_depth", "ssl_density"];
+
 /// The loss terms of one frame, each a `[1]` tensor (absent terms are not computed).
 #[derive(Debug, Clone)]
 pub struct LossTerms<B: Backend> {

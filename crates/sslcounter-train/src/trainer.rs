@@ -16,6 +16,7 @@ use burn::module::{AutodiffModule, Module};
 use burn::optim::{AdamWConfig, GradientsParams, Optimizer};
 use burn::record::{FullPrecisionSettings, NamedMpkFileRecorder, Recorder};
 use burn::tensor::backend::AutodiffBackend;
+use burn::tensor::Tensor;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -28,9 +29,10 @@ use crate::system::System;
 
 use crate::config::TrainConfig;
 use crate::error::TrainError;
+use crate::parallel::{Peer, RunAccess};
 use crate::run_dir::{read_json, write_json_atomic, RunDir};
 use crate::schedule::WarmupCosine;
-use crate::step::{frame_losses, StepKind};
+use crate::step::{frame_losses, StepKind, TERM_NAMES};
 
 /// Which part of the protocol a pool entry belongs to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -174,7 +176,12 @@ fn recorder() -> NamedMpkFileRecorder<FullPrecisionSettings> {
 
 /// The latest complete checkpoint directory of a run, if any.
 pub fn latest_checkpoint(run: &RunDir) -> Result<Option<(usize, PathBuf)>, TrainError> {
-    let dir = run.checkpoints();
+    latest_checkpoint_in(&run.checkpoints())
+}
+
+/// The latest complete `step-*` directory in a run's `checkpoints` directory, if any.
+fn latest_checkpoint_in(dir: &Path) -> Result<Option<(usize, PathBuf)>, TrainError> {
+    let dir = dir.to_path_buf();
     if !dir.exists() {
         return Ok(None);
     }
@@ -230,7 +237,7 @@ pub struct TrainOptions {
 }
 
 /// Trains SSLCounter on `dataset` into `run`. `on_step` sees every step (progress bars).
-/// Returns the trained system.
+/// Returns the trained system. (Several devices or processes: [`crate::train_parallel`].)
 pub fn train<B: AutodiffBackend>(
     config: &TrainConfig,
     dataset: &Dataset,
@@ -239,7 +246,55 @@ pub fn train<B: AutodiffBackend>(
     device: &B::Device,
     on_step: &mut dyn FnMut(&StepLog),
 ) -> Result<System<B>, TrainError> {
+    run_peer(config, dataset, RunAccess::Writer(run), options, device, &Peer::alone(), on_step)
+}
+
+/// What a step does with pool entry `entry` (ray seed `seed`).
+fn entry_step<'a>(
+    entry: &Entry<'a>,
+    config: &TrainConfig,
+    seed: u64,
+) -> (&'a Frame, Option<&'a Labels>, StepKind, PoolKind) {
+    match entry {
+        Entry::Labeled(f, l) => (
+            *f,
+            Some(*l),
+            StepKind { supervised: true, ssl: config.any_ssl() && config.ssl_on_train, seed },
+            PoolKind::Labeled,
+        ),
+        Entry::Unlabeled(u) => {
+            (u.frame(), None, StepKind { supervised: false, ssl: true, seed }, PoolKind::Unlabeled)
+        }
+        Entry::Validation(u) => {
+            (u.frame(), None, StepKind { supervised: false, ssl: true, seed }, PoolKind::Validation)
+        }
+    }
+}
+
+/// One peer's training loop: the whole of it for a single device; with others, this peer's
+/// slice of every step's batch and one all-reduce per step (see [`crate::parallel`]).
+///
+/// Step `s` of a run with `batch_size = G` uses the samples `s * G .. s * G + G` of the seeded
+/// schedule (sample `j`: pool entry `pool_index(j)`, rays seeded by `j`); peer `r` of `P` takes
+/// the `G / P` samples from `s * G + r * G / P`. With `G = 1` this is the single-frame schedule.
+pub(crate) fn run_peer<B: AutodiffBackend>(
+    config: &TrainConfig,
+    dataset: &Dataset,
+    run: RunAccess<'_>,
+    options: &TrainOptions,
+    device: &B::Device,
+    peer: &Peer,
+    on_step: &mut dyn FnMut(&StepLog),
+) -> Result<System<B>, TrainError> {
     config.validate()?;
+    let global = config.batch_size;
+    if global % peer.peers != 0 {
+        return Err(TrainError::config(
+            "batch_size",
+            format!("{global} frames per step cannot be split evenly over {} peers", peer.peers),
+        ));
+    }
+    let per_peer = global / peer.peers;
     let set = dataset.training_set(config.labeled_fraction, config.seed)?;
     let pool = build_pool(&set, config);
     // The depth term's form follows the dataset's declared prior kind (or the config's override).
@@ -247,10 +302,11 @@ pub fn train<B: AutodiffBackend>(
     if pool.is_empty() {
         return Err(TrainError::config("labeled_fraction", "no training frame is available"));
     }
+    let checkpoints = run.root().join("checkpoints");
     if !options.resume {
-        if let Some((step, _)) = latest_checkpoint(run)? {
+        if let Some((step, _)) = latest_checkpoint_in(&checkpoints)? {
             return Err(TrainError::invalid(
-                &run.checkpoints(),
+                &checkpoints,
                 "checkpoints",
                 format!(
                     "the run already holds a checkpoint at step {step}; pass --resume to continue it, \
@@ -259,14 +315,16 @@ pub fn train<B: AutodiffBackend>(
             ));
         }
     }
-    let model_path = run.path("model.json");
+    let model_path = run.root().join("model.json");
     let network = if options.resume && model_path.exists() {
         read_model_config(run.root())?
     } else {
         let network = model_config(config, dataset)?;
-        let text = serde_json::to_string_pretty(&network)
-            .map_err(|e| TrainError::invalid(&model_path, "json", e.to_string()))?;
-        crate::run_dir::write_atomic(&model_path, text.as_bytes())?;
+        if let RunAccess::Writer(_) = run {
+            let text = serde_json::to_string_pretty(&network)
+                .map_err(|e| TrainError::invalid(&model_path, "json", e.to_string()))?;
+            crate::run_dir::write_atomic(&model_path, text.as_bytes())?;
+        }
         network
     };
     let mut model: System<B> = init_system::<B>(&network, config.seed, device)?;
@@ -279,7 +337,7 @@ pub fn train<B: AutodiffBackend>(
         .init::<B, System<B>>();
     let mut start = 0;
     if options.resume {
-        if let Some((step, dir)) = latest_checkpoint(run)? {
+        if let Some((step, dir)) = latest_checkpoint_in(&checkpoints)? {
             model = load_model::<B>(&dir, config, &network, device)?;
             let record = recorder()
                 .load(dir.join("optim"), device)
@@ -287,8 +345,10 @@ pub fn train<B: AutodiffBackend>(
             optim = optim.load_record(record);
             start = step;
         }
-        // Steps logged after the last checkpoint (or before the first) are run again.
-        run.truncate_metrics(start)?;
+        if let RunAccess::Writer(run) = run {
+            // Steps logged after the last checkpoint (or before the first) are run again.
+            run.truncate_metrics(start)?;
+        }
     }
     let schedule = WarmupCosine {
         peak: config.learning_rate,
@@ -297,64 +357,116 @@ pub fn train<B: AutodiffBackend>(
         final_fraction: config.final_lr_fraction,
     };
     let end = options.stop_after.map_or(config.steps, |s| s.min(config.steps));
+    if let Some(sync) = &peer.sync {
+        sync.join::<B::InnerBackend>(device)?;
+        let (sum, squares) = crate::parallel::weight_checksum(&model.clone().valid());
+        let hash = u64::from_str_radix(&config.hash(), 16).unwrap_or(0);
+        let mut facts = vec![
+            ("peer count", peer.peers as f64),
+            ("batch_size", global as f64),
+            ("first step (checkpoint resumed)", start as f64),
+            ("last step", end as f64),
+            ("initial weights (sum)", sum),
+            ("initial weights (sum of squares)", squares),
+        ];
+        facts.extend((0..4).map(|i| ("config hash", ((hash >> (16 * i)) & 0xffff) as f64)));
+        sync.agree::<B::InnerBackend>(&facts, device)?;
+    }
+    let writer = match run {
+        RunAccess::Writer(run) if peer.rank == 0 => Some(run),
+        _ => None,
+    };
     for step in start..end {
         let lr = schedule.at(step);
-        let step_seed = config.seed.wrapping_mul(0x9e37_79b9).wrapping_add(step as u64);
-        let entry = &pool[pool_index(pool.len(), config.seed, step)];
-        let (frame, labels, kind, pool_kind) = match entry {
-            Entry::Labeled(f, l) => (
-                *f,
-                Some(*l),
-                StepKind { supervised: true, ssl: config.any_ssl() && config.ssl_on_train, seed: step_seed },
-                PoolKind::Labeled,
-            ),
-            Entry::Unlabeled(u) => (
-                u.frame(),
-                None,
-                StepKind { supervised: false, ssl: true, seed: step_seed },
-                PoolKind::Unlabeled,
-            ),
-            Entry::Validation(u) => (
-                u.frame(),
-                None,
-                StepKind { supervised: false, ssl: true, seed: step_seed },
-                PoolKind::Validation,
-            ),
+        // Per term: the sum over this peer's frames, and how many frames computed it.
+        let (mut term_sums, mut term_counts) = ([0.0f64; TERM_NAMES.len()], [0usize; TERM_NAMES.len()]);
+        let mut totals: Vec<Tensor<B, 1>> = Vec::new();
+        for slot in peer.rank * per_peer..(peer.rank + 1) * per_peer {
+            let sample = step * global + slot;
+            let step_seed = config.seed.wrapping_mul(0x9e37_79b9).wrapping_add(sample as u64);
+            let entry = &pool[pool_index(pool.len(), config.seed, sample)];
+            let (frame, labels, kind, _) = entry_step(entry, config, step_seed);
+            let grid = frame_grid(dataset, frame)?;
+            let losses = frame_losses(&model, &step_config, frame, labels, &grid, kind, device)?;
+            for (name, t) in &losses.terms {
+                let i = TERM_NAMES
+                    .iter()
+                    .position(|n| n == name)
+                    .ok_or_else(|| TrainError::config("loss terms", format!("unknown term {name}")))?;
+                term_sums[i] += f64::from(t.clone().into_scalar().to_f32_lossy());
+                term_counts[i] += 1;
+            }
+            totals.extend(losses.total());
+        }
+        let frames_with_terms = totals.len();
+        let grads = match totals.into_iter().reduce(|a, b| a + b) {
+            Some(total) => {
+                // The batch loss is the mean over the peer's frames (a frame without terms adds 0).
+                let total = if per_peer > 1 { total / per_peer as f64 } else { total };
+                GradientsParams::from_grads(total.backward(), &model)
+            }
+            None => GradientsParams::new(),
         };
-        let grid = frame_grid(dataset, frame)?;
-        let losses = frame_losses(&model, &step_config, frame, labels, &grid, kind, device)?;
-        let Some(total) = losses.total() else { continue };
-        let values: Vec<(String, f64)> = losses
-            .terms
+        // Per term: mean over the frames, and the number of frames computing it; then the
+        // number of frames with any term.
+        let mut stats: Vec<f64> = term_sums.iter().map(|s| s / per_peer as f64).collect();
+        stats.extend(term_counts.iter().map(|&c| c as f64));
+        stats.push(frames_with_terms as f64);
+        let (grads, stats) = match &peer.sync {
+            None => (grads, stats),
+            Some(sync) => {
+                let local: Vec<f32> = stats.iter().map(|&v| v as f32).collect();
+                let (grads, mean) = sync.reduce_step(&model, grads, &local, step + 1, device)?;
+                (grads, mean.into_iter().map(f64::from).collect())
+            }
+        };
+        let n = TERM_NAMES.len();
+        if stats[2 * n] <= 0.0 {
+            // No frame of the batch computed any term: nothing to learn from.
+            continue;
+        }
+        let values: Vec<(String, f64)> = TERM_NAMES
             .iter()
-            .map(|(n, t)| (n.to_string(), f64::from(t.clone().into_scalar().to_f32_lossy())))
+            .enumerate()
+            .filter(|(i, _)| stats[n + i] > 0.0)
+            .map(|(i, name)| (name.to_string(), stats[i]))
             .collect();
         let loss_value: f64 = values.iter().map(|(_, v)| v).sum();
         if !loss_value.is_finite() {
-            return Err(non_finite(run, step + 1, "loss".into(), &values));
+            return Err(non_finite(&checkpoints, step + 1, "loss".into(), &values));
         }
-        let grads = GradientsParams::from_grads(total.backward(), &model);
         if let Some(param) = crate::finite::non_finite_gradient(&model, &grads) {
-            return Err(non_finite(run, step + 1, format!("gradient of {param}"), &values));
+            return Err(non_finite(&checkpoints, step + 1, format!("gradient of {param}"), &values));
         }
         model = optim.step(lr, model, grads);
+        let first = pool_index(pool.len(), config.seed, step * global);
+        let pool_kind = entry_step(&pool[first], config, 0).3;
         let log = StepLog { step: step + 1, lr, loss: loss_value, terms: values, kind: pool_kind };
-        if (step + 1) % config.log_every == 0 || step + 1 == config.steps {
-            run.append_metrics(&log)?;
+        if let Some(run) = writer {
+            if (step + 1) % config.log_every == 0 || step + 1 == config.steps {
+                run.append_metrics(&log)?;
+            }
         }
-        on_step(&log);
-        if (step + 1) % config.checkpoint_every == 0 || step + 1 == config.steps {
-            save_checkpoint(run, config, step + 1, &model, &optim)?;
+        if peer.local == 0 {
+            on_step(&log);
         }
+        if let Some(run) = writer {
+            if (step + 1) % config.checkpoint_every == 0 || step + 1 == config.steps {
+                save_checkpoint(run, config, step + 1, &model, &optim)?;
+            }
+        }
+    }
+    if let Some(sync) = &peer.sync {
+        sync.leave::<B::InnerBackend>()?;
     }
     Ok(model)
 }
 
 /// The error for a non-finite loss or gradient at `step`, naming every loss term and the
-/// checkpoint that is kept (nothing of the failed step is applied or written).
-fn non_finite(run: &RunDir, step: usize, what: String, values: &[(String, f64)]) -> TrainError {
+/// checkpoint that is kept in `checkpoints` (nothing of the failed step is applied or written).
+fn non_finite(checkpoints: &Path, step: usize, what: String, values: &[(String, f64)]) -> TrainError {
     let terms = values.iter().map(|(n, v)| format!("{n} = {v}")).collect::<Vec<_>>().join(", ");
-    let kept = match latest_checkpoint(run) {
+    let kept = match latest_checkpoint_in(checkpoints) {
         Ok(Some((_, dir))) => format!("the last good checkpoint {} is kept", dir.display()),
         Ok(None) => "no checkpoint had been written yet".into(),
         Err(e) => format!("checkpoints unreadable: {e}"),

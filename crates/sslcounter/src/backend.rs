@@ -5,7 +5,7 @@
 //! was not compiled in, or `wgpu` without a usable adapter, is a clear error rather than a panic.
 
 use anyhow::Result;
-use burn::tensor::backend::AutodiffBackend;
+use burn::tensor::backend::{AutodiffBackend, Backend, Device, DeviceId};
 
 /// The backends this command line knows about.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -51,6 +51,28 @@ pub trait BackendJob {
     type Output;
     /// Runs the job on backend `B` and its default device.
     fn run<B: AutodiffBackend>(self, device: B::Device, backend_name: &str) -> Result<Self::Output>;
+}
+
+/// The devices of `n` data-parallel peers on backend `B`: the default device alone for one;
+/// for several, GPUs `0..n` with wgpu (its discrete GPUs), else `n` devices of the default's
+/// kind (on the CPU backends that is the one CPU device, shared by `n` threads).
+pub fn peer_devices<B: Backend>(
+    choice: BackendChoice,
+    default: &B::Device,
+    n: usize,
+) -> Result<Vec<B::Device>> {
+    if n == 0 {
+        anyhow::bail!("--devices must be at least 1");
+    }
+    if n == 1 {
+        return Ok(vec![default.clone()]);
+    }
+    let type_id = match choice {
+        BackendChoice::Wgpu => 0,
+        BackendChoice::Ndarray | BackendChoice::Flex => default.to_id().type_id,
+    };
+    let index = |i: usize| u16::try_from(i).map_err(|_| anyhow::anyhow!("--devices {n} is too many"));
+    (0..n).map(|i| Ok(B::Device::from_id(DeviceId { type_id, index_id: index(i)? }))).collect()
 }
 
 fn not_compiled(choice: BackendChoice) -> anyhow::Error {

@@ -16,7 +16,10 @@ use burn::tensor::backend::AutodiffBackend;
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use sslcounter_data::{generate, read_dataset, write_synthetic, Dataset, Preset, Size, Split, SynthConfig};
-use sslcounter_train::{constant_baseline, evaluate, train, Evaluation, RunDir, TrainConfig, TrainOptions};
+use sslcounter_train::{
+    constant_baseline, evaluate, train, train_parallel, Evaluation, ParallelConfig, RunAccess, RunDir,
+    TrainConfig, TrainOptions,
+};
 
 use backend::{dispatch, BackendChoice, BackendJob};
 
@@ -50,6 +53,9 @@ enum Command {
     /// Write depth priors for a dataset directory, from a monocular depth network in an ONNX
     /// file (run on the CPU) or from the calibration alone (--geometric).
     DepthPrior(depth_prior::DepthPriorArgs),
+    /// Run burn-collective's orchestrator, which the processes of a several-node `train --nodes N`
+    /// register with (it listens on every interface; stop it with Ctrl-C once the run is over).
+    Orchestrator(OrchestratorArgs),
     /// List the backends compiled into this binary.
     Backends,
 }
@@ -128,9 +134,58 @@ struct TrainArgs {
     /// Continue from the run's last checkpoint.
     #[arg(long)]
     resume: bool,
+    /// Stop once this many steps are done (continue later with --resume).
+    #[arg(long)]
+    stop_after: Option<usize>,
     /// Backend: ndarray (default build), flex or wgpu (when compiled in).
     #[arg(long, default_value = "ndarray")]
     backend: BackendChoice,
+    /// Frames per optimiser step, over all peers together (the config's batch_size).
+    #[arg(long)]
+    batch_size: Option<usize>,
+    /// Data-parallel peers in this process: GPUs 0..N (wgpu), or N threads on the CPU backends.
+    #[arg(long, default_value_t = 1)]
+    devices: usize,
+    /// Processes (machines) in a data-parallel run; each runs `train` with its own --node-rank
+    /// (node 0 writes the run directory) and the same config, data and --devices.
+    #[arg(long, default_value_t = 1)]
+    nodes: usize,
+    /// This process's rank among the --nodes, from 0.
+    #[arg(long, default_value_t = 0)]
+    node_rank: usize,
+    /// The orchestrator's HOST:PORT (see `sslcounter orchestrator`), with --nodes above 1.
+    #[arg(long)]
+    orchestrator: Option<String>,
+    /// This node's HOST:PORT as the other nodes reach it, with --nodes above 1 (the port is
+    /// opened here for their tensor downloads).
+    #[arg(long)]
+    node_address: Option<String>,
+    /// Seconds a peer waits for the others, to join and at each step, before it stops the run.
+    #[arg(long, default_value_t = sslcounter_train::parallel::DEFAULT_TIMEOUT.as_secs_f64())]
+    peer_timeout: f64,
+}
+
+impl TrainArgs {
+    /// The data-parallel layout beyond this process's devices.
+    fn parallel(&self) -> Result<ParallelConfig> {
+        if !(self.peer_timeout.is_finite() && self.peer_timeout > 0.0) {
+            anyhow::bail!("--peer-timeout must be a positive number of seconds, got {}", self.peer_timeout);
+        }
+        Ok(ParallelConfig {
+            nodes: self.nodes,
+            node_rank: self.node_rank,
+            orchestrator: self.orchestrator.clone(),
+            node_address: self.node_address.clone(),
+            timeout: std::time::Duration::from_secs_f64(self.peer_timeout),
+        })
+    }
+}
+
+#[derive(Args)]
+struct OrchestratorArgs {
+    /// TCP port to listen on (burn's orchestrator binds it on every interface).
+    #[arg(long)]
+    port: u16,
 }
 
 #[derive(Args)]
@@ -244,6 +299,15 @@ fn run(cli: Cli) -> Result<()> {
             dispatch(backend, DemoJob { args: a })
         }
         Command::DepthPrior(a) => depth_prior::run(a),
+        Command::Orchestrator(a) => {
+            let runtime = tokio::runtime::Builder::new_multi_thread()
+                .enable_all()
+                .build()
+                .context("starting the orchestrator's runtime")?;
+            println!("orchestrator: listening on port {} (every interface); Ctrl-C stops it", a.port);
+            runtime.block_on(burn_collective::start_global_orchestrator(a.port));
+            Ok(())
+        }
         Command::Backends => {
             for b in BackendChoice::compiled() {
                 println!("{}", b.name());
@@ -285,6 +349,9 @@ fn train_config(a: &TrainArgs) -> Result<TrainConfig> {
     if a.ssl_on_val {
         config.ssl_on_val = true;
     }
+    if let Some(b) = a.batch_size {
+        config.batch_size = b;
+    }
     config.validate()?;
     Ok(config)
 }
@@ -306,21 +373,80 @@ fn train_run<B: AutodiffBackend>(
     config: &TrainConfig,
     dataset: &Dataset,
     out: &Path,
-    resume: bool,
+    options: TrainOptions,
     device: &B::Device,
     label: &str,
+    meter: &mut Meter,
 ) -> Result<sslcounter_train::System<B::InnerBackend>> {
     let run = RunDir::open(out, &config.hash())?;
     sslcounter_train::run_dir::write_json_atomic(&run.path("config.json"), config)?;
     let bar = progress_bar(config.steps, label);
-    let options = TrainOptions { resume, stop_after: None };
     let model = train::<B>(config, dataset, &run, &options, device, &mut |log| {
+        meter.record(log.step);
         bar.set_position(log.step as u64);
         bar.set_message(format!("loss {:.4}", log.loss));
     })?;
     bar.finish();
     write_loss_curve(&run);
     Ok(model.valid())
+}
+
+/// Training speed, measured between the ends of the first and the last step seen (so neither
+/// start-up nor the first, slower, step counts).
+#[derive(Default)]
+struct Meter {
+    first: Option<(usize, Instant)>,
+    last: Option<(usize, Instant)>,
+}
+
+impl Meter {
+    fn record(&mut self, step: usize) {
+        let now = Some((step, Instant::now()));
+        if self.first.is_none() {
+            self.first = now;
+        }
+        self.last = now;
+    }
+
+    /// Steps per second, when at least two steps were seen.
+    fn steps_per_second(&self) -> Option<f64> {
+        let ((a, ta), (b, tb)) = (self.first?, self.last?);
+        let secs = tb.duration_since(ta).as_secs_f64();
+        (b > a && secs > 0.0).then(|| (b - a) as f64 / secs)
+    }
+}
+
+/// Data-parallel training: node 0 opens (and locks) the run directory and writes it; the other
+/// nodes only read it (to resume).
+fn parallel_run<B: AutodiffBackend>(
+    config: &TrainConfig,
+    dataset: &Dataset,
+    args: &TrainArgs,
+    devices: &[B::Device],
+    parallel: &ParallelConfig,
+    meter: &mut Meter,
+) -> Result<()> {
+    let label = format!("train (node {} of {})", parallel.node_rank, parallel.nodes);
+    let bar = progress_bar(config.steps, &label);
+    let options = TrainOptions { resume: args.resume, stop_after: args.stop_after };
+    let mut on_step = |log: &sslcounter_train::StepLog| {
+        meter.record(log.step);
+        bar.set_position(log.step as u64);
+        bar.set_message(format!("loss {:.4}", log.loss));
+    };
+    if parallel.node_rank == 0 {
+        let run = RunDir::open(&args.out, &config.hash())?;
+        sslcounter_train::run_dir::write_json_atomic(&run.path("config.json"), config)?;
+        let access = RunAccess::Writer(&run);
+        train_parallel::<B>(config, dataset, access, &options, devices, parallel, &mut on_step)?;
+        bar.finish();
+        write_loss_curve(&run);
+    } else {
+        let access = RunAccess::Reader(&args.out);
+        train_parallel::<B>(config, dataset, access, &options, devices, parallel, &mut on_step)?;
+        bar.finish();
+    }
+    Ok(())
 }
 
 /// Draws `RUN/loss_curve.png` from the run's metrics log. A figure that cannot be drawn is
@@ -345,10 +471,27 @@ impl BackendJob for TrainJob {
     type Output = ();
     fn run<B: AutodiffBackend>(self, device: B::Device, backend_name: &str) -> Result<()> {
         let config = train_config(&self.args)?;
+        let parallel = self.args.parallel()?;
+        let devices = backend::peer_devices::<B>(self.args.backend, &device, self.args.devices)?;
         let dataset = self.args.data.load()?;
         tracing::info!(backend = backend_name, frames = dataset.samples.len(), "training");
-        train_run::<B>(&config, &dataset, &self.args.out, self.args.resume, &device, "train")?;
-        println!("trained {} steps into {}", config.steps, self.args.out.display());
+        let mut meter = Meter::default();
+        if devices.len() == 1 && parallel.nodes == 1 {
+            let options = TrainOptions { resume: self.args.resume, stop_after: self.args.stop_after };
+            train_run::<B>(&config, &dataset, &self.args.out, options, &device, "train", &mut meter)?;
+        } else {
+            parallel_run::<B>(&config, &dataset, &self.args, &devices, &parallel, &mut meter)?;
+        }
+        let steps = self.args.stop_after.map_or(config.steps, |s| s.min(config.steps));
+        println!("trained {steps} steps into {}", self.args.out.display());
+        if let Some(rate) = meter.steps_per_second() {
+            println!(
+                "speed: {rate:.2} steps/s, {:.2} frames/s ({} frames per step on {} peer(s), after the first step)",
+                rate * config.batch_size as f64,
+                config.batch_size,
+                devices.len() * parallel.nodes
+            );
+        }
         Ok(())
     }
 }
@@ -425,10 +568,26 @@ impl BackendJob for DemoJob {
         let ssl = config.clone();
         let no_ssl = config.clone().without_ssl();
         let inner = device.clone();
-        let ssl_model = train_run::<B>(&ssl, &dataset, &a.out.join("run-ssl"), true, &device, "SSLCounter")?;
+        let resume = TrainOptions { resume: true, stop_after: None };
+        let ssl_model = train_run::<B>(
+            &ssl,
+            &dataset,
+            &a.out.join("run-ssl"),
+            resume,
+            &device,
+            "SSLCounter",
+            &mut Meter::default(),
+        )?;
         let ssl_eval = evaluate(&ssl_model, &dataset, Split::Test, ssl.density_scale, &inner)?;
-        let base_model =
-            train_run::<B>(&no_ssl, &dataset, &a.out.join("run-no-ssl"), true, &device, "no SSL")?;
+        let base_model = train_run::<B>(
+            &no_ssl,
+            &dataset,
+            &a.out.join("run-no-ssl"),
+            resume,
+            &device,
+            "no SSL",
+            &mut Meter::default(),
+        )?;
         let base_eval = evaluate(&base_model, &dataset, Split::Test, no_ssl.density_scale, &inner)?;
         // The late-fusion baseline reads the supervised-only model's per-view density maps.
         let fusion_eval = sslcounter_train::evaluate_late_fusion(
