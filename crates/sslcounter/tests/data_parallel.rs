@@ -26,10 +26,12 @@ use sslcounter_train::{
 type B = Autodiff<NdArray>;
 
 /// Largest weight difference allowed between 2 peers x 1 frame and 1 peer x 2 frames after
-/// `STEPS` AdamW steps of learning rate <= 2e-3 (measured: a few 1e-7 in one process, where
-/// only the order of the additions differs; a few 1e-6 across processes).
+/// `STEPS` AdamW steps of learning rate <= 2e-3 (measured: 1.2e-7 as threads, 1.8e-7 as
+/// processes, 1.3e-7 resuming on another peer count; only the order of the additions differs,
+/// and the weights are of order 0.1-1, so this is float rounding).
 const WEIGHT_TOL: f32 = 2e-5;
-/// Relative difference allowed between their logged batch losses (measured: below 1e-6).
+/// Relative difference allowed between their logged batch losses (measured: at most 4e-7, the
+/// reduced losses travel as f32).
 const LOSS_TOL: f64 = 1e-4;
 const STEPS: usize = 4;
 
@@ -74,11 +76,14 @@ fn losses(run: &Path) -> Vec<(u64, f64)> {
 fn assert_same_losses(a: &Path, b: &Path) {
     let (la, lb) = (losses(a), losses(b));
     assert_eq!(la.len(), lb.len(), "{la:?} vs {lb:?}");
+    let mut worst = 0.0f64;
     for ((sa, va), (sb, vb)) in la.iter().zip(&lb) {
         assert_eq!(sa, sb);
         let rel = (va - vb).abs() / va.abs().max(1e-12);
         assert!(rel <= LOSS_TOL, "step {sa}: loss {va} vs {vb} (relative {rel:e})");
+        worst = worst.max(rel);
     }
+    eprintln!("largest relative loss difference: {worst:e}");
 }
 
 /// The model of a run's last checkpoint.
@@ -272,6 +277,7 @@ fn a_node_that_never_joins_stops_the_other_after_the_timeout() {
     let e = stderr(&o);
     assert_eq!(o.status.code(), Some(1), "{e}");
     assert!(e.contains("peer 0 of 2: the other peers did not all join within 3 s"), "{e}");
+    eprintln!("never joined, after {took:?}: {}", e.lines().last().unwrap_or(""));
     assert!(took < Duration::from_secs(60), "took {took:?}");
     assert!(!run.join("LOCK").exists(), "the stopped run released its lock");
 }
@@ -298,6 +304,7 @@ fn a_node_that_dies_stops_the_other_and_the_run_resumes_on_one_process() {
     let e = stderr(&o);
     assert_eq!(o.status.code(), Some(1), "{e}");
     assert!(e.contains("peer 0 of 2: step "), "{e}");
+    eprintln!("killed, stopped after {:?}: {}", killed.elapsed(), e.lines().last().unwrap_or(""));
     assert!(killed.elapsed() < Duration::from_secs(60), "took {:?}", killed.elapsed());
     assert!(!run.join("LOCK").exists(), "the stopped run released its lock");
     let newest = checkpoint_weights(&run).0;
