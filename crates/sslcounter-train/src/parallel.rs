@@ -84,7 +84,7 @@ impl ParallelConfig {
             )));
         }
         let peers = devices * self.nodes;
-        if batch_size % peers != 0 {
+        if !batch_size.is_multiple_of(peers) {
             return Err(TrainError::config(
                 "batch_size",
                 format!(

@@ -288,7 +288,7 @@ pub(crate) fn run_peer<B: AutodiffBackend>(
 ) -> Result<System<B>, TrainError> {
     config.validate()?;
     let global = config.batch_size;
-    if global % peer.peers != 0 {
+    if !global.is_multiple_of(peer.peers) {
         return Err(TrainError::config(
             "batch_size",
             format!("{global} frames per step cannot be split evenly over {} peers", peer.peers),
