@@ -135,11 +135,18 @@ fn split_axes<B: Backend>(points: Tensor<B, 3>) -> [Tensor<B, 2>; 3] {
 /// Trilinear lookup by row gathers of the 8 corners.
 ///
 /// The volume is flattened to `[B Z Y X, C]` (channels last, so a corner is one contiguous
-/// row); for each of the 8 corners, the corner rows of all points are gathered (`gather_nd`)
-/// with computed flat indices, scaled by the product of the per-axis fractions and summed. The
-/// backward of a row gather is a row scatter-add into the volume gradient. Accumulating corner
-/// by corner keeps the intermediates at `[B N, C]` instead of `[B, N, 8, C]` (about twice as
-/// fast on ndarray at the benchmark shape).
+/// row); for each of the 8 corners, the corner rows of all points are selected (`select` on
+/// dimension 0) with computed flat indices, scaled by the product of the per-axis fractions and
+/// summed. The backward of a row select is a row add (`select_assign`) into the volume
+/// gradient. Accumulating corner by corner keeps the intermediates at `[B N, C]` instead of
+/// `[B, N, 8, C]` (about twice as fast on ndarray at the benchmark shape).
+///
+/// Why `select` and not `gather_nd`: many points share a corner, so the backward adds many
+/// rows into the same volume row. burn 0.21's GPU kernel for `scatter_nd` (the backward of
+/// `gather_nd`) runs one thread per added element with a plain read-modify-write, so on wgpu
+/// concurrent additions to one row are lost (the backend parity suite measured a volume
+/// gradient 58 % off); its `select_assign` kernel gives each thread one channel and loops over
+/// the rows, which is race-free on every backend.
 ///
 /// - `volume`: `[B, C, Z, Y, X]`.
 /// - `points`: `[B, N, 3]`, normalised `(x, y, z)`, border-clamped outside `[-1, 1]`.
@@ -170,12 +177,10 @@ pub fn trilinear_gather<B: Backend>(volume: Tensor<B, 5>, points: Tensor<B, 3>) 
             let zy = zi.clone() + yi.clone(); // [B, N]
             let wzy = wz.clone() * wy.clone(); // [B, N]
             for (xi, wx) in xs.iter().zip(&gx) {
-                let index = (zy.clone() + xi.clone()).reshape([b * n, 1]); // [B N, 1]
+                let index = (zy.clone() + xi.clone()).reshape([b * n]); // [B N]
                 let weight = (wzy.clone() * wx.clone()).reshape([b * n, 1]); // [B N, 1]
-                                                                             // A row gather (backward: a row scatter-add). The reshape is a no-op forward; its
-                                                                             // backward hands the gather a contiguous gradient, which burn-ndarray's
-                                                                             // scatter_nd requires.
-                let corner = rows.clone().gather_nd::<2, 2>(index).reshape([b * n, c]); // [B N, C]
+                                                                             // A row select (backward: a row add into the volume gradient).
+                let corner = rows.clone().select(0, index); // [B N, C]
                 let term = corner * weight;
                 acc = Some(match acc {
                     Some(sum) => sum + term,
