@@ -1,8 +1,9 @@
 //! Project tasks, run as `cargo xtask <task>` (an alias in `.cargo/config.toml`).
 //!
-//! - `bench`: runs the benchmark harnesses in release mode (the decoder of `sslcounter-render`,
-//!   the synthetic generator of `sslcounter-data`), writes their JSON under `bench/` and
-//!   `bench/results.md`, a table of the numbers with the machine they ran on.
+//! - `bench`: runs the benchmark harnesses in release mode (the decoder of `sslcounter-render`;
+//!   lifting, training step and inference of `sslcounter-train`; the synthetic generator of
+//!   `sslcounter-data`), writes their JSON under `bench/`, all of it merged with the machine into
+//!   `bench/results.json`, and `bench/results.md`, the tables of the numbers.
 //!
 //! - `reproduce-tables`: the paper's six tables and two figures from the project's own code
 //!   (see [`tables`]), under `results/<profile>/`.
@@ -35,6 +36,9 @@ enum Task {
         /// Also measure burn-flex (compiles it: several minutes on 2 cores).
         #[arg(long)]
         flex: bool,
+        /// Also measure burn-wgpu (needs a GPU adapter or Mesa's software Vulkan driver).
+        #[arg(long)]
+        wgpu: bool,
         /// Only rewrite bench/results.md from the JSON already in bench/.
         #[arg(long)]
         report_only: bool,
@@ -52,14 +56,23 @@ enum Task {
         /// Train nothing: write the tables from the cells already under results/<profile>/.
         #[arg(long)]
         report_only: bool,
+        /// Use this already-built `sslcounter` binary instead of building one, so that builds in
+        /// the same target directory cannot swap the binary under a long reproduction. It must be
+        /// built with the profile's settings (release for cpu and gpu; `--features wgpu` for gpu).
+        #[arg(long)]
+        binary: Option<PathBuf>,
     },
 }
 
 fn main() -> Result<()> {
     match Cli::parse().task {
-        Task::Bench { quick, flex, report_only } => bench(quick, flex, report_only),
-        Task::ReproduceTables { profile, only, report_only } => {
-            let binary = build_cli(&tables::Profile::named(&profile)?)?;
+        Task::Bench { quick, flex, wgpu, report_only } => bench(quick, flex, wgpu, report_only),
+        Task::ReproduceTables { profile, only, report_only, binary } => {
+            let binary = match binary {
+                Some(path) if path.is_file() => path,
+                Some(path) => bail!("--binary {}: no such file", path.display()),
+                None => build_cli(&tables::Profile::named(&profile)?)?,
+            };
             tables::reproduce(&root(), &profile, &only, binary, report_only)
         }
     }
@@ -97,44 +110,67 @@ fn root() -> PathBuf {
         .unwrap_or_else(|| PathBuf::from("."))
 }
 
-fn bench(quick: bool, flex: bool, report_only: bool) -> Result<()> {
+/// Runs one benchmark target in release mode with `features`, passing it `out` (and `--quick`).
+fn cargo_bench(package: &str, bench: &str, features: &[&str], out: &Path, quick: bool) -> Result<()> {
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let mut cmd = Command::new(cargo);
+    cmd.current_dir(root()).args(["bench", "-p", package, "--bench", bench]);
+    if !features.is_empty() {
+        cmd.args(["--features", &features.join(",")]);
+    }
+    cmd.arg("--").arg(out);
+    if quick {
+        cmd.arg("--quick");
+    }
+    let status = cmd.status().context("running cargo bench")?;
+    if !status.success() {
+        bail!("the {bench} benchmark of {package} failed ({status})");
+    }
+    Ok(())
+}
+
+fn bench(quick: bool, flex: bool, wgpu: bool, report_only: bool) -> Result<()> {
     let root = root();
     let dir = root.join("bench");
     std::fs::create_dir_all(&dir)?;
     let decoder_json = dir.join("decoder.json");
     if !report_only {
-        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-        let mut cmd = Command::new(cargo);
-        cmd.current_dir(&root).args(["bench", "-p", "sslcounter-render", "--bench", "decoder"]);
+        // ndarray as the command line builds it (SIMD kernels, threaded matmul).
+        let mut features = vec!["ndarray-threads"];
         if flex {
-            cmd.args(["--features", "flex"]);
+            features.push("flex");
         }
-        cmd.arg("--").arg(&decoder_json);
-        if quick {
-            cmd.arg("--quick");
+        cargo_bench("sslcounter-render", "decoder", &features, &decoder_json, quick)?;
+        if wgpu {
+            features.push("wgpu");
         }
-        let status = cmd.status().context("running cargo bench")?;
-        if !status.success() {
-            bail!("the decoder benchmark failed ({status})");
-        }
-        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-        let mut cmd = Command::new(cargo);
-        cmd.current_dir(&root).args(["bench", "-p", "sslcounter-data", "--bench", "generator", "--"]);
-        cmd.arg(dir.join("generator.json"));
-        if quick {
-            cmd.arg("--quick");
-        }
-        let status = cmd.status().context("running cargo bench")?;
-        if !status.success() {
-            bail!("the generator benchmark failed ({status})");
-        }
+        cargo_bench("sslcounter-train", "pipeline", &features, &dir.join("pipeline.json"), quick)?;
+        cargo_bench("sslcounter-data", "generator", &[], &dir.join("generator.json"), quick)?;
         // Recorded when the numbers are measured, so a later report names the right machine.
         std::fs::write(dir.join("machine.txt"), machine())?;
     }
+    let merged = merged_results(&dir)?;
+    std::fs::write(dir.join("results.json"), format!("{}\n", serde_json::to_string_pretty(&merged)?))?;
     let report = report(&decoder_json)?;
     std::fs::write(dir.join("results.md"), &report)?;
     print!("{report}");
     Ok(())
+}
+
+/// `bench/results.json`: the machine and every harness's JSON under one object.
+fn merged_results(dir: &Path) -> Result<Value> {
+    let mut out = serde_json::Map::new();
+    let machine = std::fs::read_to_string(dir.join("machine.txt")).unwrap_or_else(|_| "not recorded".into());
+    out.insert("machine".into(), Value::String(machine.trim().to_string()));
+    for name in ["decoder", "pipeline", "generator"] {
+        let path = dir.join(format!("{name}.json"));
+        if let Ok(text) = std::fs::read_to_string(&path) {
+            let v: Value =
+                serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+            out.insert(name.into(), v);
+        }
+    }
+    Ok(Value::Object(out))
 }
 
 /// The machine a report describes: CPU model, logical cores, date.
@@ -207,6 +243,12 @@ fn report(decoder_json: &Path) -> Result<String> {
             run["sweep"]["loglog_slope"].as_f64().map_or("n/a".into(), |x| format!("{x:.2}"))
         ));
     }
+    let pipeline_json = decoder_json.with_file_name("pipeline.json");
+    if let Ok(text) = std::fs::read_to_string(&pipeline_json) {
+        let p: Value =
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", pipeline_json.display()))?;
+        out.push_str(&pipeline_report(&p));
+    }
     let generator_json = decoder_json.with_file_name("generator.json");
     if let Ok(text) = std::fs::read_to_string(&generator_json) {
         let g: Value =
@@ -225,4 +267,70 @@ fn report(decoder_json: &Path) -> Result<String> {
         }
     }
     Ok(out)
+}
+
+/// The sections of `bench/pipeline.json`: lifting, training step and inference, sweeps.
+fn pipeline_report(p: &Value) -> String {
+    let f = |v: &Value, digits: usize| v.as_f64().map_or("n/a".into(), |x| format!("{x:.digits$}"));
+    let runs = p["runs"].as_array().cloned().unwrap_or_default();
+    let peak = p["cpu_peak"]["gflops"].as_f64();
+    let mut out = String::new();
+    out.push_str(
+        "\n## Lifting (forward + backward)\n\n3 views, 32-channel features at strides 4, 8, 16 of 96 x 128 \
+         images, 48 x 48 x 8 voxel centres, bilinear sampling per level, masked mean and variance.\n\n\
+         | backend | sampler | median ms | voxel-views / s |\n|---|---|---|---|\n",
+    );
+    for run in &runs {
+        for l in run["lifting"].as_array().into_iter().flatten() {
+            out.push_str(&format!(
+                "| {} | {} | {} | {:.3e} |\n",
+                run["backend"].as_str().unwrap_or("?"),
+                l["sampler"].as_str().unwrap_or("?"),
+                f(&l["median_ms"], 1),
+                l["voxel_views_per_s"].as_f64().unwrap_or(f64::NAN)
+            ));
+        }
+    }
+    out.push_str(
+        "\n## Training step and inference per multi-view frame (`small` config, synthetic CityStreet)\n\n\
+         FLOPs from the analytic cost model (forward of the frame plus the decoded ray samples; a \
+         training step counts 3 x forward).",
+    );
+    match (peak, p["cpu_peak"]["how"].as_str()) {
+        (Some(g), Some(how)) => out.push_str(&format!(" Nominal CPU peak: {g:.0} GFLOP/s ({how}).\n\n")),
+        _ => out.push_str(" Nominal CPU peak: not known.\n\n"),
+    }
+    out.push_str(
+        "| backend | train step ms | frames / s | GFLOP/s | % of CPU peak | inference ms | inference GFLOP/s |\n\
+         |---|---|---|---|---|---|---|\n",
+    );
+    for run in &runs {
+        let t = &run["train_step"];
+        let share = match (t["achieved_gflops"].as_f64(), peak) {
+            (Some(a), Some(p)) if p > 0.0 => format!("{:.1}", 100.0 * a / p),
+            _ => "n/a".into(),
+        };
+        out.push_str(&format!(
+            "| {} | {} | {} | {} | {share} | {} | {} |\n",
+            run["backend"].as_str().unwrap_or("?"),
+            f(&t["median_ms"], 1),
+            f(&t["frames_per_s"], 2),
+            f(&t["achieved_gflops"], 2),
+            f(&run["inference"]["median_ms"], 1),
+            f(&run["inference"]["achieved_gflops"], 2),
+        ));
+    }
+    out.push_str(
+        "\n## Scaling sweeps (log-log slopes; 1 = linear)\n\n\
+         | backend | lifting vs voxels x views | training step vs image pixels |\n|---|---|---|\n",
+    );
+    for run in &runs {
+        out.push_str(&format!(
+            "| {} | {} | {} |\n",
+            run["backend"].as_str().unwrap_or("?"),
+            f(&run["lifting_sweep_loglog_slope"], 2),
+            f(&run["image_sweep_loglog_slope"], 2),
+        ));
+    }
+    out
 }

@@ -6,12 +6,10 @@
 //! threads under `--features ndarray-threads`), and burn-flex too under `--features flex`.
 #![allow(missing_docs)]
 
-use std::path::PathBuf;
-
 use burn::tensor::backend::AutodiffBackend;
 use serde::Serialize;
 use sslcounter_render::bench::{
-    bench_inputs, decoder_step, decoder_step_chunked, loglog_slope, lookup_step, random_points,
+    bench_args, bench_inputs, decoder_step, decoder_step_chunked, loglog_slope, lookup_step, random_points,
     random_volume, time_runs, BenchDecoder, DecoderShape, Timing,
 };
 use sslcounter_render::trilinear::TrilinearMethod;
@@ -180,12 +178,7 @@ fn run<B: AutodiffBackend>(
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let quick = args.iter().any(|a| a == "--quick");
-    let out =
-        args.iter().find(|a| !a.starts_with("--")).map(PathBuf::from).unwrap_or_else(|| {
-            PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../bench/decoder.json"))
-        });
+    let (out, quick) = bench_args(concat!(env!("CARGO_MANIFEST_DIR"), "/../../bench/decoder.json"));
     let plan = if quick {
         Plan {
             warmup: 1,

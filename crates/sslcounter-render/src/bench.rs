@@ -423,6 +423,15 @@ pub fn time_runs(
     Ok(Timing { median_ms, min_ms: ms[0], max_ms: ms[repetitions - 1], warmup, repetitions })
 }
 
+/// The command line every benchmark binary takes: `[OUT.json] [--quick]`. Returns the output
+/// path (`default_out` when none is given) and whether `--quick` was passed.
+pub fn bench_args(default_out: &str) -> (std::path::PathBuf, bool) {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let quick = args.iter().any(|a| a == "--quick");
+    let out = args.iter().find(|a| !a.starts_with("--")).map_or_else(|| default_out.into(), Into::into);
+    (out, quick)
+}
+
 /// Least-squares slope of `ln y` against `ln x` (1 for cost linear in `x`); `None` with fewer
 /// than two distinct positive `x` or any non-positive value.
 pub fn loglog_slope(points: &[(f64, f64)]) -> Option<f64> {

@@ -1,0 +1,431 @@
+//! Pipeline benchmark: `cargo bench -p sslcounter-train --bench pipeline [-- OUT.json] [--quick]`.
+//!
+//! Measures, per backend (ndarray always; burn-flex under `--features flex`; burn-wgpu under
+//! `--features wgpu` when an adapter works):
+//!
+//! - the lifting step at a fixed shape: 3 views, 32-channel features at strides 4, 8 and 16 of
+//!   96 x 128 images, 48 x 48 x 8 voxel centres, bilinear sampling per level, masked mean and
+//!   variance over the views that see each voxel, forward plus backward (voxel-views per second),
+//!   and its sweep over voxels x views;
+//! - a full training step (forward, backward, AdamW) and an inference pass per multi-view frame
+//!   for the `small` configuration on the synthetic CityStreet preset, with the achieved FLOP/s
+//!   of the training step from the analytic cost model (`SslCounterConfig::cost_for`: forward
+//!   FLOPs of the frame plus the decoded ray samples, times 3 for forward and backward);
+//! - the training step against image size (the sweep's log-log slope in pixels).
+//!
+//! Medians after warm-up. Writes JSON to `OUT.json` (default `bench/pipeline.json` at the
+//! workspace root).
+#![allow(missing_docs)]
+
+use burn::module::AutodiffModule;
+use burn::optim::{AdamWConfig, GradientsParams, Optimizer};
+use burn::tensor::backend::AutodiffBackend;
+use burn::tensor::{Distribution, ElementConversion, Tensor};
+use serde::Serialize;
+use sslcounter_data::{generate, Dataset, Frame, Labels, Preset, Size, Split, SynthConfig};
+use sslcounter_geometry::{Camera, VoxelGrid};
+use sslcounter_model::encoder::pyramid_sizes;
+use sslcounter_model::{FeatureSampler, LiftingConfig, LiftingPlan};
+use sslcounter_render::bench::{bench_args, loglog_slope, time_runs, Timing};
+use sslcounter_train::batch::frame_inputs;
+use sslcounter_train::step::{frame_losses, StepKind};
+use sslcounter_train::trainer::{frame_grid, init_system, model_config};
+use sslcounter_train::{System, TrainConfig};
+
+type Error = Box<dyn std::error::Error>;
+
+/// The fixed lifting shape of the benchmark.
+const LIFT_VIEWS: usize = 3;
+const LIFT_CHANNELS: usize = 32;
+const LIFT_IMAGE: [usize; 2] = [96, 128];
+const LIFT_GRID: [usize; 3] = [48, 48, 8];
+
+#[derive(Serialize)]
+struct LiftingTiming {
+    sampler: FeatureSampler,
+    views: usize,
+    channels: usize,
+    image: [usize; 2],
+    grid: [usize; 3],
+    voxels: usize,
+    #[serde(flatten)]
+    timing: Timing,
+    voxel_views_per_s: f64,
+}
+
+#[derive(Serialize)]
+struct LiftingPoint {
+    views: usize,
+    grid: [usize; 3],
+    voxel_views: usize,
+    median_ms: f64,
+}
+
+#[derive(Serialize)]
+struct StepTiming {
+    preset: &'static str,
+    image: [usize; 2],
+    views: usize,
+    rays_per_view: usize,
+    samples_per_ray: usize,
+    #[serde(flatten)]
+    timing: Timing,
+    frames_per_s: f64,
+    /// Analytic FLOPs of one step (3 x forward: frame encoder to scene density plus the decoded
+    /// ray samples).
+    flops_per_step: f64,
+    achieved_gflops: f64,
+}
+
+#[derive(Serialize)]
+struct InferenceTiming {
+    #[serde(flatten)]
+    timing: Timing,
+    frames_per_s: f64,
+    flops_per_frame: f64,
+    achieved_gflops: f64,
+}
+
+#[derive(Serialize)]
+struct ImagePoint {
+    image: [usize; 2],
+    pixels: usize,
+    median_ms: f64,
+}
+
+#[derive(Serialize)]
+struct BackendRun {
+    backend: String,
+    lifting: Vec<LiftingTiming>,
+    lifting_sweep: Vec<LiftingPoint>,
+    lifting_sweep_loglog_slope: Option<f64>,
+    train_step: StepTiming,
+    inference: InferenceTiming,
+    image_sweep: Vec<ImagePoint>,
+    image_sweep_loglog_slope: Option<f64>,
+}
+
+#[derive(Serialize)]
+struct Peak {
+    /// `cores x clock x FLOP per cycle` (f32 FMA lanes from the CPU's instruction-set flags).
+    gflops: f64,
+    how: String,
+}
+
+#[derive(Serialize)]
+struct Report {
+    schema: &'static str,
+    optimised: bool,
+    available_parallelism: usize,
+    cpu_peak: Option<Peak>,
+    runs: Vec<BackendRun>,
+}
+
+struct Plan {
+    warmup: usize,
+    repetitions: usize,
+    sweep_repetitions: usize,
+    lift_grids: &'static [[usize; 3]],
+    image_scales: &'static [f64],
+}
+
+/// The cameras and scene box of a synthetic rig with `views` views.
+fn rig(views: usize) -> Result<(Vec<Camera>, sslcounter_geometry::Aabb), Error> {
+    let mut cfg = SynthConfig::preset(Preset::CityStreet, Size::Tiny, 0);
+    cfg.frames = [1, 0, 0];
+    let data = generate(&cfg)?;
+    let frame = data.samples.first().ok_or("no frame generated")?.frame();
+    let cameras: Vec<Camera> = frame.views.iter().take(views).map(|v| v.camera.clone()).collect();
+    if cameras.len() < views {
+        return Err(format!("the rig has {} views, {views} wanted", cameras.len()).into());
+    }
+    Ok((cameras, frame.scene_box))
+}
+
+fn lifting_step<B: AutodiffBackend>(
+    sampler: FeatureSampler,
+    views: usize,
+    grid_dims: [usize; 3],
+    plan: &Plan,
+    repetitions: usize,
+    device: &B::Device,
+) -> Result<Timing, Error> {
+    let (cameras, aabb) = rig(views)?;
+    let grid = VoxelGrid::new(aabb, grid_dims)?;
+    let lift_plan = LiftingPlan::<B>::new(&cameras, &grid, LIFT_IMAGE, device)?;
+    let lifting = LiftingConfig { channels: LIFT_CHANNELS, sampler }.init::<B>(device);
+    let features: Vec<Tensor<B, 4>> = pyramid_sizes(LIFT_IMAGE)
+        .iter()
+        .map(|&[h, w]| Tensor::random([views, LIFT_CHANNELS, h, w], Distribution::Uniform(-1.0, 1.0), device))
+        .collect();
+    Ok(time_runs(plan.warmup, repetitions, |_| {
+        let levels: Vec<Tensor<B, 4>> = features.iter().map(|f| f.clone().require_grad()).collect();
+        let pyramid = [levels[0].clone(), levels[1].clone(), levels[2].clone()];
+        let fused = lifting.forward(&pyramid, &lift_plan).map_err(|e| {
+            sslcounter_render::RenderError::Invalid { name: "lifting", detail: e.to_string() }
+        })?;
+        let grads = fused.sum().backward();
+        let g = levels[0].grad(&grads).map(|g| g.sum().into_scalar().elem::<f64>()).unwrap_or(0.0);
+        Ok(g)
+    })?)
+}
+
+struct StepSetup<B: AutodiffBackend> {
+    dataset: Dataset,
+    config: TrainConfig,
+    system: System<B>,
+}
+
+fn small_setup<B: AutodiffBackend>(scale: f64, device: &B::Device) -> Result<StepSetup<B>, Error> {
+    let mut cfg = SynthConfig::preset(Preset::CityStreet, Size::Small, 0);
+    cfg.frames = [2, 0, 0];
+    cfg.width = ((f64::from(cfg.width) * scale) as u32).max(16);
+    cfg.height = ((f64::from(cfg.height) * scale) as u32).max(16);
+    let dataset = generate(&cfg)?;
+    let config = TrainConfig::small().resolved_for(dataset.depth_prior)?;
+    let network = model_config(&config, &dataset)?;
+    let system = init_system::<B>(&network, 0, device)?;
+    Ok(StepSetup { dataset, config, system })
+}
+
+fn first_frame(dataset: &Dataset) -> Result<(&Frame, &Labels), Error> {
+    let s = dataset.split(Split::Train).next().ok_or("no training frame")?;
+    Ok((s.frame(), s.labels()))
+}
+
+/// Median time of one full training step (supervised and SSL terms, backward, AdamW).
+fn train_steps<B: AutodiffBackend>(
+    setup: StepSetup<B>,
+    warmup: usize,
+    repetitions: usize,
+    device: &B::Device,
+) -> Result<(Timing, StepSetup<B>), Error> {
+    let StepSetup { dataset, config, system } = setup;
+    let (frame, labels) = first_frame(&dataset)?;
+    let grid = frame_grid(&dataset, frame)?;
+    let mut optim = AdamWConfig::new().init::<B, System<B>>();
+    let mut model = Some(system);
+    let timing = time_runs(warmup, repetitions, |i| {
+        let Some(current) = model.take() else { return Ok(0.0) };
+        let kind = StepKind { supervised: true, ssl: true, seed: i as u64 };
+        let losses = frame_losses(&current, &config, frame, Some(labels), &grid, kind, device)
+            .map_err(|e| sslcounter_render::RenderError::Invalid { name: "step", detail: e.to_string() })?;
+        let Some(total) = losses.total() else { return Ok(0.0) };
+        let value = total.clone().into_scalar().elem::<f64>();
+        let grads = GradientsParams::from_grads(total.backward(), &current);
+        let next = optim.step(1e-4, current, grads);
+        // Wait for the update on asynchronous backends.
+        let _ = B::sync(device);
+        model = Some(next);
+        Ok(value)
+    })?;
+    let system = model.ok_or("the model was lost in a step")?;
+    Ok((timing, StepSetup { dataset, config, system }))
+}
+
+fn run<B: AutodiffBackend>(backend: &str, plan: &Plan, device: B::Device) -> Result<BackendRun, Error> {
+    eprintln!("== {backend}");
+    // Lifting at the fixed shape.
+    let mut lifting = Vec::new();
+    for sampler in [FeatureSampler::Trilinear, FeatureSampler::GridSample] {
+        let timing = lifting_step::<B>(sampler, LIFT_VIEWS, LIFT_GRID, plan, plan.repetitions, &device)?;
+        let voxels = LIFT_GRID.iter().product::<usize>();
+        let voxel_views_per_s = (voxels * LIFT_VIEWS) as f64 / (timing.median_ms * 1e-3);
+        eprintln!("lifting {sampler:?}: {:.2} ms, {:.3e} voxel-views/s", timing.median_ms, voxel_views_per_s);
+        lifting.push(LiftingTiming {
+            sampler,
+            views: LIFT_VIEWS,
+            channels: LIFT_CHANNELS,
+            image: LIFT_IMAGE,
+            grid: LIFT_GRID,
+            voxels,
+            timing,
+            voxel_views_per_s,
+        });
+    }
+    let mut lifting_sweep = Vec::new();
+    for &grid in plan.lift_grids {
+        for views in 1..=LIFT_VIEWS {
+            let t = lifting_step::<B>(
+                FeatureSampler::default(),
+                views,
+                grid,
+                plan,
+                plan.sweep_repetitions,
+                &device,
+            )?;
+            let voxel_views = grid.iter().product::<usize>() * views;
+            eprintln!("lifting sweep {grid:?} x {views} views: {:.2} ms", t.median_ms);
+            lifting_sweep.push(LiftingPoint { views, grid, voxel_views, median_ms: t.median_ms });
+        }
+    }
+    let fit: Vec<(f64, f64)> = lifting_sweep.iter().map(|p| (p.voxel_views as f64, p.median_ms)).collect();
+    let lifting_sweep_loglog_slope = loglog_slope(&fit);
+
+    // Training step and inference for the small config.
+    let setup = small_setup::<B>(1.0, &device)?;
+    let (frame, _) = first_frame(&setup.dataset)?;
+    let views = frame.views.len();
+    let image = [frame.views[0].image.height as usize, frame.views[0].image.width as usize];
+    let network = model_config(&setup.config, &setup.dataset)?;
+    let grid = frame_grid(&setup.dataset, frame)?;
+    let cost = network.cost_for(views, image, grid.dims)?;
+    let points = views * setup.config.rays_per_view * setup.config.samples_per_ray;
+    let flops_per_step = 3.0 * (cost.frame_flops() + cost.decoder_flops(points)) as f64;
+    let (config_rays, config_samples) = (setup.config.rays_per_view, setup.config.samples_per_ray);
+    let (timing, setup) = train_steps(setup, plan.warmup, plan.repetitions, &device)?;
+    let achieved_gflops = flops_per_step / (timing.median_ms * 1e-3) / 1e9;
+    eprintln!("train step: {:.1} ms, {:.2} GFLOP/s", timing.median_ms, achieved_gflops);
+    let train_step = StepTiming {
+        preset: "citystreet small",
+        image,
+        views,
+        rays_per_view: config_rays,
+        samples_per_ray: config_samples,
+        frames_per_s: 1e3 / timing.median_ms,
+        timing,
+        flops_per_step,
+        achieved_gflops,
+    };
+    let inference = {
+        let (frame, _) = first_frame(&setup.dataset)?;
+        let model = setup.system.valid();
+        let inputs = frame_inputs::<B::InnerBackend>(frame, &device)?;
+        let grid = frame_grid(&setup.dataset, frame)?;
+        let timing = time_runs(plan.warmup, plan.repetitions, |_| {
+            let out = model.network.forward(inputs.images.clone(), &inputs.cameras, &grid).map_err(|e| {
+                sslcounter_render::RenderError::Invalid { name: "forward", detail: e.to_string() }
+            })?;
+            Ok(out.scene_count().into_scalar().elem::<f64>())
+        })?;
+        let flops_per_frame = cost.frame_flops() as f64;
+        eprintln!("inference: {:.1} ms/frame", timing.median_ms);
+        InferenceTiming {
+            frames_per_s: 1e3 / timing.median_ms,
+            achieved_gflops: flops_per_frame / (timing.median_ms * 1e-3) / 1e9,
+            flops_per_frame,
+            timing,
+        }
+    };
+
+    // Training step against image size.
+    let mut image_sweep = Vec::new();
+    for &scale in plan.image_scales {
+        let setup = small_setup::<B>(scale, &device)?;
+        let (frame, _) = first_frame(&setup.dataset)?;
+        let image = [frame.views[0].image.height as usize, frame.views[0].image.width as usize];
+        let (t, _) = train_steps(setup, 1, plan.sweep_repetitions, &device)?;
+        eprintln!("train step at {image:?}: {:.1} ms", t.median_ms);
+        image_sweep.push(ImagePoint { image, pixels: image[0] * image[1], median_ms: t.median_ms });
+    }
+    let fit: Vec<(f64, f64)> = image_sweep.iter().map(|p| (p.pixels as f64, p.median_ms)).collect();
+    Ok(BackendRun {
+        backend: backend.to_string(),
+        lifting,
+        lifting_sweep,
+        lifting_sweep_loglog_slope,
+        train_step,
+        inference,
+        image_sweep_loglog_slope: loglog_slope(&fit),
+        image_sweep,
+    })
+}
+
+/// Nominal f32 peak of this CPU: logical cores x clock x FLOP per cycle per core (two FMA units
+/// of 16 lanes with AVX-512, of 8 with AVX2 + FMA, else 4-lane SSE without FMA).
+fn cpu_peak() -> Option<Peak> {
+    let info = std::fs::read_to_string("/proc/cpuinfo").ok()?;
+    let flags = info.lines().find(|l| l.starts_with("flags"))?.to_string();
+    let has = |f: &str| flags.split_whitespace().any(|x| x == f);
+    let mhz: f64 = info.lines().find(|l| l.starts_with("cpu MHz"))?.split(':').nth(1)?.trim().parse().ok()?;
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get()) as f64;
+    let (per_cycle, isa) = if has("avx512f") {
+        (64.0, "AVX-512: 2 FMA x 16 lanes x 2")
+    } else if has("avx2") && has("fma") {
+        (32.0, "AVX2: 2 FMA x 8 lanes x 2")
+    } else {
+        (8.0, "SSE: 2 x 4 lanes")
+    };
+    Some(Peak {
+        gflops: cores * mhz * 1e-3 * per_cycle,
+        how: format!("{cores} logical cores x {mhz:.0} MHz x {per_cycle} FLOP/cycle ({isa})"),
+    })
+}
+
+#[cfg(feature = "wgpu")]
+fn wgpu_device() -> Option<burn::backend::wgpu::WgpuDevice> {
+    let device = burn::backend::wgpu::WgpuDevice::default();
+    let probe = device.clone();
+    std::panic::catch_unwind(move || Tensor::<burn::backend::Wgpu, 1>::ones([4], &probe).sum().into_scalar())
+        .ok()
+        .map(|_| device)
+}
+
+fn main() -> Result<(), Error> {
+    let (out, quick) = bench_args(concat!(env!("CARGO_MANIFEST_DIR"), "/../../bench/pipeline.json"));
+    let plan = if quick {
+        Plan {
+            warmup: 1,
+            repetitions: 3,
+            sweep_repetitions: 1,
+            lift_grids: &[[24, 24, 4], [48, 48, 8]],
+            image_scales: &[0.5, 1.0],
+        }
+    } else {
+        Plan {
+            warmup: 2,
+            repetitions: 9,
+            sweep_repetitions: 3,
+            lift_grids: &[[24, 24, 4], [48, 48, 8], [96, 96, 8]],
+            image_scales: &[0.5, 1.0, 1.5, 2.0],
+        }
+    };
+    let ndarray_name = if cfg!(feature = "ndarray-threads") {
+        "ndarray (simd, multi-threads): Autodiff<NdArray<f32>>"
+    } else {
+        "ndarray: Autodiff<NdArray<f32>>"
+    };
+    // Only pushed to when flex or wgpu is compiled in.
+    #[cfg_attr(not(any(feature = "flex", feature = "wgpu")), allow(unused_mut))]
+    let mut runs = vec![run::<burn::backend::Autodiff<burn::backend::NdArray<f32>>>(
+        ndarray_name,
+        &plan,
+        Default::default(),
+    )?];
+    #[cfg(feature = "flex")]
+    runs.push(run::<burn::backend::Autodiff<burn::backend::Flex>>(
+        "flex: Autodiff<Flex<f32>>",
+        &plan,
+        Default::default(),
+    )?);
+    #[cfg(feature = "wgpu")]
+    match wgpu_device() {
+        Some(device) => {
+            let name = format!("wgpu ({}): Autodiff<Wgpu<f32>>", adapter_name());
+            runs.push(run::<burn::backend::Autodiff<burn::backend::Wgpu>>(&name, &plan, device)?)
+        }
+        None => eprintln!("*** wgpu: no usable adapter, skipped ***"),
+    }
+    let report = Report {
+        schema: "sslcounter-train/pipeline-bench/v1",
+        optimised: !cfg!(debug_assertions),
+        available_parallelism: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        cpu_peak: cpu_peak(),
+        runs,
+    };
+    let json = serde_json::to_string_pretty(&report)?;
+    if let Some(dir) = out.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    std::fs::write(&out, format!("{json}\n"))?;
+    println!("{json}");
+    eprintln!("wrote {}", out.display());
+    Ok(())
+}
+
+/// The adapter wgpu picks, as named by `SSLCOUNTER_WGPU_ADAPTER` (set by the caller from
+/// `vulkaninfo`), or "default adapter".
+#[cfg(feature = "wgpu")]
+fn adapter_name() -> String {
+    std::env::var("SSLCOUNTER_WGPU_ADAPTER").unwrap_or_else(|_| "default adapter".into())
+}
