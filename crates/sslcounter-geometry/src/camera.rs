@@ -96,12 +96,38 @@ impl Camera {
     /// outside the image). Still rejects points behind the camera or beyond the lens model's
     /// invertible range.
     pub fn project_unbounded(&self, p_world: &Point3<f64>) -> Result<Point2<f64>, Rejection> {
+        self.project_unbounded_within(p_world, self.distortion.max_radius())
+    }
+
+    /// [`Camera::project`] of many points: one result per point, in order. The lens model's
+    /// invertible radius ([`Distortion::max_radius`], a numerical scan for distorted lenses) is
+    /// found once for all of them.
+    pub fn project_all(&self, points_world: &[Point3<f64>]) -> Vec<Result<Point2<f64>, Rejection>> {
+        let max_radius = self.distortion.max_radius();
+        points_world
+            .iter()
+            .map(|p| {
+                let pixel = self.project_unbounded_within(p, max_radius)?;
+                if self.contains_pixel(&pixel) {
+                    Ok(pixel)
+                } else {
+                    Err(Rejection::OutsideImage { pixel })
+                }
+            })
+            .collect()
+    }
+
+    fn project_unbounded_within(
+        &self,
+        p_world: &Point3<f64>,
+        max_radius: f64,
+    ) -> Result<Point2<f64>, Rejection> {
         let p_cam = self.pose.world_to_camera(p_world);
         if p_cam.z <= MIN_DEPTH {
             return Err(Rejection::BehindCamera);
         }
         let xu = Point2::new(p_cam.x / p_cam.z, p_cam.y / p_cam.z);
-        if xu.coords.norm() > self.distortion.max_radius() {
+        if xu.coords.norm() > max_radius {
             return Err(Rejection::BeyondDistortionRange);
         }
         Ok(self.intrinsics.to_pixel(self.distortion.distort(xu)))
@@ -200,6 +226,24 @@ mod tests {
         let cam = camera(Distortion::RadialTangential { k1: -0.3, k2: 0.1, p1: 0.001, p2: 0.002, k3: 0.0 });
         let px = cam.project(&Point3::origin()).unwrap();
         assert!((px - Point2::new(159.5, 119.5)).norm() < 1e-9, "{px}");
+    }
+
+    #[test]
+    fn project_all_is_project_per_point() {
+        let mut points = vec![Point3::new(0.0, -20.0, 8.0), Point3::new(40.0, 0.0, 0.0)];
+        for i in 0..200 {
+            let a = f64::from(i) * 0.37;
+            points.push(Point3::new(9.0 * a.cos(), 9.0 * a.sin(), 0.02 * f64::from(i)));
+        }
+        for d in [
+            Distortion::None,
+            Distortion::RadialTangential { k1: -0.5, k2: 0.0, p1: 0.001, p2: 0.0, k3: 0.0 },
+            Distortion::Division { kappa: -0.1 },
+        ] {
+            let cam = camera(d);
+            let each: Vec<_> = points.iter().map(|p| cam.project(p)).collect();
+            assert_eq!(cam.project_all(&points), each, "{d:?}");
+        }
     }
 
     #[test]

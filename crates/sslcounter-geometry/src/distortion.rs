@@ -156,6 +156,16 @@ impl Distortion {
     ///
     /// Projection rejects points beyond it. Tangential terms are small and ignored here.
     pub fn max_radius(&self) -> f64 {
+        // Maps without a radial term never fold; the scan below would walk all of its steps to
+        // say so, and projection asks for every point.
+        match *self {
+            Distortion::None => return UNBOUNDED_RADIUS,
+            Distortion::RadialTangential { k1, k2, k3, .. } if k1 == 0.0 && k2 == 0.0 && k3 == 0.0 => {
+                return UNBOUNDED_RADIUS
+            }
+            Distortion::Division { kappa } if kappa == 0.0 => return UNBOUNDED_RADIUS,
+            _ => {}
+        }
         let radial = |r: f64| -> f64 {
             match *self {
                 Distortion::None => r,
@@ -251,6 +261,9 @@ mod tests {
         let expected = rd * (1.0 - 0.3 * rd * rd);
         assert!((d.max_radius() - expected).abs() < 1e-3);
         assert_eq!(Distortion::None.max_radius(), UNBOUNDED_RADIUS);
+        let flat = Distortion::RadialTangential { k1: 0.0, k2: 0.0, p1: 0.01, p2: 0.0, k3: 0.0 };
+        assert_eq!(flat.max_radius(), UNBOUNDED_RADIUS);
+        assert_eq!(Distortion::Division { kappa: 0.0 }.max_radius(), UNBOUNDED_RADIUS);
     }
 
     #[test]

@@ -1,8 +1,8 @@
 //! Lifting the multi-view feature pyramid into a scene-level feature volume (CountFormer-style).
 //!
 //! 1. [`LiftingPlan::new`] projects the voxel centres of a [`VoxelGrid`] into every view with the
-//!    geometry crate's batched projection, once per pyramid level, using each camera resized to
-//!    that level's feature-map size ([`Camera::resized`]). A pixel `(u, v)` becomes the
+//!    geometry crate's host projection ([`Camera::project`], in f64), once per pyramid level,
+//!    using each camera resized to that level's feature-map size ([`Camera::resized`]). A pixel `(u, v)` becomes the
 //!    `grid_sample` coordinate `((u + 0.5) / W_l * 2 - 1, (v + 0.5) / H_l * 2 - 1)`
 //!    (`align_corners = false`). The plan depends only on the cameras and the grid, so a trainer
 //!    with fixed cameras can build it once.
@@ -20,8 +20,8 @@ use burn::module::{Module, Param};
 use burn::tensor::backend::Backend;
 use burn::tensor::ops::{GridSampleOptions, GridSamplePaddingMode, InterpolateMode};
 use burn::tensor::{Tensor, TensorData};
-use sslcounter_geometry::tensor::{project_points, CameraTensors};
-use sslcounter_geometry::{Camera, VoxelGrid};
+use nalgebra::Point3;
+use sslcounter_geometry::{Camera, Rejection, VoxelGrid};
 
 use serde::{Deserialize, Serialize};
 use sslcounter_render::{trilinear, TrilinearMethod};
@@ -74,12 +74,6 @@ pub struct LiftingPlan<B: Backend> {
     pub views: usize,
 }
 
-/// Voxel centres `[N, 3]` in world coordinates, `[Z, Y, X]` order, as backend floats.
-fn world_centres<B: Backend>(grid: &VoxelGrid, device: &B::Device) -> Tensor<B, 2> {
-    let flat: Vec<f32> = grid.centres().iter().flat_map(|p| [p.x as f32, p.y as f32, p.z as f32]).collect();
-    Tensor::from_data(TensorData::new(flat, [grid.len(), 3]), device)
-}
-
 /// Normalised voxel centres `[N, 3]` (see [`LiftingPlan::centres_normalised`]).
 pub fn normalised_centres<B: Backend>(grid: &VoxelGrid, device: &B::Device) -> Tensor<B, 2> {
     let [nx, ny, nz] = grid.dims;
@@ -93,6 +87,37 @@ pub fn normalised_centres<B: Backend>(grid: &VoxelGrid, device: &B::Device) -> T
         }
     }
     Tensor::from_data(TensorData::new(flat, [grid.len(), 3]), device)
+}
+
+/// Appends the sampling coordinates (`[N, 3]`, see [`LevelPlan::sample_points`]) and the
+/// visibility (`[N]`) of `centres` in one camera at a level of size `[H_l, W_l]`.
+///
+/// The projection runs on the host in f64 with the geometry crate's [`Camera::project_all`], the
+/// reference that the batched tensor projection is tested against: the plan is constant data
+/// (no gradient flows through it), and the tensor form cost one chain of about 60 element-wise
+/// ops per level on every forward pass (about 7 % of a `small` training step on burn-ndarray).
+fn level_coordinates(
+    camera: &Camera,
+    centres: &[Point3<f64>],
+    [h, w]: [usize; 2],
+    coords: &mut Vec<f32>,
+    mask: &mut Vec<f32>,
+) {
+    let to_grid = |pixel: f64, size: usize| ((pixel + 0.5) * (2.0 / size as f64) - 1.0).clamp(-2.0, 2.0);
+    for projected in camera.project_all(centres) {
+        let (pixel, visible) = match projected {
+            Ok(pixel) => (Some(pixel), true),
+            Err(Rejection::OutsideImage { pixel }) => (Some(pixel), false),
+            Err(Rejection::BehindCamera | Rejection::BeyondDistortionRange) => (None, false),
+        };
+        // Points that do not project are parked outside the map so that the lookup stays
+        // finite; they are masked out either way.
+        let (gx, gy) = pixel
+            .filter(|px| px.x.is_finite() && px.y.is_finite())
+            .map_or((2.0, 2.0), |px| (to_grid(px.x, w), to_grid(px.y, h)));
+        coords.extend([gx as f32, gy as f32, 0.0]);
+        mask.push(if visible { 1.0 } else { 0.0 });
+    }
 }
 
 impl<B: Backend> LiftingPlan<B> {
@@ -111,31 +136,23 @@ impl<B: Backend> LiftingPlan<B> {
         if cameras.is_empty() {
             return Err(invalid("cameras", "at least one view is needed"));
         }
-        let points = world_centres::<B>(grid, device); // [N, 3]
-        let n = grid.len();
+        let centres = grid.centres();
+        let n = centres.len();
         let v = cameras.len();
         let mut levels = Vec::with_capacity(LEVELS);
         for size in pyramid_sizes(image_size) {
             let [h, w] = size;
-            let resized = cameras
-                .iter()
-                .map(|c| c.resized(w as u32, h as u32))
-                .collect::<std::result::Result<Vec<_>, _>>()?;
-            let packed = CameraTensors::<B>::new(&resized, device)?;
-            let projected = project_points(&packed, points.clone());
-            let visible = projected.valid.clone();
-            let u = projected.pixels.clone().narrow(2, 0, 1); // [V, N, 1]
-            let vv = projected.pixels.narrow(2, 1, 1);
-            let gx = (u + 0.5) * (2.0 / w as f64) - 1.0;
-            let gy = (vv + 0.5) * (2.0 / h as f64) - 1.0;
-            let gz = gx.zeros_like();
-            // Points that do not project (behind a camera, beyond its lens model) may come back
-            // as NaN or infinity; they are masked out, and parked outside the map so that the
-            // lookup stays finite.
-            let sample_points = Tensor::cat(vec![gx, gy, gz], 2);
-            let sample_points = sample_points.clone().mask_fill(sample_points.is_nan(), 2.0).clamp(-2.0, 2.0); // [V, N, 3]
-            let mask = visible.float().reshape([v, n, 1]); // [V, N, 1]
-            levels.push(LevelPlan { sample_points, mask, size });
+            let mut coords = Vec::with_capacity(v * n * 3);
+            let mut mask = Vec::with_capacity(v * n);
+            for camera in cameras {
+                let resized = camera.resized(w as u32, h as u32)?;
+                level_coordinates(&resized, &centres, size, &mut coords, &mut mask);
+            }
+            levels.push(LevelPlan {
+                sample_points: Tensor::from_data(TensorData::new(coords, [v, n, 3]), device),
+                mask: Tensor::from_data(TensorData::new(mask, [v, n, 1]), device),
+                size,
+            });
         }
         Ok(Self {
             levels,
@@ -324,6 +341,64 @@ mod tests {
         let c = values(plan.centres_normalised.clone());
         assert_eq!(&c[3 * idx..3 * idx + 3], &[-0.25, 0.25, -0.5]);
         assert!(LiftingPlan::<TestBackend>::new(&[], &grid, [48, 64], &d).is_err());
+    }
+
+    /// The host plan against the geometry crate's batched tensor projection (the path the plan
+    /// used before): same coordinates on visible centres, same visibility away from the borders,
+    /// over lenses with both distortion models and a grid that reaches behind a camera.
+    #[test]
+    fn plan_agrees_with_the_batched_tensor_projection() {
+        use sslcounter_geometry::tensor::{project_points, CameraTensors};
+        let d = Default::default();
+        let aabb = Aabb::new(Point3::new(-9.0, -9.0, 0.0), Point3::new(9.0, 9.0, 2.0)).unwrap();
+        let grid = VoxelGrid::new(aabb, [12, 12, 3]).unwrap();
+        let k = Intrinsics::new(300.0, 310.0, 159.5, 119.5).unwrap();
+        let mk = |eye: Point3<f64>, dist: Distortion| {
+            let pose = Pose::look_at(eye, Point3::origin(), Vector3::z()).unwrap();
+            Camera::new(k, dist, pose, 320, 240).unwrap()
+        };
+        let cams = vec![
+            mk(Point3::new(0.0, -6.0, 6.0), Distortion::None),
+            mk(
+                Point3::new(7.0, 3.0, 6.0),
+                Distortion::RadialTangential { k1: -0.25, k2: 0.07, p1: 1e-3, p2: -1e-3, k3: 0.01 },
+            ),
+            mk(Point3::new(-5.0, 5.0, 9.0), Distortion::Division { kappa: -0.1 }),
+        ];
+        let plan = LiftingPlan::<TestBackend>::new(&cams, &grid, [240, 320], &d).unwrap();
+        let centres = grid.centres();
+        let flat: Vec<f32> = centres.iter().flat_map(|p| [p.x as f32, p.y as f32, p.z as f32]).collect();
+        let points = Tensor::<TestBackend, 2>::from_data(TensorData::new(flat, [centres.len(), 3]), &d);
+        let (mut compared, mut hidden) = (0, 0);
+        for (lp, [h, w]) in plan.levels.iter().zip(pyramid_sizes([240, 320])) {
+            let resized: Vec<Camera> = cams.iter().map(|c| c.resized(w as u32, h as u32).unwrap()).collect();
+            let packed = CameraTensors::<TestBackend>::new(&resized, &d).unwrap();
+            let reference = project_points(&packed, points.clone());
+            let px = values(reference.pixels);
+            let valid: Vec<bool> = reference.valid.into_data().to_vec().unwrap();
+            let coords = values(lp.sample_points.clone());
+            let mask = values(lp.mask.clone());
+            for j in 0..valid.len() {
+                let (u, v) = (f64::from(px[2 * j]), f64::from(px[2 * j + 1]));
+                let near_border =
+                    [u + 0.5, v + 0.5, w as f64 - 0.5 - u, h as f64 - 0.5 - v].iter().any(|m| m.abs() < 1e-3);
+                if near_border {
+                    continue;
+                }
+                assert_eq!(mask[j] == 1.0, valid[j], "visibility of entry {j} at level {w}x{h}");
+                if valid[j] {
+                    let gx = (u + 0.5) * 2.0 / w as f64 - 1.0;
+                    let gy = (v + 0.5) * 2.0 / h as f64 - 1.0;
+                    assert!((f64::from(coords[3 * j]) - gx).abs() < 1e-4, "gx of entry {j}");
+                    assert!((f64::from(coords[3 * j + 1]) - gy).abs() < 1e-4, "gy of entry {j}");
+                    compared += 1;
+                } else {
+                    hidden += 1;
+                }
+                assert!(coords[3 * j..3 * j + 3].iter().all(|c| c.is_finite() && c.abs() <= 2.0));
+            }
+        }
+        assert!(compared > 100 && hidden > 100, "{compared} visible and {hidden} hidden entries compared");
     }
 
     #[test]

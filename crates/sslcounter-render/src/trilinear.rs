@@ -26,7 +26,8 @@ use crate::error::{check_shape, RenderError, Result};
 /// Which implementation [`trilinear`] uses.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub enum TrilinearMethod {
-    /// [`trilinear_gather`]: row gathers of the 8 corners from the flattened volume
+    /// [`trilinear_gather`]: row selects of the 8 corners (4 on a one-cell-high volume) from the
+    /// flattened volume
     /// (the default: it reads `8 C` values per point where the slice method reads `4 C Z`, and
     /// at the benchmark shape its forward plus backward is over 20 times faster on ndarray; see
     /// [`mod@crate::bench`]).
@@ -132,21 +133,50 @@ fn split_axes<B: Backend>(points: Tensor<B, 3>) -> [Tensor<B, 2>; 3] {
     [axis(0), axis(1), axis(2)]
 }
 
-/// Trilinear lookup by row gathers of the 8 corners.
+/// The corner terms of one axis of `n` cells whose flat index advances by `stride` per cell:
+/// `(offset [B, N], weight [B, N])` for the lower and the upper corner, or one term of weight 1
+/// (`None`) when the axis has a single cell, where both corners are the same cell and the upper
+/// one's weight is 0 (a feature map viewed as a one-cell-high volume needs 4 corners, not 8).
+fn axis_terms<B: Backend>(
+    u: Tensor<B, 2>,
+    n: usize,
+    stride: usize,
+) -> Vec<(Tensor<B, 2, Int>, Option<Tensor<B, 2>>)> {
+    if n == 1 {
+        return vec![(u.zeros_like().int(), None)];
+    }
+    let (lo, hi, frac) = axis_corners(u, n);
+    vec![(lo * stride as i64, Some(frac.clone().neg() + 1.0)), (hi * stride as i64, Some(frac))]
+}
+
+/// The product of two optional weights (`None` is 1).
+fn weight_product<B: Backend>(a: &Option<Tensor<B, 2>>, b: &Option<Tensor<B, 2>>) -> Option<Tensor<B, 2>> {
+    match (a, b) {
+        (Some(a), Some(b)) => Some(a.clone() * b.clone()),
+        (Some(w), None) | (None, Some(w)) => Some(w.clone()),
+        (None, None) => None,
+    }
+}
+
+/// Trilinear lookup by row selects of the corners.
 ///
 /// The volume is flattened to `[B Z Y X, C]` (channels last, so a corner is one contiguous
-/// row); for each of the 8 corners, the corner rows of all points are selected (`select` on
-/// dimension 0) with computed flat indices, scaled by the product of the per-axis fractions and
-/// summed. The backward of a row select is a row add (`select_assign`) into the volume
-/// gradient. Accumulating corner by corner keeps the intermediates at `[B N, C]` instead of
-/// `[B, N, 8, C]` (about twice as fast on ndarray at the benchmark shape).
+/// row); for each corner, the corner rows of all points are selected (`select` on dimension 0)
+/// with computed flat indices, scaled by the product of the per-axis fractions and summed. Axes
+/// of a single cell contribute one corner instead of two (a feature map viewed as a
+/// one-cell-high volume needs 4 selects, not 8). The backward of a row select is a row add
+/// (`select_assign`) into the volume gradient. Accumulating corner by corner keeps the
+/// intermediates at `[B N, C]` instead of `[B, N, 8, C]` (about twice as fast on ndarray at the
+/// benchmark shape).
 ///
 /// Why `select` and not `gather_nd`: many points share a corner, so the backward adds many
 /// rows into the same volume row. burn 0.21's GPU kernel for `scatter_nd` (the backward of
 /// `gather_nd`) runs one thread per added element with a plain read-modify-write, so on wgpu
 /// concurrent additions to one row are lost (the backend parity suite measured a volume
 /// gradient 58 % off); its `select_assign` kernel gives each thread one channel and loops over
-/// the rows, which is race-free on every backend.
+/// the rows, which is race-free on every backend. (`gather` along the flat voxel axis, whose
+/// backward `scatter` is race-free too, was tried: on burn-ndarray it indexes element by element
+/// through dynamically shaped arrays and was no faster at the lifting benchmark's shape.)
 ///
 /// - `volume`: `[B, C, Z, Y, X]`.
 /// - `points`: `[B, N, 3]`, normalised `(x, y, z)`, border-clamped outside `[-1, 1]`.
@@ -159,29 +189,25 @@ pub fn trilinear_gather<B: Backend>(volume: Tensor<B, 5>, points: Tensor<B, 3>) 
     let rows = volume.permute([0, 2, 3, 4, 1]).reshape([b * z * y * x, c]); // [B Z Y X, C]
 
     let [ux, uy, uz] = split_axes(points);
-    let (x0, x1, fx) = axis_corners(ux, x);
-    let (y0, y1, fy) = axis_corners(uy, y);
-    let (z0, z1, fz) = axis_corners(uz, z);
     let base =
         Tensor::<B, 1, Int>::arange(0..b as i64, &device).mul_scalar((z * y * x) as i64).reshape([b, 1]); // [B, 1]
-    let zs = [base.clone() + z0 * (y * x) as i64, base + z1 * (y * x) as i64]; // [B, N] each
-    let ys = [y0 * x as i64, y1 * x as i64];
-    let xs = [x0, x1];
-    let gz = [fz.clone().neg() + 1.0, fz];
-    let gy = [fy.clone().neg() + 1.0, fy];
-    let gx = [fx.clone().neg() + 1.0, fx];
+    let zs = axis_terms(uz, z, y * x);
+    let ys = axis_terms(uy, y, x);
+    let xs = axis_terms(ux, x, 1);
 
     let mut acc: Option<Tensor<B, 2>> = None;
-    for (zi, wz) in zs.iter().zip(&gz) {
-        for (yi, wy) in ys.iter().zip(&gy) {
-            let zy = zi.clone() + yi.clone(); // [B, N]
-            let wzy = wz.clone() * wy.clone(); // [B, N]
-            for (xi, wx) in xs.iter().zip(&gx) {
+    for (zi, wz) in &zs {
+        for (yi, wy) in &ys {
+            let zy = base.clone() + zi.clone() + yi.clone(); // [B, N]
+            let wzy = weight_product(wz, wy);
+            for (xi, wx) in &xs {
                 let index = (zy.clone() + xi.clone()).reshape([b * n]); // [B N]
-                let weight = (wzy.clone() * wx.clone()).reshape([b * n, 1]); // [B N, 1]
-                                                                             // A row select (backward: a row add into the volume gradient).
+                                                                        // A row select (backward: a row add into the volume gradient).
                 let corner = rows.clone().select(0, index); // [B N, C]
-                let term = corner * weight;
+                let term = match weight_product(&wzy, wx) {
+                    Some(w) => corner * w.reshape([b * n, 1]),
+                    None => corner,
+                };
                 acc = Some(match acc {
                     Some(sum) => sum + term,
                     None => term,
@@ -359,6 +385,30 @@ mod tests {
         for method in METHODS {
             let out = to_vec(trilinear(vol.clone(), p.clone(), method).unwrap());
             assert!((out[0] - 3.0).abs() < 1e-5 && (out[2] - 5.0).abs() < 1e-5, "{method:?} {out:?}");
+        }
+    }
+
+    /// The gather lookup's volume gradient (a scatter-add) against the slice method's, on a
+    /// general volume and on a one-cell-high one (the feature maps of the lifting, 4 corners).
+    #[test]
+    fn gather_and_slices_agree_on_volume_gradients() {
+        type Ad = burn::backend::Autodiff<TestBackend>;
+        let device = Default::default();
+        for dims in [[2, 5, 3, 6, 7], [3, 4, 1, 5, 6]] {
+            let vol = Tensor::<Ad, 5>::random(dims, Distribution::Default, &device);
+            let pts = Tensor::<Ad, 3>::random([dims[0], 60, 3], Distribution::Uniform(-1.3, 1.3), &device);
+            let weights = Tensor::<Ad, 3>::random([dims[0], 60, dims[1]], Distribution::Default, &device);
+            let grad = |method: TrilinearMethod| {
+                let v = vol.clone().require_grad();
+                let out = trilinear(v.clone(), pts.clone(), method).unwrap();
+                let grads = (out * weights.clone()).sum().backward();
+                v.grad(&grads).unwrap().into_data().to_vec::<f32>().unwrap()
+            };
+            let (a, b) = (grad(TrilinearMethod::Gather), grad(TrilinearMethod::GridSampleSlices));
+            assert!(a.iter().any(|g| g.abs() > 1e-3), "the gradient is not all zero");
+            for (x, y) in a.iter().zip(&b) {
+                assert!((x - y).abs() < 1e-4, "{dims:?}: {x} vs {y}");
+            }
         }
     }
 
