@@ -46,8 +46,8 @@ enum Task {
     /// Regenerate the paper's tables and figures under results/<profile>/ (cached per cell,
     /// resumable).
     ReproduceTables {
-        /// smoke (tiny, one seed, a few steps: CI), cpu (small presets, 3 seeds, about two
-        /// hours on 2 cores) or gpu (full presets, paper-sized model, wgpu).
+        /// smoke (tiny, one seed, a few steps: CI), cpu (small presets, 3 seeds, about six
+        /// hours on 2 cores, resumable) or gpu (full presets, paper-sized model, wgpu).
         #[arg(long, default_value = "smoke")]
         profile: String,
         /// Only these parts, comma-separated: table1 .. table6, figures.

@@ -56,7 +56,8 @@ impl Profile {
                 features: &[],
                 render_stride: 2,
             },
-            // Small presets and model, three seeds: sized for about two hours on 2 CPU cores.
+            // Small presets and model, three seeds: meant for about two hours on 2 CPU cores, measured
+            // at about six (a `cvcs` cell takes 11-12 min; see the README).
             "cpu" => Profile {
                 name: "cpu",
                 size: "small",

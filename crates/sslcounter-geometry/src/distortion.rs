@@ -158,13 +158,13 @@ impl Distortion {
     pub fn max_radius(&self) -> f64 {
         // Maps without a radial term never fold; the scan below would walk all of its steps to
         // say so, and projection asks for every point.
-        match *self {
-            Distortion::None => return UNBOUNDED_RADIUS,
-            Distortion::RadialTangential { k1, k2, k3, .. } if k1 == 0.0 && k2 == 0.0 && k3 == 0.0 => {
-                return UNBOUNDED_RADIUS
-            }
-            Distortion::Division { kappa } if kappa == 0.0 => return UNBOUNDED_RADIUS,
-            _ => {}
+        let never_folds = match *self {
+            Distortion::None => true,
+            Distortion::RadialTangential { k1, k2, k3, .. } => k1 == 0.0 && k2 == 0.0 && k3 == 0.0,
+            Distortion::Division { kappa } => kappa == 0.0,
+        };
+        if never_folds {
+            return UNBOUNDED_RADIUS;
         }
         let radial = |r: f64| -> f64 {
             match *self {

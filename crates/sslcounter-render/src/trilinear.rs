@@ -133,15 +133,14 @@ fn split_axes<B: Backend>(points: Tensor<B, 3>) -> [Tensor<B, 2>; 3] {
     [axis(0), axis(1), axis(2)]
 }
 
+/// One corner of an axis: the flat-index offset `[B, N]` and its weight `[B, N]` (`None` is 1).
+type AxisTerm<B> = (Tensor<B, 2, Int>, Option<Tensor<B, 2>>);
+
 /// The corner terms of one axis of `n` cells whose flat index advances by `stride` per cell:
 /// `(offset [B, N], weight [B, N])` for the lower and the upper corner, or one term of weight 1
 /// (`None`) when the axis has a single cell, where both corners are the same cell and the upper
 /// one's weight is 0 (a feature map viewed as a one-cell-high volume needs 4 corners, not 8).
-fn axis_terms<B: Backend>(
-    u: Tensor<B, 2>,
-    n: usize,
-    stride: usize,
-) -> Vec<(Tensor<B, 2, Int>, Option<Tensor<B, 2>>)> {
+fn axis_terms<B: Backend>(u: Tensor<B, 2>, n: usize, stride: usize) -> Vec<AxisTerm<B>> {
     if n == 1 {
         return vec![(u.zeros_like().int(), None)];
     }
