@@ -35,8 +35,9 @@ use crate::error::{invalid, ModelError, ModelResult};
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub enum FeatureSampler {
     /// The render crate's [`trilinear()`] lookup (gather form) on the map viewed as a one-cell-high
-    /// volume `[V, F, 1, H, W]`: a few row gathers, whose backward is a scatter-add. About 2.5x
-    /// faster than `GridSample` forward + backward on burn-ndarray.
+    /// volume `[V, F, 1, H, W]`: four row selects, whose backward is a row add. About 1.4x
+    /// faster than `GridSample` forward + backward on burn-ndarray at the lifting benchmark's
+    /// shape (`bench/pipeline.json`: 1410 against 1997 ms).
     #[default]
     Trilinear,
     /// burn's `grid_sample_2d` (zeros padding). Native on GPU backends in the forward pass;
