@@ -200,8 +200,8 @@ pub fn trilinear_gather<B: Backend>(volume: Tensor<B, 5>, points: Tensor<B, 3>) 
             let zy = base.clone() + zi.clone() + yi.clone(); // [B, N]
             let wzy = weight_product(wz, wy);
             for (xi, wx) in &xs {
+                // A row select (backward: a row add into the volume gradient).
                 let index = (zy.clone() + xi.clone()).reshape([b * n]); // [B N]
-                                                                        // A row select (backward: a row add into the volume gradient).
                 let corner = rows.clone().select(0, index); // [B N, C]
                 let term = match weight_product(&wzy, wx) {
                     Some(w) => corner * w.reshape([b * n, 1]),
@@ -387,7 +387,7 @@ mod tests {
         }
     }
 
-    /// The gather lookup's volume gradient (a scatter-add) against the slice method's, on a
+    /// The gather lookup's volume gradient (a row add) against the slice method's, on a
     /// general volume and on a one-cell-high one (the feature maps of the lifting, 4 corners).
     #[test]
     fn gather_and_slices_agree_on_volume_gradients() {
