@@ -252,9 +252,18 @@ pub struct DatasetWriter {
 }
 
 impl DatasetWriter {
-    /// Starts a dataset in `dir` (created if needed).
+    /// Starts a dataset in `dir` (created if needed). A directory that already holds a dataset
+    /// (a `manifest.json`) is refused and left as it is.
     pub fn create(dir: &Path, name: &str, source: &str, density: DensitySpec) -> Result<Self, DataError> {
         density.validate()?;
+        let existing = dir.join(MANIFEST);
+        if existing.exists() {
+            return Err(DataError::invalid(
+                existing,
+                MANIFEST,
+                "the directory already holds a dataset; write to a new directory (nothing was changed)",
+            ));
+        }
         create_dir(&dir.join("frames"))?;
         Ok(Self {
             dir: dir.to_path_buf(),

@@ -163,7 +163,7 @@ pub use format::{
     activate_prior_set, read_dataset, write_dataset, write_synthetic, DatasetReader, DatasetWriter,
     FORMAT_VERSION,
 };
-pub use loaders::{load_citystreet, load_cvcs, load_pets, LoadOptions};
+pub use loaders::{load_benchmark, load_citystreet, load_cvcs, load_pets, LoadOptions};
 pub use prior::{
     geometric_prior, with_geometric_priors, DepthPriorKind, PriorEncoding, PriorResolution, PriorSet,
     PriorSetManifest, PriorSetWriter,

@@ -127,7 +127,7 @@ pub fn load_citystreet(root: &Path, options: &LoadOptions) -> Result<Dataset, Da
             if !path.exists() {
                 return Err(DataError::MissingFile { path, field });
             }
-            let loaded = load_image(&path, &field, camera, options.scale)?;
+            let loaded = load_image(&path, &field, camera, options)?;
             let via_path = root.join("labels").join(format!("via_region_data_view{}.json", vi + 1));
             let points = via[vi].get(&name).ok_or_else(|| {
                 DataError::invalid(&via_path, name.as_str(), "no annotation entry for this frame")
@@ -167,51 +167,97 @@ pub fn load_citystreet(root: &Path, options: &LoadOptions) -> Result<Dataset, Da
     })
 }
 
+/// Writes a small directory in CityStreet's released layout: grey JPEG images of `width` x
+/// `width * 1520 / 2704` pixels for `camera1`, `camera3` and `camera4`, per-view VIA head points
+/// and refined bird's-eye labels (millimetres) of four heads per frame on the 1.7 m plane, for
+/// the frame numbers `frames` (up to [`LAST_TRAIN_FRAME`] training, later ones test).
+///
+/// A stand-in for the real dataset, to try [`load_citystreet`] and `sslcounter import` end to
+/// end without it; it holds no crowd. Returns each frame's heads in the project frame (metres,
+/// z up), as the loader should read them back.
+pub fn write_example_layout(
+    root: &Path,
+    frames: &[u32],
+    width: u32,
+) -> Result<Vec<Vec<Point3<f64>>>, DataError> {
+    let cams = calib::citystreet().map_err(|e| DataError::geometry(root, "calibration", e))?;
+    let height = ((f64::from(width) * 1520.0 / 2704.0).round() as u32).max(1);
+    let image = image::RgbImage::from_pixel(width.max(1), height, image::Rgb([120, 130, 140]));
+    let mut truth = Vec::with_capacity(frames.len());
+    let mut via: Vec<serde_json::Map<String, serde_json::Value>> = vec![serde_json::Map::new(); 3];
+    let write = |path: &Path, text: String| -> Result<(), DataError> {
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
+        }
+        std::fs::write(path, text).map_err(|e| DataError::io(path, e))
+    };
+    for (k, &n) in frames.iter().enumerate() {
+        // Heads on the 1.7 m plane under a few pixels of camera1 (calibration pixels).
+        let pixels =
+            [(900.0, 700.0), (1400.0, 900.0), (1800.0, 1100.0), (1200.0 + 100.0 * (k % 5) as f64, 1300.0)];
+        let mut heads = Vec::with_capacity(pixels.len());
+        for (u, v) in pixels {
+            let ray = cams[0].pixel_to_ray(nalgebra::Point2::new(u, v));
+            heads.push(ray.at((1.7 - ray.origin.z) / ray.direction.z));
+        }
+        let bev: serde_json::Map<String, serde_json::Value> = heads
+            .iter()
+            .enumerate()
+            .map(|(i, h)| (i.to_string(), serde_json::json!([[h.x * 1000.0, -h.y * 1000.0, h.z * 1000.0]])))
+            .collect();
+        write(
+            &root.join(format!("labels/bev_labels/frame_{n:04}.json")),
+            serde_json::Value::Object(bev).to_string(),
+        )?;
+        for (v, cam) in cams.iter().enumerate() {
+            let path = root.join(format!("image_frames/{}/frame_{n:04}.jpg", CAMERAS[v]));
+            if let Some(dir) = path.parent() {
+                std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
+            }
+            image
+                .save(&path)
+                .map_err(|e| DataError::invalid(&path, "image", format!("cannot write JPEG: {e}")))?;
+            let regions: Vec<serde_json::Value> = heads
+                .iter()
+                .filter_map(|h| cam.project(h).ok())
+                .map(|p| serde_json::json!({"shape_attributes": {"name": "point", "cx": p.x, "cy": p.y}, "region_attributes": {}}))
+                .collect();
+            let name = format!("frame_{n:04}.jpg");
+            via[v].insert(
+                format!("{name}0"),
+                serde_json::json!({"filename": name, "size": 0, "regions": regions, "file_attributes": {}}),
+            );
+        }
+        truth.push(heads);
+    }
+    for (v, files) in via.into_iter().enumerate() {
+        write(
+            &root.join(format!("labels/via_region_data_view{}.json", v + 1)),
+            serde_json::Value::Object(files).to_string(),
+        )?;
+    }
+    Ok(truth)
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
-    use crate::loaders::tests::{write_jpeg, write_via};
-    use nalgebra::Point2;
+    use crate::loaders::tests::write_jpeg;
 
     /// Builds a two-frame CityStreet fixture with images at a quarter of the calibration size;
     /// returns the true heads of each frame (project frame).
     fn fixture(root: &Path, with_priors: Option<&Path>) -> Vec<Vec<Point3<f64>>> {
-        let cams = calib::citystreet().unwrap();
-        let mut truth = Vec::new();
-        let mut via: Vec<Vec<(String, Vec<Point2<f64>>)>> = vec![vec![], vec![], vec![]];
-        for (k, n) in [636u32, 1236].into_iter().enumerate() {
-            // Heads on the 1.7 m plane under a few pixels of camera1.
-            let heads: Vec<Point3<f64>> =
-                [(900.0, 700.0), (1400.0, 900.0), (1800.0, 1100.0), (1200.0 + 100.0 * k as f64, 1300.0)]
-                    .iter()
-                    .map(|&(u, v)| {
-                        let ray = cams[0].pixel_to_ray(Point2::new(u, v));
-                        let t = (1.7 - ray.origin.z) / ray.direction.z;
-                        ray.at(t)
-                    })
-                    .collect();
-            let mut obj = serde_json::Map::new();
-            for (i, h) in heads.iter().enumerate() {
-                obj.insert(i.to_string(), serde_json::json!([[h.x * 1000.0, -h.y * 1000.0, h.z * 1000.0]]));
-            }
-            let bev = root.join(format!("labels/bev_labels/frame_{n:04}.json"));
-            std::fs::create_dir_all(bev.parent().unwrap()).unwrap();
-            std::fs::write(&bev, serde_json::to_string(&obj).unwrap()).unwrap();
-            for (v, cam) in cams.iter().enumerate() {
-                write_jpeg(&root.join(format!("image_frames/{}/frame_{n:04}.jpg", CAMERAS[v])), 676, 380);
-                let pts: Vec<Point2<f64>> = heads.iter().filter_map(|h| cam.project(h).ok()).collect();
-                via[v].push((format!("frame_{n:04}.jpg"), pts));
-                if let Some(pd) = with_priors {
-                    let p = pd.join(CAMERAS[v]).join(format!("frame_{n:04}.npy"));
+        let frames = [636u32, 1236];
+        let truth = write_example_layout(root, &frames, 676).unwrap();
+        if let Some(pd) = with_priors {
+            for n in frames {
+                for cam in CAMERAS {
+                    let p = pd.join(cam).join(format!("frame_{n:04}.npy"));
                     std::fs::create_dir_all(p.parent().unwrap()).unwrap();
                     crate::npy::write_f32(&p, &[10, 20], &[0.5; 200]).unwrap();
                 }
             }
-            truth.push(heads);
-        }
-        for (v, files) in via.iter().enumerate() {
-            write_via(&root.join(format!("labels/via_region_data_view{}.json", v + 1)), files);
         }
         truth
     }
@@ -243,6 +289,23 @@ mod tests {
                 assert_eq!(v.depth_prior.as_ref().unwrap().shape(), [95, 169]);
             }
         }
+    }
+
+    #[test]
+    fn width_resizes_whatever_the_stored_resolution() {
+        let dir = tempfile::tempdir().unwrap();
+        fixture(dir.path(), None);
+        let options = LoadOptions { width: Some(160), scale: 0.5, ..LoadOptions::default() };
+        let d = load_citystreet(dir.path(), &options).unwrap();
+        for s in &d.samples {
+            for v in &s.frame().views {
+                // 1520 / 2704 of 160 pixels, rounded; `scale` is ignored.
+                assert_eq!((v.camera.width, v.camera.height, v.image.width), (160, 90, 160));
+            }
+        }
+        let err = load_citystreet(dir.path(), &LoadOptions { width: Some(0), ..LoadOptions::default() })
+            .unwrap_err();
+        assert!(err.to_string().contains("width"), "{err}");
     }
 
     #[test]

@@ -200,7 +200,7 @@ pub fn load_cvcs(root: &Path, options: &LoadOptions) -> Result<Dataset, DataErro
                         .join("jpgs")
                         .join(format!("{cam}.jpg"));
                     let field = format!("{scene_name} frame {frame} camera {cam} image");
-                    let loaded = load_image(&image_path, &field, &camera, options.scale)?;
+                    let loaded = load_image(&image_path, &field, &camera, options)?;
                     let hw = [loaded.camera.height as usize, loaded.camera.width as usize];
                     let prior_rel = Path::new(set).join(&scene).join(&frame).join(cam);
                     let prior = load_prior(options, &prior_rel, &format!("{field} depth prior"), hw)?;

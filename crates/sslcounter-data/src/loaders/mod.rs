@@ -41,12 +41,30 @@ pub use citystreet::load_citystreet;
 pub use cvcs::load_cvcs;
 pub use pets::load_pets;
 
+/// Loads a real benchmark from its released layout at `root`: [`load_pets`],
+/// [`load_citystreet`] or [`load_cvcs`], chosen by the synthetic preset that imitates it.
+pub fn load_benchmark(
+    benchmark: crate::synth::Preset,
+    root: &Path,
+    options: &LoadOptions,
+) -> Result<crate::sample::Dataset, DataError> {
+    use crate::synth::Preset;
+    match benchmark {
+        Preset::Pets => load_pets(root, options),
+        Preset::CityStreet => load_citystreet(root, options),
+        Preset::Cvcs => load_cvcs(root, options),
+    }
+}
+
 /// Options shared by the real-layout loaders.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LoadOptions {
     /// Resize factor applied to every image (and its camera and annotations) after loading;
-    /// 1.0 keeps the stored resolution.
+    /// 1.0 keeps the stored resolution. Ignored when [`LoadOptions::width`] is set.
     pub scale: f64,
+    /// Resize every image to this width in pixels (the height follows the aspect ratio),
+    /// whatever the stored resolution; `None` uses [`LoadOptions::scale`].
+    pub width: Option<u32>,
     /// How ground-truth density maps are built.
     pub density: DensitySpec,
     /// Head height used where the annotations have none (PETS2009), metres.
@@ -77,6 +95,7 @@ impl Default for LoadOptions {
     fn default() -> Self {
         Self {
             scale: 1.0,
+            width: None,
             density: DensitySpec {
                 image_stride: 4,
                 image_sigma_cells: 3.0,
@@ -104,6 +123,9 @@ impl LoadOptions {
         self.density.validate()?;
         if !(self.scale.is_finite() && self.scale > 0.0) {
             return Err(DataError::config("scale", format!("must be positive, got {}", self.scale)));
+        }
+        if self.width == Some(0) {
+            return Err(DataError::config("width", "must be at least 1 pixel"));
         }
         if !(self.head_height_m.is_finite() && self.head_height_m > 0.0) {
             return Err(DataError::config("head_height_m", "must be positive"));
@@ -193,12 +215,13 @@ pub(crate) struct LoadedImage {
 }
 
 /// Loads an image for `camera` (calibrated at its own size), rescaling the camera when the file
-/// has a smaller or larger size of the same aspect ratio, then applying `scale`.
+/// has a smaller or larger size of the same aspect ratio, then resizing it as `options` say
+/// ([`LoadOptions::width`], else [`LoadOptions::scale`]).
 pub(crate) fn load_image(
     path: &Path,
     field: &str,
     camera: &Camera,
-    scale: f64,
+    options: &LoadOptions,
 ) -> Result<LoadedImage, DataError> {
     let img = decode_image(path, field)?.to_rgb8();
     let (w, h) = img.dimensions();
@@ -217,10 +240,14 @@ pub(crate) fn load_image(
             return Err(wrong());
         }
     }
-    let (tw, th) = if scale == 1.0 {
-        (w, h)
-    } else {
-        (((w as f64 * scale).round() as u32).max(1), ((h as f64 * scale).round() as u32).max(1))
+    let scale = match options.width {
+        Some(width) => f64::from(width) / f64::from(w),
+        None => options.scale,
+    };
+    let (tw, th) = match options.width {
+        Some(width) => (width, ((f64::from(h) * scale).round() as u32).max(1)),
+        None if scale == 1.0 => (w, h),
+        None => (((w as f64 * scale).round() as u32).max(1), ((h as f64 * scale).round() as u32).max(1)),
     };
     let img = if (tw, th) != (w, h) {
         image::imageops::resize(&img, tw, th, image::imageops::FilterType::Triangle)

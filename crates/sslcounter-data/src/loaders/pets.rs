@@ -169,7 +169,7 @@ pub fn load_pets_views(root: &Path, views: &[&str], options: &LoadOptions) -> Re
             if !path.exists() {
                 return Err(DataError::MissingFile { path, field });
             }
-            let loaded = load_image(&path, &field, camera, options.scale)?;
+            let loaded = load_image(&path, &field, camera, options)?;
             let hw = [loaded.camera.height as usize, loaded.camera.width as usize];
             let prior =
                 load_prior(options, &rel, &format!("{} frame {} {cam_id} depth prior", p.seq, p.n), hw)?;
