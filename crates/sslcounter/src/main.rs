@@ -15,7 +15,10 @@ use burn::module::AutodiffModule;
 use burn::tensor::backend::AutodiffBackend;
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
-use sslcounter_data::{generate, read_dataset, write_synthetic, Dataset, Preset, Size, Split, SynthConfig};
+use sslcounter_data::{
+    generate, load_benchmark, read_dataset, write_dataset, write_synthetic, Dataset, DepthPriorKind,
+    LoadOptions, Preset, Size, Split, SynthConfig,
+};
 use sslcounter_train::{
     constant_baseline, evaluate, train, train_parallel, Evaluation, ParallelConfig, RunAccess, RunDir,
     TrainConfig, TrainOptions,
@@ -35,6 +38,9 @@ struct Cli {
 enum Command {
     /// Generate a synthetic multi-view crowd dataset in the on-disk format.
     Synth(SynthArgs),
+    /// Convert a real benchmark (PETS2009, CityStreet, CVCS) from its released layout into the
+    /// on-disk format that --data reads.
+    Import(ImportArgs),
     /// Train SSLCounter (or, with --no-ssl, the supervised-only baseline) into a run directory.
     Train(TrainArgs),
     /// Evaluate a trained run on a split; writes RUN/eval-<split>.json.
@@ -74,6 +80,108 @@ struct SynthArgs {
     /// Output directory (created; must not hold another dataset).
     #[arg(long)]
     out: PathBuf,
+}
+
+#[derive(Args)]
+struct ImportArgs {
+    /// Which benchmark's released layout --root holds: pets, citystreet or cvcs.
+    #[arg(long)]
+    layout: Preset,
+    /// The dataset's root directory, in its released layout (see the README).
+    #[arg(long)]
+    root: PathBuf,
+    /// Output directory (created; must not hold another dataset).
+    #[arg(long)]
+    out: PathBuf,
+    /// Import at the image width and density grids of this synthetic size (tiny, small or
+    /// full) of the same benchmark, so that a model config sized for it fits; without it,
+    /// images keep their stored size and the grids are CountFormer's (0.4 m ground cells,
+    /// 128 x 128 x 8 scene volume).
+    #[arg(long)]
+    size: Option<Size>,
+    /// Resize every image to this width in pixels (overrides the width --size gives).
+    #[arg(long, conflicts_with = "scale")]
+    width: Option<u32>,
+    /// Resize factor for the stored images (instead of a width).
+    #[arg(long)]
+    scale: Option<f64>,
+    /// Directory of precomputed depth priors, in the loader's layout (see the README).
+    #[arg(long)]
+    prior_dir: Option<PathBuf>,
+    /// What those priors mean: relative_disparity (Depth Anything; the default),
+    /// relative_depth or metric_depth.
+    #[arg(long, default_value = "relative_disparity")]
+    prior_kind: DepthPriorKind,
+    /// Training frames (PETS2009, CityStreet: the last ones in time order) or training scenes
+    /// (CVCS) held out as the validation split.
+    #[arg(long, default_value_t = 0)]
+    val_count: usize,
+    /// Views sampled per item (CVCS).
+    #[arg(long, default_value_t = 5)]
+    views_per_item: usize,
+    /// Seed of the per-item view sampling (CVCS).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Metres per CVCS world unit (for its `world` coordinates and `tvec`).
+    #[arg(long, default_value_t = 1.0)]
+    cvcs_world_unit_m: f64,
+}
+
+impl ImportArgs {
+    /// The loader options these arguments ask for.
+    fn options(&self) -> LoadOptions {
+        let mut options = LoadOptions {
+            prior_dir: self.prior_dir.clone(),
+            prior_kind: self.prior_kind,
+            val_count: self.val_count,
+            views_per_item: self.views_per_item,
+            seed: self.seed,
+            cvcs_world_unit_m: self.cvcs_world_unit_m,
+            ..LoadOptions::default()
+        };
+        if let Some(size) = self.size {
+            let like = SynthConfig::preset(self.layout, size, 0);
+            options.width = Some(like.width);
+            options.density = like.density;
+        }
+        if let Some(scale) = self.scale {
+            options.scale = scale;
+            options.width = None;
+        }
+        if self.width.is_some() {
+            options.width = self.width;
+        }
+        options
+    }
+}
+
+/// `sslcounter import`: loads a released layout and writes it in the on-disk format.
+fn import(a: &ImportArgs) -> Result<()> {
+    // Checked before the (long) load, so that a wrong --out costs nothing.
+    if a.out.join("manifest.json").exists() {
+        anyhow::bail!(
+            "{}: already holds a dataset (manifest.json); import into a new directory",
+            a.out.display()
+        );
+    }
+    let start = Instant::now();
+    let dataset = load_benchmark(a.layout, &a.root, &a.options())
+        .with_context(|| format!("loading {} from {}", a.layout.name(), a.root.display()))?;
+    let manifest = write_dataset(&dataset, &a.out)?;
+    let views = dataset.samples.first().map(|s| &s.frame().views);
+    println!(
+        "imported {} frames ({} train, {} val, {} test) of {} views ({}x{}) into {} in {:.1} s",
+        dataset.samples.len(),
+        dataset.splits.train.len(),
+        dataset.splits.val.len(),
+        dataset.splits.test.len(),
+        views.map_or(0, Vec::len),
+        views.and_then(|v| v.first()).map_or(0, |v| v.camera.width),
+        views.and_then(|v| v.first()).map_or(0, |v| v.camera.height),
+        manifest.display(),
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
 }
 
 #[derive(Args, Clone)]
@@ -278,6 +386,7 @@ fn run(cli: Cli) -> Result<()> {
             println!("wrote {} in {:.1} s", manifest.display(), start.elapsed().as_secs_f64());
             Ok(())
         }
+        Command::Import(a) => import(&a),
         Command::Train(a) => {
             let backend = a.backend;
             dispatch(backend, TrainJob { args: a }).map(|_| ())
