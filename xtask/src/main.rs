@@ -61,19 +61,26 @@ enum Task {
         /// built with the profile's settings (release for cpu and gpu; `--features wgpu` for gpu).
         #[arg(long)]
         binary: Option<PathBuf>,
+        /// A real benchmark in its released layout, `BENCHMARK=DIR` (pets, citystreet, cvcs;
+        /// repeatable): imported once with `sslcounter import` at the profile's size and used
+        /// instead of that benchmark's synthetic preset. Results then go to
+        /// results/<profile>-real/.
+        #[arg(long = "data-root", value_name = "BENCHMARK=DIR")]
+        data_roots: Vec<String>,
     },
 }
 
 fn main() -> Result<()> {
     match Cli::parse().task {
         Task::Bench { quick, flex, wgpu, report_only } => bench(quick, flex, wgpu, report_only),
-        Task::ReproduceTables { profile, only, report_only, binary } => {
+        Task::ReproduceTables { profile, only, report_only, binary, data_roots } => {
+            let real_roots = tables::parse_data_roots(&data_roots)?;
             let binary = match binary {
                 Some(path) if path.is_file() => path,
                 Some(path) => bail!("--binary {}: no such file", path.display()),
                 None => build_cli(&tables::Profile::named(&profile)?)?,
             };
-            tables::reproduce(&root(), &profile, &only, binary, report_only)
+            tables::reproduce(&root(), &profile, &only, binary, report_only, real_roots)
         }
     }
 }

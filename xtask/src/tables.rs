@@ -10,6 +10,13 @@
 //!
 //! Output: `results/<profile>/tables.md` (tables, the paper's numbers beside ours, a claims
 //! section) and `tables.json`, `constant-<benchmark>.json`, and `figures/*.png`.
+//!
+//! Data: each benchmark's synthetic preset at the profile's size, or, with `--data-root
+//! BENCHMARK=DIR`, the real dataset in its released layout, imported once with `sslcounter
+//! import` (at the preset's image width and density grids, the validation split of the `full`
+//! preset held out). A reproduction with any real data writes to `results/<profile>-real/`, and
+//! its cells carry the imported manifest's hash in their name and content, so they are never
+//! confused with synthetic cells or with cells of another copy of the data.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -324,27 +331,125 @@ struct CellResult {
     train_seconds: f64,
     eval_seconds: f64,
     backend: String,
+    /// The real dataset the cell was trained and evaluated on; absent for the synthetic preset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    data: Option<RealData>,
+}
+
+/// A real benchmark imported for a reproduction (`--data-root BENCHMARK=DIR`).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+struct RealData {
+    /// The released layout's root directory.
+    root: PathBuf,
+    /// FNV-1a of the imported `manifest.json`: cameras, splits and every frame's labels, so a
+    /// cell is reused only on the very data it was computed on.
+    manifest_hash: String,
+}
+
+impl RealData {
+    /// The tag that keeps this data's cells and runs apart from the synthetic preset's.
+    fn tag(&self) -> String {
+        format!("real-{}", &self.manifest_hash[..8])
+    }
+}
+
+/// The validation frames (CityStreet, PETS2009) or scenes (CVCS) held out of a real
+/// benchmark's training split on import: those of the `full` synthetic presets, which follow
+/// the paper's splits (the released datasets define no validation split).
+fn real_val_count(benchmark: &str) -> usize {
+    match benchmark {
+        "pets" => 105,
+        "cvcs" => 3,
+        _ => 30,
+    }
+}
+
+/// FNV-1a (64 bit) of `bytes`, as hex: the same fingerprint as `TrainConfig::hash`.
+fn fnv1a(bytes: &[u8]) -> String {
+    let mut h: u64 = 0xcbf29ce484222325;
+    for &b in bytes {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x100000001b3);
+    }
+    format!("{h:016x}")
+}
+
+/// Parses `--data-root` values `BENCHMARK=DIR` (benchmarks: pets, citystreet, cvcs).
+pub fn parse_data_roots(values: &[String]) -> Result<BTreeMap<String, PathBuf>> {
+    let mut roots = BTreeMap::new();
+    for v in values {
+        let Some((name, dir)) = v.split_once('=') else {
+            bail!("--data-root {v:?}: expected BENCHMARK=DIR (for example citystreet=/data/CityStreet)");
+        };
+        let name = name.trim().to_ascii_lowercase();
+        if !["pets", "citystreet", "cvcs"].contains(&name.as_str()) {
+            bail!("--data-root {v:?}: unknown benchmark '{name}' (pets, citystreet, cvcs)");
+        }
+        let dir = PathBuf::from(dir);
+        if !dir.is_dir() {
+            bail!("--data-root {v:?}: {} is not a directory", dir.display());
+        }
+        if roots.insert(name.clone(), dir).is_some() {
+            bail!("--data-root: '{name}' given twice");
+        }
+    }
+    Ok(roots)
+}
+
+/// The dataset a benchmark's cells use: its directory and, for real data, what it is.
+struct DataSet {
+    dir: PathBuf,
+    real: Option<RealData>,
 }
 
 struct Context_ {
     root: PathBuf,
     profile: Profile,
     binary: PathBuf,
+    /// Real datasets by benchmark (`--data-root`); the others use the synthetic presets.
+    real_roots: BTreeMap<String, PathBuf>,
 }
 
 impl Context_ {
+    /// `results/<profile>/`, or `results/<profile>-real/` when any benchmark is real data (so a
+    /// reproduction on real datasets never mixes with the committed synthetic one).
     fn dir(&self) -> PathBuf {
-        self.root.join("results").join(self.profile.name)
+        let name = if self.real_roots.is_empty() {
+            self.profile.name.to_string()
+        } else {
+            format!("{}-real", self.profile.name)
+        };
+        self.root.join("results").join(name)
     }
     fn data(&self, benchmark: &str) -> PathBuf {
-        self.dir().join("data").join(benchmark)
+        let name = if self.real_roots.contains_key(benchmark) {
+            format!("{benchmark}-real")
+        } else {
+            benchmark.to_string()
+        };
+        self.dir().join("data").join(name)
     }
-    fn run_dir(&self, benchmark: &str, config: &TrainConfig) -> PathBuf {
-        self.dir().join("runs").join(format!("{benchmark}-{}", config.hash()))
+    /// `<benchmark>` or, on real data, `<benchmark>-real-<manifest hash>`.
+    fn data_key(benchmark: &str, data: &DataSet) -> String {
+        match &data.real {
+            Some(real) => format!("{benchmark}-{}", real.tag()),
+            None => benchmark.to_string(),
+        }
     }
-    fn cell_path(&self, benchmark: &str, variant: &Variant, seed: u64, config: &TrainConfig) -> PathBuf {
+    fn run_dir(&self, benchmark: &str, data: &DataSet, config: &TrainConfig) -> PathBuf {
+        self.dir().join("runs").join(format!("{}-{}", Self::data_key(benchmark, data), config.hash()))
+    }
+    fn cell_path(
+        &self,
+        benchmark: &str,
+        data: &DataSet,
+        variant: &Variant,
+        seed: u64,
+        config: &TrainConfig,
+    ) -> PathBuf {
         let hash = config.hash();
-        self.dir().join("cells").join(format!("{benchmark}-{}-s{seed}-{}.json", variant.label(), &hash[..8]))
+        let key = Self::data_key(benchmark, data);
+        self.dir().join("cells").join(format!("{key}-{}-s{seed}-{}.json", variant.label(), &hash[..8]))
     }
 
     fn sslcounter(&self, args: &[&str]) -> Result<()> {
@@ -359,48 +464,104 @@ impl Context_ {
         Ok(())
     }
 
-    fn ensure_data(&self, benchmark: &str) -> Result<PathBuf> {
+    /// The benchmark's dataset without generating a synthetic preset (a real one is imported
+    /// now: its identity is the imported manifest's hash).
+    fn dataset(&self, benchmark: &str) -> Result<DataSet> {
+        if self.real_roots.contains_key(benchmark) {
+            self.ensure_data(benchmark)
+        } else {
+            Ok(DataSet { dir: self.data(benchmark), real: None })
+        }
+    }
+
+    /// The benchmark's dataset, generated (synthetic preset) or imported (`--data-root`) on
+    /// first use.
+    fn ensure_data(&self, benchmark: &str) -> Result<DataSet> {
         let dir = self.data(benchmark);
-        if !dir.join("manifest.json").exists() {
+        let manifest = dir.join("manifest.json");
+        let real_root = self.real_roots.get(benchmark);
+        if !manifest.exists() {
             if dir.exists() {
                 std::fs::remove_dir_all(&dir).with_context(|| format!("clearing {}", dir.display()))?;
             }
             let d = path_str(&dir)?;
-            self.sslcounter(&[
-                "synth",
-                "--preset",
-                benchmark,
-                "--size",
-                self.profile.size,
-                "--seed",
-                "0",
-                "--out",
-                d,
-            ])?;
+            match real_root {
+                None => self.sslcounter(&[
+                    "synth",
+                    "--preset",
+                    benchmark,
+                    "--size",
+                    self.profile.size,
+                    "--seed",
+                    "0",
+                    "--out",
+                    d,
+                ])?,
+                Some(root) => {
+                    eprintln!("importing {benchmark} from {} into {d}", root.display());
+                    let val = real_val_count(benchmark).to_string();
+                    self.sslcounter(&[
+                        "import",
+                        "--layout",
+                        benchmark,
+                        "--root",
+                        path_str(root)?,
+                        "--out",
+                        d,
+                        "--size",
+                        self.profile.size,
+                        "--val-count",
+                        &val,
+                    ])?
+                }
+            }
         }
-        Ok(dir)
+        let real = match real_root {
+            None => None,
+            Some(root) => {
+                let bytes =
+                    std::fs::read(&manifest).with_context(|| format!("reading {}", manifest.display()))?;
+                let value: serde_json::Value = serde_json::from_slice(&bytes)
+                    .with_context(|| format!("parsing {}", manifest.display()))?;
+                let count = |split: &str| value["splits"][split].as_array().map_or(0, Vec::len);
+                if count("train") == 0 {
+                    bail!(
+                        "{benchmark} from {}: no training frames are left after holding out {} for \
+                         validation ({} imported into {}); the reproduction needs the full dataset",
+                        root.display(),
+                        count("val"),
+                        count("val") + count("test"),
+                        dir.display()
+                    );
+                }
+                Some(RealData { root: root.clone(), manifest_hash: fnv1a(&bytes) })
+            }
+        };
+        Ok(DataSet { dir, real })
     }
 
     /// Runs (or reads back) one cell.
-    fn cell(&self, benchmark: &str, variant: &Variant, seed: u64) -> Result<CellResult> {
+    fn cell(&self, benchmark: &str, data: &DataSet, variant: &Variant, seed: u64) -> Result<CellResult> {
         let config = variant.config(&self.profile.base, seed);
-        let path = self.cell_path(benchmark, variant, seed, &config);
+        let path = self.cell_path(benchmark, data, variant, seed, &config);
         if path.exists() {
             let text =
                 std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
             let cell: CellResult = serde_json::from_str(&text)
                 .with_context(|| format!("{}: not a cell result", path.display()))?;
-            if cell.config_hash == config.hash() {
+            if cell.config_hash == config.hash() && cell.data == data.real {
                 return Ok(cell);
             }
         }
-        let data = self.ensure_data(benchmark)?;
-        let run = self.run_dir(benchmark, &config);
+        // Generates the synthetic preset on first use (real data was imported by `dataset`).
+        self.ensure_data(benchmark)?;
+        let run = self.run_dir(benchmark, data, &config);
         std::fs::create_dir_all(run.parent().unwrap_or(&run))?;
-        let config_file = self.dir().join("runs").join(format!("{benchmark}-{}.config.json", config.hash()));
+        let key = Self::data_key(benchmark, data);
+        let config_file = self.dir().join("runs").join(format!("{key}-{}.config.json", config.hash()));
         std::fs::write(&config_file, serde_json::to_string_pretty(&config)?)?;
         eprintln!("cell {benchmark} {} seed {seed}: training {} steps", variant.label(), config.steps);
-        let (d, r, c) = (path_str(&data)?, path_str(&run)?, path_str(&config_file)?);
+        let (d, r, c) = (path_str(&data.dir)?, path_str(&run)?, path_str(&config_file)?);
         let start = Instant::now();
         self.sslcounter(&[
             "train",
@@ -438,6 +599,7 @@ impl Context_ {
             train_seconds,
             eval_seconds,
             backend: self.profile.backend.into(),
+            data: data.real.clone(),
         };
         write_file(&path, &serde_json::to_string_pretty(&cell)?)?;
         Ok(cell)
@@ -446,7 +608,7 @@ impl Context_ {
     /// The constant baseline of a benchmark (all training labels), written beside the cells.
     fn constant(&self, benchmark: &str) -> Result<Evaluation> {
         let data = self.ensure_data(benchmark)?;
-        let dataset = sslcounter_data::read_dataset(&data)?;
+        let dataset = sslcounter_data::read_dataset(&data.dir)?;
         let eval = sslcounter_train::constant_baseline(&dataset, 1.0, 0, sslcounter_data::Split::Test)?;
         write_file(
             &self.dir().join(format!("constant-{benchmark}.json")),
@@ -534,10 +696,12 @@ pub fn reproduce(
     only: &[String],
     binary: PathBuf,
     report_only: bool,
+    real_roots: BTreeMap<String, PathBuf>,
 ) -> Result<()> {
     let started = Instant::now();
     let profile = Profile::named(profile)?;
-    let ctx = Context_ { root: root.to_path_buf(), profile, binary };
+    let ctx = Context_ { root: root.to_path_buf(), profile, binary, real_roots };
+    let mut datasets: BTreeMap<String, DataSet> = BTreeMap::new();
     let wanted = |id: &str| only.is_empty() || only.iter().any(|o| id.starts_with(o.as_str()));
     let selected: Vec<Table> = tables().into_iter().filter(|t| wanted(t.id)).collect();
     if selected.is_empty() && !wanted("figures") {
@@ -557,17 +721,21 @@ pub fn reproduce(
                 }
                 Source::Run(v) | Source::LateFusion(v) => v,
             };
+            if !datasets.contains_key(table.benchmark) {
+                datasets.insert(table.benchmark.into(), ctx.dataset(table.benchmark)?);
+            }
+            let data = &datasets[table.benchmark];
             for &seed in &ctx.profile.seeds {
                 let key = (table.benchmark.to_string(), variant.label(), seed);
                 if cells.contains_key(&key) {
                     continue;
                 }
                 let config = variant.config(&ctx.profile.base, seed);
-                let fresh = !ctx.cell_path(table.benchmark, &variant, seed, &config).exists();
+                let fresh = !ctx.cell_path(table.benchmark, data, &variant, seed, &config).exists();
                 if fresh && report_only {
                     continue;
                 }
-                let cell = ctx.cell(table.benchmark, &variant, seed)?;
+                let cell = ctx.cell(table.benchmark, data, &variant, seed)?;
                 ran += usize::from(fresh);
                 cells.insert(key, cell);
             }
@@ -589,17 +757,17 @@ fn make_figures(ctx: &Context_) -> Result<Vec<PathBuf>> {
         let seed = ctx.profile.seeds.first().copied().unwrap_or(0);
         let ssl = Variant::ssl(1.0, false);
         let base = Variant::no_ssl(1.0);
-        ctx.cell(benchmark, &ssl, seed)?;
-        ctx.cell(benchmark, &base, seed)?;
-        let data = ctx.data(benchmark);
-        let ssl_run = ctx.run_dir(benchmark, &ssl.config(&ctx.profile.base, seed));
-        let base_run = ctx.run_dir(benchmark, &base.config(&ctx.profile.base, seed));
+        let data = ctx.dataset(benchmark)?;
+        ctx.cell(benchmark, &data, &ssl, seed)?;
+        ctx.cell(benchmark, &data, &base, seed)?;
+        let ssl_run = ctx.run_dir(benchmark, &data, &ssl.config(&ctx.profile.base, seed));
+        let base_run = ctx.run_dir(benchmark, &data, &base.config(&ctx.profile.base, seed));
         let bench_out = out.join(benchmark);
         let stride = ctx.profile.render_stride.to_string();
         ctx.sslcounter(&[
             "render",
             "--data",
-            path_str(&data)?,
+            path_str(&data.dir)?,
             "--run",
             path_str(&ssl_run)?,
             "--baseline",
@@ -674,15 +842,35 @@ fn write_report(
     };
     let mut md = String::new();
     let train_total: f64 = cells.values().map(|c| c.train_seconds + c.eval_seconds).sum();
+    let data_text = if ctx.real_roots.is_empty() {
+        format!("Synthetic presets at size `{}`", p.size)
+    } else {
+        let real: Vec<String> = ctx
+            .real_roots
+            .iter()
+            .map(|(b, root)| format!("`{b}` the real dataset at `{}`", root.display()))
+            .collect();
+        format!(
+            "Data: {} (imported with `sslcounter import` at the image width and density grids of \
+             the synthetic size `{}`); other benchmarks: their synthetic presets at that size; \
+             throughout",
+            real.join(", "),
+            p.size
+        )
+    };
+    let paper_text = if ctx.real_roots.is_empty() {
+        "ours come from the synthetic presets that imitate them, so compare directions, not values"
+    } else {
+        "on real data ours differ from them in model size, training length and image resolution"
+    };
     md.push_str(&format!(
-        "# Reproduction: profile `{}`\n\nSynthetic presets at size `{}`, model `{}`, {} steps per run, seeds {:?}, \
+        "# Reproduction: profile `{}`\n\n{data_text}, model `{}`, {} steps per run, seeds {:?}, \
          backend `{}`. Every number is the test split's, as mean ± standard deviation over the seeds \
          (no ± with one seed). Paper columns are the numbers the paper reports **on the real datasets**; \
-         ours come from the synthetic presets that imitate them, so compare directions, not values.\n\n\
+         {paper_text}.\n\n\
          This invocation trained {ran} new cells and took {seconds:.0} s; the {} cells used took \
          {train_total:.0} s of training and evaluation in all. Machine: {}.\n\n",
         p.name,
-        p.size,
         p.base.model,
         p.base.steps,
         p.seeds,
@@ -692,7 +880,8 @@ fn write_report(
     ));
     let mut json_tables = Vec::new();
     for t in tables {
-        md.push_str(&format!("## {}\n\n", t.title));
+        let source = if ctx.real_roots.contains_key(t.benchmark) { " (real data)" } else { "" };
+        md.push_str(&format!("## {}{source}\n\n", t.title));
         let views = if t.per_view {
             t.rows
                 .iter()
@@ -844,4 +1033,48 @@ fn machine() -> String {
         })
         .unwrap_or_else(|| "unknown CPU".into());
     format!("{model}, {cpus} threads")
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn data_roots_are_benchmark_equals_directory() {
+        let here = env!("CARGO_MANIFEST_DIR");
+        let roots = parse_data_roots(&[format!("CityStreet={here}"), format!("pets={here}")]).unwrap();
+        assert_eq!(roots.keys().collect::<Vec<_>>(), ["citystreet", "pets"]);
+        assert_eq!(roots["citystreet"], PathBuf::from(here));
+        for (bad, needle) in [
+            (here.to_string(), "expected BENCHMARK=DIR"),
+            (format!("mall={here}"), "unknown benchmark 'mall'"),
+            ("cvcs=/no/such/dir".to_string(), "is not a directory"),
+        ] {
+            let err = parse_data_roots(&[bad]).unwrap_err().to_string();
+            assert!(err.contains(needle), "{err}");
+        }
+        let twice = parse_data_roots(&[format!("cvcs={here}"), format!("cvcs={here}")]).unwrap_err();
+        assert!(twice.to_string().contains("given twice"), "{twice}");
+    }
+
+    #[test]
+    fn real_data_cells_are_named_and_matched_apart_from_synthetic_ones() {
+        let synthetic = DataSet { dir: PathBuf::from("d"), real: None };
+        let real = RealData { root: PathBuf::from("/data/CityStreet"), manifest_hash: fnv1a(b"manifest") };
+        let imported = DataSet { dir: PathBuf::from("d"), real: Some(real.clone()) };
+        assert_eq!(Context_::data_key("citystreet", &synthetic), "citystreet");
+        assert_eq!(Context_::data_key("citystreet", &imported), format!("citystreet-{}", real.tag()));
+        assert_eq!(real.tag(), format!("real-{}", &fnv1a(b"manifest")[..8]));
+        assert_ne!(fnv1a(b"manifest"), fnv1a(b"manifesu"));
+
+        // Cells written before real data existed carry no `data` and stay synthetic cells.
+        let committed = Path::new(env!("CARGO_MANIFEST_DIR")).join("../results/cpu/cells");
+        let any = std::fs::read_dir(&committed).unwrap().next().unwrap().unwrap().path();
+        let cell: CellResult = serde_json::from_str(&std::fs::read_to_string(&any).unwrap()).unwrap();
+        assert_eq!(cell.data, synthetic.real);
+        let text = serde_json::to_string(&CellResult { data: Some(real.clone()), ..cell }).unwrap();
+        let back: CellResult = serde_json::from_str(&text).unwrap();
+        assert_eq!(back.data, Some(real));
+    }
 }
