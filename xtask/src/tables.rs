@@ -374,6 +374,21 @@ fn fnv1a(bytes: &[u8]) -> String {
     format!("{h:016x}")
 }
 
+/// Refuses an earlier import in `dir` that came from another root than `root` (the loaders
+/// record `<dataset> layout at <root>` as the manifest's `source`), rather than reusing it
+/// under the new root's name.
+fn check_import_source(manifest: &serde_json::Value, root: &Path, dir: &Path) -> Result<()> {
+    let source = manifest["source"].as_str().unwrap_or_default();
+    if !source.ends_with(&format!(" layout at {}", root.display())) {
+        bail!(
+            "{} holds an earlier import ({source:?}), not one of {}; remove the directory to import anew",
+            dir.display(),
+            root.display()
+        );
+    }
+    Ok(())
+}
+
 /// Parses `--data-root` values `BENCHMARK=DIR` (benchmarks: pets, citystreet, cvcs).
 pub fn parse_data_roots(values: &[String]) -> Result<BTreeMap<String, PathBuf>> {
     let mut roots = BTreeMap::new();
@@ -523,6 +538,7 @@ impl Context_ {
                     std::fs::read(&manifest).with_context(|| format!("reading {}", manifest.display()))?;
                 let value: serde_json::Value = serde_json::from_slice(&bytes)
                     .with_context(|| format!("parsing {}", manifest.display()))?;
+                check_import_source(&value, root, &dir)?;
                 let count = |split: &str| value["splits"][split].as_array().map_or(0, Vec::len);
                 if count("train") == 0 {
                     bail!(
@@ -1056,6 +1072,17 @@ mod tests {
         }
         let twice = parse_data_roots(&[format!("cvcs={here}"), format!("cvcs={here}")]).unwrap_err();
         assert!(twice.to_string().contains("given twice"), "{twice}");
+    }
+
+    #[test]
+    fn an_import_from_another_root_is_not_reused() {
+        let manifest = serde_json::json!({"source": "CityStreet layout at /data/CityStreet"});
+        let dir = Path::new("results/cpu-real/data/citystreet-real");
+        check_import_source(&manifest, Path::new("/data/CityStreet"), dir).unwrap();
+        let err = check_import_source(&manifest, Path::new("/other/CityStreet"), dir).unwrap_err();
+        assert!(err.to_string().contains("holds an earlier import"), "{err}");
+        let synthetic = serde_json::json!({"source": "sslcounter synthetic generator: preset cvcs"});
+        assert!(check_import_source(&synthetic, Path::new("/data/CityStreet"), dir).is_err());
     }
 
     #[test]
