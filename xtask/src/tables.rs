@@ -25,7 +25,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
-use sslcounter_train::{Evaluation, TrainConfig};
+use sslcounter_train::{config::fnv1a_hex as fnv1a, Evaluation, TrainConfig};
 
 /// A reproduction profile: data size, model, steps, seeds and backend.
 #[derive(Debug, Clone)]
@@ -267,21 +267,21 @@ fn tables() -> Vec<Table> {
     vec![
         benchmark_table(
             "table1",
-            "Table 1: PETS2009-like (`pets`)",
+            "Table 1: PETS2009, `pets`",
             "pets",
             true,
             [(3.49, Some(0.124)), (0.74, Some(0.030)), (1.13, Some(0.041))],
         ),
         benchmark_table(
             "table2",
-            "Table 2: CityStreet-like (`citystreet`)",
+            "Table 2: CityStreet, `citystreet`",
             "citystreet",
             true,
             [(7.36, Some(0.096)), (4.72, Some(0.058)), (3.97, Some(0.051))],
         ),
         benchmark_table(
             "table3",
-            "Table 3: CVCS-like (`cvcs`, cross-scene test)",
+            "Table 3: CVCS, `cvcs`, cross-scene test",
             "cvcs",
             false,
             [(9.30, Some(0.080)), (4.79, Some(0.039)), (4.01, Some(0.032))],
@@ -362,16 +362,6 @@ fn real_val_count(benchmark: &str) -> usize {
         "cvcs" => 3,
         _ => 30,
     }
-}
-
-/// FNV-1a (64 bit) of `bytes`, as hex: the same fingerprint as `TrainConfig::hash`.
-fn fnv1a(bytes: &[u8]) -> String {
-    let mut h: u64 = 0xcbf29ce484222325;
-    for &b in bytes {
-        h ^= u64::from(b);
-        h = h.wrapping_mul(0x100000001b3);
-    }
-    format!("{h:016x}")
 }
 
 /// Refuses an earlier import in `dir` that came from another root than `root` (the loaders
@@ -569,8 +559,11 @@ impl Context_ {
                 return Ok(cell);
             }
         }
-        // Generates the synthetic preset on first use (real data was imported by `dataset`).
-        self.ensure_data(benchmark)?;
+        // Generates the synthetic preset on first use (real data was imported, and its manifest
+        // read, by `dataset`, so it is not read again for every cell).
+        if data.real.is_none() {
+            self.ensure_data(benchmark)?;
+        }
         let run = self.run_dir(benchmark, data, &config);
         std::fs::create_dir_all(run.parent().unwrap_or(&run))?;
         let key = Self::data_key(benchmark, data);
@@ -896,7 +889,8 @@ fn write_report(
     ));
     let mut json_tables = Vec::new();
     for t in tables {
-        let source = if ctx.real_roots.contains_key(t.benchmark) { " (real data)" } else { "" };
+        let source =
+            if ctx.real_roots.contains_key(t.benchmark) { " (real data)" } else { " (synthetic stand-in)" };
         md.push_str(&format!("## {}{source}\n\n", t.title));
         let views = if t.per_view {
             t.rows

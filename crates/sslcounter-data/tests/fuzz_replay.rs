@@ -3,13 +3,21 @@
 //! targets call, so that they are held to "never panic" without a fuzzing toolchain.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test helpers may panic
 
-use std::path::Path;
+use std::path::PathBuf;
 
 use sslcounter_data::fuzzing;
 use sslcounter_geometry::fuzzing::replay_saved_inputs;
 
+/// This crate's directory, read when the test runs (cargo sets `CARGO_MANIFEST_DIR` for it), so
+/// that a test binary reused from another checkout of the workspace looks in this one; the
+/// compile-time value is the fallback when the binary is run by hand.
+fn manifest_dir() -> PathBuf {
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from)
+}
+
 fn replay(target: &str, harness: fn(&[u8])) {
-    let fuzz = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fuzz");
+    let fuzz = manifest_dir().join("../../fuzz");
     let (count, panicked) = replay_saved_inputs(&fuzz, target, harness).unwrap();
     assert!(count > 0, "no saved inputs for fuzz target {target}");
     assert_eq!(panicked, None, "fuzz target {target} panics on this input");

@@ -2,7 +2,7 @@
 //! Depth Anything's default input size, prior files, and refusals that name shapes and files.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test helpers may panic
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use sslcounter_data::{
     read_dataset, write_synthetic, DepthPriorKind, Preset, PriorSet, PriorSetManifest, RgbImage, Size,
@@ -10,8 +10,16 @@ use sslcounter_data::{
 };
 use sslcounter_prior::{write_network_priors, DepthNet, DepthNetConfig, PriorError, PriorSetSpec};
 
+/// This crate's directory, read when the test runs (cargo sets `CARGO_MANIFEST_DIR` for it), so
+/// that a test binary reused from another checkout of the workspace looks in this one; the
+/// compile-time value is the fallback when the binary is run by hand.
+fn manifest_dir() -> PathBuf {
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from)
+}
+
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
+    manifest_dir().join("tests/fixtures").join(name)
 }
 
 fn small() -> DepthNetConfig {

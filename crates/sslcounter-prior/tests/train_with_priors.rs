@@ -3,7 +3,7 @@
 //! (the committed fixture). Each run's depth term must follow the dataset's declared kind.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test helpers may panic
 
-use std::path::Path;
+use std::path::PathBuf;
 
 use burn::backend::{Autodiff, NdArray};
 use sslcounter_data::{
@@ -12,6 +12,14 @@ use sslcounter_data::{
 };
 use sslcounter_prior::{write_network_priors, write_prior_set, DepthNet, DepthNetConfig, PriorSetSpec};
 use sslcounter_train::{train, DepthLoss, RunDir, TrainConfig, TrainOptions};
+
+/// This crate's directory, read when the test runs (cargo sets `CARGO_MANIFEST_DIR` for it), so
+/// that a test binary reused from another checkout of the workspace looks in this one; the
+/// compile-time value is the fallback when the binary is run by hand.
+fn manifest_dir() -> PathBuf {
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from)
+}
 
 type B = Autodiff<NdArray<f32>>;
 
@@ -105,7 +113,7 @@ fn provider_3_the_geometric_prior_trains_with_metric_mse() {
 fn provider_4_an_onnx_network_writes_priors_that_training_consumes() {
     let dir = tempfile::tempdir().unwrap();
     write_synthetic(&synth(), dir.path()).unwrap();
-    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny_depth.onnx");
+    let model = manifest_dir().join("tests/fixtures/tiny_depth.onnx");
     let mut net =
         DepthNet::load(&model, DepthNetConfig { input_size: Some(28), ..DepthNetConfig::default() }).unwrap();
     let spec = PriorSetSpec {

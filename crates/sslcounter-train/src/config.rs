@@ -261,13 +261,7 @@ impl TrainConfig {
 
     /// A stable hash of the config (FNV-1a over its JSON), naming the run in its directory.
     pub fn hash(&self) -> String {
-        let text = serde_json::to_string(self).unwrap_or_default();
-        let mut h: u64 = 0xcbf29ce484222325;
-        for b in text.bytes() {
-            h ^= u64::from(b);
-            h = h.wrapping_mul(0x100000001b3);
-        }
-        format!("{h:016x}")
+        fnv1a_hex(serde_json::to_string(self).unwrap_or_default().as_bytes())
     }
 
     /// Parses a config from JSON, rejecting unknown keys with the file name.
@@ -291,9 +285,31 @@ fn is_one(n: &usize) -> bool {
     *n == 1
 }
 
+/// FNV-1a (64 bit) of `bytes` as 16 hex digits: the fingerprint behind [`TrainConfig::hash`],
+/// also used to name results by the data they came from (a stable, dependency-free hash; it
+/// identifies, it does not protect against tampering).
+pub fn fnv1a_hex(bytes: &[u8]) -> String {
+    let mut h: u64 = 0xcbf29ce484222325;
+    for &b in bytes {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x100000001b3);
+    }
+    format!("{h:016x}")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn fnv1a_matches_the_published_test_vectors() {
+        // From the FNV reference test suite (64-bit FNV-1a); run names depend on these staying put.
+        assert_eq!(fnv1a_hex(b""), "cbf29ce484222325");
+        assert_eq!(fnv1a_hex(b"a"), "af63dc4c8601ec8c");
+        assert_eq!(fnv1a_hex(b"foobar"), "85944171f73967e8");
+        let c = TrainConfig::tiny();
+        assert_eq!(c.hash(), fnv1a_hex(serde_json::to_string(&c).unwrap().as_bytes()));
+    }
 
     #[test]
     fn rejects_bad_fraction_and_unknown_keys() {

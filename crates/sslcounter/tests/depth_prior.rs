@@ -8,12 +8,20 @@ use std::path::{Path, PathBuf};
 
 use common::{manifest, path, sslcounter, stderr, tiny_dataset, train};
 
+/// This crate's directory, read when the test runs (cargo sets `CARGO_MANIFEST_DIR` for it), so
+/// that a test binary reused from another checkout of the workspace looks in this one; the
+/// compile-time value is the fallback when the binary is run by hand.
+fn manifest_dir() -> PathBuf {
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from)
+}
+
 fn json(p: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
 }
 
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../sslcounter-prior/tests/fixtures").join(name)
+    manifest_dir().join("../sslcounter-prior/tests/fixtures").join(name)
 }
 
 /// Trains two steps and returns the logged depth terms.

@@ -27,8 +27,8 @@ use sslcounter_geometry::calib;
 
 use crate::error::DataError;
 use crate::loaders::{
-    assemble, check_cameras, derive_box, load_image, load_prior, observations, read_json, read_via,
-    FrameMeta, LoadOptions, RawView,
+    assemble, check_cameras, create_parent, derive_box, load_image, load_prior, observations, read_json,
+    read_via, via_entry, write_text, FrameMeta, LoadOptions, RawView,
 };
 use crate::sample::{Dataset, Splits};
 
@@ -185,12 +185,6 @@ pub fn write_example_layout(
     let image = image::RgbImage::from_pixel(width.max(1), height, image::Rgb([120, 130, 140]));
     let mut truth = Vec::with_capacity(frames.len());
     let mut via: Vec<serde_json::Map<String, serde_json::Value>> = vec![serde_json::Map::new(); 3];
-    let write = |path: &Path, text: String| -> Result<(), DataError> {
-        if let Some(dir) = path.parent() {
-            std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
-        }
-        std::fs::write(path, text).map_err(|e| DataError::io(path, e))
-    };
     for (k, &n) in frames.iter().enumerate() {
         // Heads on the 1.7 m plane under a few pixels of camera1 (calibration pixels).
         let pixels =
@@ -205,33 +199,24 @@ pub fn write_example_layout(
             .enumerate()
             .map(|(i, h)| (i.to_string(), serde_json::json!([[h.x * 1000.0, -h.y * 1000.0, h.z * 1000.0]])))
             .collect();
-        write(
+        write_text(
             &root.join(format!("labels/bev_labels/frame_{n:04}.json")),
             serde_json::Value::Object(bev).to_string(),
         )?;
         for (v, cam) in cams.iter().enumerate() {
             let path = root.join(format!("image_frames/{}/frame_{n:04}.jpg", CAMERAS[v]));
-            if let Some(dir) = path.parent() {
-                std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
-            }
+            create_parent(&path)?;
             image
                 .save(&path)
                 .map_err(|e| DataError::invalid(&path, "image", format!("cannot write JPEG: {e}")))?;
-            let regions: Vec<serde_json::Value> = heads
-                .iter()
-                .filter_map(|h| cam.project(h).ok())
-                .map(|p| serde_json::json!({"shape_attributes": {"name": "point", "cx": p.x, "cy": p.y}, "region_attributes": {}}))
-                .collect();
-            let name = format!("frame_{n:04}.jpg");
-            via[v].insert(
-                format!("{name}0"),
-                serde_json::json!({"filename": name, "size": 0, "regions": regions, "file_attributes": {}}),
-            );
+            let points: Vec<_> = heads.iter().filter_map(|h| cam.project(h).ok()).collect();
+            let (key, entry) = via_entry(&format!("frame_{n:04}.jpg"), 0, &points);
+            via[v].insert(key, entry);
         }
         truth.push(heads);
     }
     for (v, files) in via.into_iter().enumerate() {
-        write(
+        write_text(
             &root.join(format!("labels/via_region_data_view{}.json", v + 1)),
             serde_json::Value::Object(files).to_string(),
         )?;

@@ -448,6 +448,34 @@ pub(crate) fn observations(
         .collect()
 }
 
+/// One file's entry of a VIA 2 project holding head points: its key (file name and size, as
+/// VIA writes it) and its value. Used to write example layouts and test fixtures.
+pub(crate) fn via_entry(name: &str, size: u64, points: &[Point2<f64>]) -> (String, serde_json::Value) {
+    let regions: Vec<serde_json::Value> = points
+        .iter()
+        .map(|p| {
+            serde_json::json!({"shape_attributes": {"name": "point", "cx": p.x, "cy": p.y}, "region_attributes": {}})
+        })
+        .collect();
+    let entry =
+        serde_json::json!({"filename": name, "size": size, "regions": regions, "file_attributes": {}});
+    (format!("{name}{size}"), entry)
+}
+
+/// Writes `text` to `path`, creating its directory first.
+pub(crate) fn write_text(path: &Path, text: String) -> Result<(), DataError> {
+    create_parent(path)?;
+    std::fs::write(path, text).map_err(|e| DataError::io(path, e))
+}
+
+/// Creates the directory `path` will be written into.
+pub(crate) fn create_parent(path: &Path) -> Result<(), DataError> {
+    match path.parent() {
+        Some(dir) => std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e)),
+        None => Ok(()),
+    }
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 pub(crate) mod tests {
@@ -457,14 +485,10 @@ pub(crate) mod tests {
     pub(crate) fn write_via(path: &Path, files: &[(String, Vec<Point2<f64>>)]) {
         let mut obj = serde_json::Map::new();
         for (name, pts) in files {
-            let regions: Vec<serde_json::Value> = pts
-                .iter()
-                .map(|p| serde_json::json!({"shape_attributes": {"name": "point", "cx": p.x, "cy": p.y}, "region_attributes": {}}))
-                .collect();
-            obj.insert(format!("{name}12345"), serde_json::json!({"filename": name, "size": 12345, "regions": regions, "file_attributes": {}}));
+            let (key, entry) = via_entry(name, 12345, pts);
+            obj.insert(key, entry);
         }
-        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
-        std::fs::write(path, serde_json::to_string(&serde_json::Value::Object(obj)).unwrap()).unwrap();
+        write_text(path, serde_json::Value::Object(obj).to_string()).unwrap();
     }
 
     /// Writes a grey JPEG.
