@@ -247,12 +247,20 @@ pub fn sample_level<B: Backend>(
 
 /// Masked mean and variance over the views of samples `[V, N, F]` with mask `[V, N, 1]`; returns
 /// `([1, N, 2 F], seen [1, N, 1])`, `seen` being 1 where at least one view sees the voxel.
+///
+/// The sums over views and the centring run on `[V, N F]` views of the samples: a tensor
+/// broadcast along its first axis only is a shared row there, which burn-flex adds and
+/// multiplies with SIMD, while `[1, N, F]` against `[V, N, F]` (and the backward of a sum over
+/// the first of three axes, a product with such a broadcast) falls to its element-by-element
+/// strided loop, which was 45 % of the samples of flex's lifting step in a `perf` profile.
 fn fuse_views<B: Backend>(samples: Tensor<B, 3>, mask: Tensor<B, 3>) -> (Tensor<B, 3>, Tensor<B, 3>) {
+    let [v, n, f] = samples.dims();
     let count = mask.clone().sum_dim(0); // [1, N, 1]
     let denom = count.clone().clamp_min(1.0);
-    let mean = (samples.clone() * mask.clone()).sum_dim(0) / denom.clone(); // [1, N, F]
-    let centred = samples - mean.clone();
-    let var = (centred.clone() * centred * mask).sum_dim(0) / denom; // [1, N, F]
+    let sum_views = |t: Tensor<B, 3>| t.reshape([v, n * f]).sum_dim(0).reshape([1, n, f]);
+    let mean = sum_views(samples.clone() * mask.clone()) / denom.clone(); // [1, N, F]
+    let centred = (samples.reshape([v, n * f]) - mean.clone().reshape([1, n * f])).reshape([v, n, f]);
+    let var = sum_views(centred.clone() * centred * mask) / denom; // [1, N, F]
     let seen = count.greater_elem(0.5).float();
     (Tensor::cat(vec![mean, var], 2), seen)
 }

@@ -14,7 +14,8 @@
 //! - the training step against image size (the sweep's log-log slope in pixels).
 //!
 //! Medians after warm-up. Writes JSON to `OUT.json` (default `bench/pipeline.json` at the
-//! workspace root).
+//! workspace root). `--backends=ndarray,flex` measures only those backends and keeps the other
+//! backends' runs already in `OUT.json`; every run records when it was measured.
 #![allow(missing_docs)]
 
 use burn::module::AutodiffModule;
@@ -95,7 +96,11 @@ struct ImagePoint {
 
 #[derive(Serialize)]
 struct BackendRun {
+    /// `ndarray`, `flex` or `wgpu`.
+    key: &'static str,
     backend: String,
+    /// When the run was measured (UTC).
+    measured: String,
     lifting: Vec<LiftingTiming>,
     lifting_sweep: Vec<LiftingPoint>,
     lifting_sweep_loglog_slope: Option<f64>,
@@ -118,7 +123,45 @@ struct Report {
     optimised: bool,
     available_parallelism: usize,
     cpu_peak: Option<Peak>,
-    runs: Vec<BackendRun>,
+    runs: Vec<serde_json::Value>,
+}
+
+/// The backends this binary can measure, in report order.
+const BACKENDS: [&str; 3] = ["ndarray", "flex", "wgpu"];
+
+/// The backends named by `--backends=a,b` (all when absent); an unknown name is an error.
+fn selected_backends() -> Result<Vec<&'static str>, Error> {
+    let Some(list) = std::env::args().find_map(|a| a.strip_prefix("--backends=").map(str::to_string)) else {
+        return Ok(BACKENDS.to_vec());
+    };
+    list.split(',')
+        .map(|name| {
+            BACKENDS
+                .iter()
+                .copied()
+                .find(|b| *b == name.trim())
+                .ok_or_else(|| format!("--backends: unknown backend '{name}' (ndarray, flex, wgpu)").into())
+        })
+        .collect()
+}
+
+/// A run's backend key; runs written before the key existed are named by the first word of
+/// their backend label.
+fn run_key(run: &serde_json::Value) -> String {
+    match run["key"].as_str() {
+        Some(k) => k.to_string(),
+        None => run["backend"].as_str().unwrap_or("").split([' ', ':']).next().unwrap_or("").to_string(),
+    }
+}
+
+/// The current UTC time as `YYYY-MM-DD HH:MM UTC` (from `date`; "unknown" without it).
+fn now_utc() -> String {
+    std::process::Command::new("date")
+        .args(["-u", "+%Y-%m-%d %H:%M UTC"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map_or_else(|| "unknown".into(), |o| String::from_utf8_lossy(&o.stdout).trim().to_string())
 }
 
 struct Plan {
@@ -223,8 +266,14 @@ fn train_steps<B: AutodiffBackend>(
     Ok((timing, StepSetup { dataset, config, system }))
 }
 
-fn run<B: AutodiffBackend>(backend: &str, plan: &Plan, device: B::Device) -> Result<BackendRun, Error> {
+fn run<B: AutodiffBackend>(
+    key: &'static str,
+    backend: &str,
+    plan: &Plan,
+    device: B::Device,
+) -> Result<serde_json::Value, Error> {
     eprintln!("== {backend}");
+    let measured = now_utc();
     // Lifting at the fixed shape.
     let mut lifting = Vec::new();
     for sampler in [FeatureSampler::Trilinear, FeatureSampler::GridSample] {
@@ -319,8 +368,10 @@ fn run<B: AutodiffBackend>(backend: &str, plan: &Plan, device: B::Device) -> Res
         image_sweep.push(ImagePoint { image, pixels: image[0] * image[1], median_ms: t.median_ms });
     }
     let fit: Vec<(f64, f64)> = image_sweep.iter().map(|p| (p.pixels as f64, p.median_ms)).collect();
-    Ok(BackendRun {
+    Ok(serde_json::to_value(BackendRun {
+        key,
         backend: backend.to_string(),
+        measured,
         lifting,
         lifting_sweep,
         lifting_sweep_loglog_slope,
@@ -328,7 +379,7 @@ fn run<B: AutodiffBackend>(backend: &str, plan: &Plan, device: B::Device) -> Res
         inference,
         image_sweep_loglog_slope: loglog_slope(&fit),
         image_sweep,
-    })
+    })?)
 }
 
 /// Nominal f32 peak of this CPU: logical cores x clock x FLOP per cycle per core (two FMA units
@@ -380,31 +431,64 @@ fn main() -> Result<(), Error> {
             image_scales: &[0.5, 1.0, 1.5, 2.0],
         }
     };
+    let selected = selected_backends()?;
     let ndarray_name = if cfg!(feature = "ndarray-threads") {
         "ndarray (simd, multi-threads): Autodiff<NdArray<f32>>"
     } else {
         "ndarray: Autodiff<NdArray<f32>>"
     };
-    // Only pushed to when flex or wgpu is compiled in.
-    #[cfg_attr(not(any(feature = "flex", feature = "wgpu")), allow(unused_mut))]
-    let mut runs = vec![run::<burn::backend::Autodiff<burn::backend::NdArray<f32>>>(
-        ndarray_name,
-        &plan,
-        Default::default(),
-    )?];
+    let mut measured: Vec<serde_json::Value> = Vec::new();
+    if selected.contains(&"ndarray") {
+        measured.push(run::<burn::backend::Autodiff<burn::backend::NdArray<f32>>>(
+            "ndarray",
+            ndarray_name,
+            &plan,
+            Default::default(),
+        )?);
+    }
     #[cfg(feature = "flex")]
-    runs.push(run::<burn::backend::Autodiff<burn::backend::Flex>>(
-        "flex: Autodiff<Flex<f32>>",
-        &plan,
-        Default::default(),
-    )?);
-    #[cfg(feature = "wgpu")]
-    match wgpu_device() {
-        Some(device) => {
-            let name = format!("wgpu ({}): Autodiff<Wgpu<f32>>", adapter_name());
-            runs.push(run::<burn::backend::Autodiff<burn::backend::Wgpu>>(&name, &plan, device)?)
+    if selected.contains(&"flex") {
+        measured.push(run::<burn::backend::Autodiff<burn::backend::Flex>>(
+            "flex",
+            "flex (simd, rayon): Autodiff<Flex<f32>>",
+            &plan,
+            Default::default(),
+        )?);
+    }
+    for (key, compiled) in [("flex", cfg!(feature = "flex")), ("wgpu", cfg!(feature = "wgpu"))] {
+        if selected.contains(&key) && !compiled {
+            eprintln!("*** {key}: not compiled in (--features {key}), skipped ***");
         }
-        None => eprintln!("*** wgpu: no usable adapter, skipped ***"),
+    }
+    #[cfg(feature = "wgpu")]
+    if selected.contains(&"wgpu") {
+        match wgpu_device() {
+            Some(device) => {
+                let name = format!("wgpu ({}): Autodiff<Wgpu<f32>>", adapter_name());
+                measured
+                    .push(run::<burn::backend::Autodiff<burn::backend::Wgpu>>("wgpu", &name, &plan, device)?)
+            }
+            None => eprintln!("*** wgpu: no usable adapter, skipped ***"),
+        }
+    }
+    // The backends not selected keep their earlier runs from the same file.
+    let mut runs = Vec::new();
+    let earlier: Vec<serde_json::Value> = if selected.len() < BACKENDS.len() {
+        match std::fs::read_to_string(&out) {
+            Ok(text) => serde_json::from_str::<serde_json::Value>(&text)
+                .map_err(|e| format!("{}: cannot keep its other runs: {e}", out.display()))?["runs"]
+                .as_array()
+                .cloned()
+                .unwrap_or_default(),
+            Err(_) => Vec::new(),
+        }
+    } else {
+        Vec::new()
+    };
+    for key in BACKENDS {
+        let fresh = measured.iter().find(|r| run_key(r) == key);
+        let kept = earlier.iter().find(|r| run_key(r) == key && !selected.contains(&key));
+        runs.extend(fresh.or(kept).cloned());
     }
     let report = Report {
         schema: "sslcounter-train/pipeline-bench/v1",
