@@ -53,7 +53,8 @@ enum Task {
         /// Only these parts, comma-separated: table1 .. table6, figures.
         #[arg(long, value_delimiter = ',')]
         only: Vec<String>,
-        /// Train nothing: write the tables from the cells already under results/<profile>/.
+        /// Train nothing: write the tables from the cells already under results/<profile>/ (builds
+        /// nothing either, unless data must be generated, which then needs --binary).
         #[arg(long)]
         report_only: bool,
         /// Use this already-built `sslcounter` binary instead of building one, so that builds in
@@ -75,10 +76,12 @@ fn main() -> Result<()> {
         Task::Bench { quick, flex, wgpu, report_only } => bench(quick, flex, wgpu, report_only),
         Task::ReproduceTables { profile, only, report_only, binary, data_roots } => {
             let real_roots = tables::parse_data_roots(&data_roots)?;
+            // A report-only run trains nothing, so it builds nothing unless given a binary.
             let binary = match binary {
-                Some(path) if path.is_file() => path,
+                Some(path) if path.is_file() => Some(path),
                 Some(path) => bail!("--binary {}: no such file", path.display()),
-                None => build_cli(&tables::Profile::named(&profile)?)?,
+                None if report_only => None,
+                None => Some(build_cli(&tables::Profile::named(&profile)?)?),
             };
             tables::reproduce(&root(), &profile, &only, binary, report_only, real_roots)
         }
@@ -182,23 +185,8 @@ fn merged_results(dir: &Path) -> Result<Value> {
 
 /// The machine a report describes: CPU model, logical cores, date.
 fn machine() -> String {
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|t| {
-            t.lines()
-                .find(|l| l.starts_with("model name"))
-                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown CPU".into());
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0);
-    let date = Command::new("date")
-        .arg("-u")
-        .arg("+%Y-%m-%d %H:%M UTC")
-        .output()
-        .ok()
-        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
-        .unwrap_or_default();
-    format!("{cpu}, {cores} logical cores, {date}")
+    format!("{}, {cores} logical cores, {}", tables::cpu_model(), tables::utc_now())
 }
 
 fn report(decoder_json: &Path) -> Result<String> {
@@ -282,6 +270,17 @@ fn pipeline_report(p: &Value) -> String {
     let runs = p["runs"].as_array().cloned().unwrap_or_default();
     let peak = p["cpu_peak"]["gflops"].as_f64();
     let mut out = String::new();
+    // Runs carry their own date since `--backends` re-measures some backends and keeps others.
+    let dates: Vec<String> = runs
+        .iter()
+        .map(|r| {
+            let when = r["measured"].as_str().unwrap_or("as in bench/machine.txt");
+            format!("{}: {when}", r["backend"].as_str().unwrap_or("?"))
+        })
+        .collect();
+    if !dates.is_empty() {
+        out.push_str(&format!("\n`bench/pipeline.json` runs measured at: {}.\n", dates.join("; ")));
+    }
     out.push_str(
         "\n## Lifting (forward + backward)\n\n3 views, 32-channel features at strides 4, 8, 16 of 96 x 128 \
          images, 48 x 48 x 8 voxel centres, bilinear sampling per level, masked mean and variance.\n\n\

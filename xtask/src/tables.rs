@@ -410,7 +410,11 @@ struct DataSet {
 struct Context_ {
     root: PathBuf,
     profile: Profile,
-    binary: PathBuf,
+    /// The `sslcounter` binary; `None` in a report-only run given no `--binary`, which then
+    /// fails with a clear message wherever the binary would be needed (missing synthetic data).
+    binary: Option<PathBuf>,
+    /// Train nothing: cells that are not on disk (or are stale) stay "not run".
+    report_only: bool,
     /// Real datasets by benchmark (`--data-root`); the others use the synthetic presets.
     real_roots: BTreeMap<String, PathBuf>,
 }
@@ -458,11 +462,18 @@ impl Context_ {
     }
 
     fn sslcounter(&self, args: &[&str]) -> Result<()> {
-        let status = Command::new(&self.binary)
+        let Some(binary) = &self.binary else {
+            bail!(
+                "`sslcounter {}` is needed, but --report-only was given no --binary (pass one, or \
+                 run without --report-only)",
+                args.join(" ")
+            );
+        };
+        let status = Command::new(binary)
             .args(args)
             .env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()))
             .status()
-            .with_context(|| format!("running {}", self.binary.display()))?;
+            .with_context(|| format!("running {}", binary.display()))?;
         if !status.success() {
             bail!("`sslcounter {}` failed ({status})", args.join(" "));
         }
@@ -546,45 +557,37 @@ impl Context_ {
         Ok(DataSet { dir, real })
     }
 
-    /// Runs (or reads back) one cell.
-    fn cell(&self, benchmark: &str, data: &DataSet, variant: &Variant, seed: u64) -> Result<CellResult> {
+    /// The cell's result on disk, when there is one for this config and data.
+    fn cached_cell(
+        &self,
+        benchmark: &str,
+        data: &DataSet,
+        variant: &Variant,
+        seed: u64,
+    ) -> Result<Option<CellResult>> {
         let config = variant.config(&self.profile.base, seed);
         let path = self.cell_path(benchmark, data, variant, seed, &config);
-        if path.exists() {
-            let text =
-                std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-            let cell: CellResult = serde_json::from_str(&text)
-                .with_context(|| format!("{}: not a cell result", path.display()))?;
-            if cell.config_hash == config.hash() && cell.data == data.real {
-                return Ok(cell);
-            }
+        if !path.exists() {
+            return Ok(None);
         }
-        // Generates the synthetic preset on first use (real data was imported, and its manifest
-        // read, by `dataset`, so it is not read again for every cell).
-        if data.real.is_none() {
-            self.ensure_data(benchmark)?;
+        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        let cell: CellResult =
+            serde_json::from_str(&text).with_context(|| format!("{}: not a cell result", path.display()))?;
+        Ok((cell.config_hash == config.hash() && cell.data == data.real).then_some(cell))
+    }
+
+    /// Runs (or reads back) one cell.
+    fn cell(&self, benchmark: &str, data: &DataSet, variant: &Variant, seed: u64) -> Result<CellResult> {
+        if let Some(cell) = self.cached_cell(benchmark, data, variant, seed)? {
+            return Ok(cell);
         }
-        let run = self.run_dir(benchmark, data, &config);
-        std::fs::create_dir_all(run.parent().unwrap_or(&run))?;
-        let key = Self::data_key(benchmark, data);
-        let config_file = self.dir().join("runs").join(format!("{key}-{}.config.json", config.hash()));
-        std::fs::write(&config_file, serde_json::to_string_pretty(&config)?)?;
+        let config = variant.config(&self.profile.base, seed);
+        let path = self.cell_path(benchmark, data, variant, seed, &config);
         eprintln!("cell {benchmark} {} seed {seed}: training {} steps", variant.label(), config.steps);
-        let (d, r, c) = (path_str(&data.dir)?, path_str(&run)?, path_str(&config_file)?);
         let start = Instant::now();
-        self.sslcounter(&[
-            "train",
-            "--data",
-            d,
-            "--out",
-            r,
-            "--config",
-            c,
-            "--resume",
-            "--backend",
-            self.profile.backend,
-        ])?;
+        let run = self.train(benchmark, data, variant, seed)?;
         let train_seconds = start.elapsed().as_secs_f64();
+        let (d, r) = (path_str(&data.dir)?, path_str(&run)?);
         let start = Instant::now();
         let mut args =
             vec!["eval", "--data", d, "--run", r, "--split", "test", "--backend", self.profile.backend];
@@ -614,15 +617,49 @@ impl Context_ {
         Ok(cell)
     }
 
+    /// Trains (or, with `--resume`, finishes; a finished run is left as it is) the cell's run and
+    /// returns its directory.
+    fn train(&self, benchmark: &str, data: &DataSet, variant: &Variant, seed: u64) -> Result<PathBuf> {
+        let config = variant.config(&self.profile.base, seed);
+        // Generates the synthetic preset on first use (real data was imported, and its manifest
+        // read, by `dataset`, so it is not read again for every cell).
+        if data.real.is_none() {
+            self.ensure_data(benchmark)?;
+        }
+        let run = self.run_dir(benchmark, data, &config);
+        std::fs::create_dir_all(run.parent().unwrap_or(&run))?;
+        let key = Self::data_key(benchmark, data);
+        let config_file = self.dir().join("runs").join(format!("{key}-{}.config.json", config.hash()));
+        std::fs::write(&config_file, serde_json::to_string_pretty(&config)?)?;
+        let (d, r, c) = (path_str(&data.dir)?, path_str(&run)?, path_str(&config_file)?);
+        self.sslcounter(&[
+            "train",
+            "--data",
+            d,
+            "--out",
+            r,
+            "--config",
+            c,
+            "--resume",
+            "--backend",
+            self.profile.backend,
+        ])?;
+        Ok(run)
+    }
+
     /// The constant baseline of a benchmark (all training labels), written beside the cells.
+    /// A report-only run whose data was never generated here (a fresh clone) reads the one
+    /// written beside the committed cells instead.
     fn constant(&self, benchmark: &str) -> Result<Evaluation> {
+        let path = self.dir().join(format!("constant-{benchmark}.json"));
+        let generated = self.data(benchmark).join("manifest.json").exists();
+        if self.report_only && !generated && path.exists() {
+            return read_json(&path);
+        }
         let data = self.ensure_data(benchmark)?;
         let dataset = sslcounter_data::read_dataset(&data.dir)?;
         let eval = sslcounter_train::constant_baseline(&dataset, 1.0, 0, sslcounter_data::Split::Test)?;
-        write_file(
-            &self.dir().join(format!("constant-{benchmark}.json")),
-            &serde_json::to_string_pretty(&eval)?,
-        )?;
+        write_file(&path, &serde_json::to_string_pretty(&eval)?)?;
         Ok(eval)
     }
 }
@@ -698,18 +735,18 @@ fn fmt_pm((m, s): (f64, f64), digits: usize, seeds: usize) -> String {
 /// Runs the profile's cells (or `only`'s part of them) and writes the report.
 ///
 /// With `report_only`, nothing is trained: the report is written from the cells already on disk
-/// (missing ones show as "not run"), and no figures are drawn.
+/// (missing ones show as "not run"), and no figures are drawn (the report links those on disk).
 pub fn reproduce(
     root: &Path,
     profile: &str,
     only: &[String],
-    binary: PathBuf,
+    binary: Option<PathBuf>,
     report_only: bool,
     real_roots: BTreeMap<String, PathBuf>,
 ) -> Result<()> {
     let started = Instant::now();
     let profile = Profile::named(profile)?;
-    let ctx = Context_ { root: root.to_path_buf(), profile, binary, real_roots };
+    let ctx = Context_ { root: root.to_path_buf(), profile, binary, report_only, real_roots };
     let mut datasets: BTreeMap<String, DataSet> = BTreeMap::new();
     let wanted = |id: &str| only.is_empty() || only.iter().any(|o| id.starts_with(o.as_str()));
     let selected: Vec<Table> = tables().into_iter().filter(|t| wanted(t.id)).collect();
@@ -739,38 +776,64 @@ pub fn reproduce(
                 if cells.contains_key(&key) {
                     continue;
                 }
-                let config = variant.config(&ctx.profile.base, seed);
-                let fresh = !ctx.cell_path(table.benchmark, data, &variant, seed, &config).exists();
-                if fresh && report_only {
-                    continue;
-                }
-                let cell = ctx.cell(table.benchmark, data, &variant, seed)?;
-                ran += usize::from(fresh);
+                let cell = match ctx.cached_cell(table.benchmark, data, &variant, seed)? {
+                    Some(cell) => cell,
+                    None if report_only => continue,
+                    None => {
+                        ran += 1;
+                        ctx.cell(table.benchmark, data, &variant, seed)?
+                    }
+                };
                 cells.insert(key, cell);
             }
         }
     }
-    let mut figures = Vec::new();
-    if wanted("figures") && !report_only {
-        figures = make_figures(&ctx)?;
-    }
+    let figures = match (wanted("figures"), report_only) {
+        (false, _) => Vec::new(),
+        (true, true) => existing_figures(&ctx.dir().join("figures"))?,
+        (true, false) => make_figures(&ctx)?,
+    };
     write_report(&ctx, &selected, &cells, &constants, &figures, ran, started.elapsed().as_secs_f64())
+}
+
+/// The benchmarks the figures are drawn for.
+const FIGURE_BENCHMARKS: [&str; 2] = ["citystreet", "pets"];
+
+/// The PNGs already under `figures/<benchmark>/` (what a report-only run links to), sorted.
+fn existing_figures(out: &Path) -> Result<Vec<PathBuf>> {
+    let mut found = Vec::new();
+    for benchmark in FIGURE_BENCHMARKS {
+        let dir = out.join(benchmark);
+        if !dir.is_dir() {
+            continue;
+        }
+        for entry in std::fs::read_dir(&dir).with_context(|| format!("listing {}", dir.display()))? {
+            let p = entry?.path();
+            if p.extension().is_some_and(|e| e == "png") {
+                found.push(p);
+            }
+        }
+    }
+    found.sort();
+    Ok(found)
 }
 
 /// The qualitative figures: rendering panels and bird's-eye comparisons (paper Figures 2 and
 /// 3) for the first test frame of `citystreet` and `pets`, from seed 0's 100 % runs.
 fn make_figures(ctx: &Context_) -> Result<Vec<PathBuf>> {
     let out = ctx.dir().join("figures");
-    let mut written = Vec::new();
-    for benchmark in ["citystreet", "pets"] {
+    for benchmark in FIGURE_BENCHMARKS {
         let seed = ctx.profile.seeds.first().copied().unwrap_or(0);
         let ssl = Variant::ssl(1.0, false);
         let base = Variant::no_ssl(1.0);
         let data = ctx.dataset(benchmark)?;
         ctx.cell(benchmark, &data, &ssl, seed)?;
         ctx.cell(benchmark, &data, &base, seed)?;
-        let ssl_run = ctx.run_dir(benchmark, &data, &ssl.config(&ctx.profile.base, seed));
-        let base_run = ctx.run_dir(benchmark, &data, &base.config(&ctx.profile.base, seed));
+        // A committed cell whose run directory is gone (another machine, a cleaned checkout) is
+        // trained again for its figure; a run that is there is only checked.
+        eprintln!("figures {benchmark}: the seed {seed} runs of {} and {}", ssl.label(), base.label());
+        let ssl_run = ctx.train(benchmark, &data, &ssl, seed)?;
+        let base_run = ctx.train(benchmark, &data, &base, seed)?;
         let bench_out = out.join(benchmark);
         let stride = ctx.profile.render_stride.to_string();
         ctx.sslcounter(&[
@@ -790,15 +853,39 @@ fn make_figures(ctx: &Context_) -> Result<Vec<PathBuf>> {
             "--backend",
             ctx.profile.backend,
         ])?;
-        for entry in std::fs::read_dir(&bench_out)? {
-            let p = entry?.path();
-            if p.extension().is_some_and(|e| e == "png") {
-                written.push(p);
-            }
-        }
     }
-    written.sort();
-    Ok(written)
+    existing_figures(&out)
+}
+
+/// The README's generated region, between these two lines.
+const README_BEGIN: &str = "<!-- reproduce-tables cpu: begin (written by `cargo xtask reproduce-tables`) -->";
+const README_END: &str = "<!-- reproduce-tables cpu: end -->";
+
+/// Replaces the region between [`README_BEGIN`] and [`README_END`] of `readme` with the report
+/// `md` (its title dropped, headings two levels down, links made relative to the README by
+/// `prefix`). A README without the markers is left as it is.
+fn update_readme(readme: &Path, md: &str, prefix: &str) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(readme) else {
+        return Ok(());
+    };
+    let (Some(begin), Some(end)) = (text.find(README_BEGIN), text.find(README_END)) else {
+        eprintln!("{}: no generated region, not updated", readme.display());
+        return Ok(());
+    };
+    if end < begin {
+        bail!("{}: `{README_END}` comes before `{README_BEGIN}`", readme.display());
+    }
+    let mut region = String::new();
+    for line in md.lines().skip_while(|l| l.starts_with("# ") || l.is_empty()) {
+        let line = match line.strip_prefix("## ") {
+            Some(heading) => format!("#### {heading}"),
+            None => line.replace("](figures/", &format!("]({prefix}figures/")),
+        };
+        region.push_str(&line);
+        region.push('\n');
+    }
+    let updated = format!("{}{README_BEGIN}\n\n{region}\n{}", &text[..begin], &text[end..]);
+    write_file(readme, &updated)
 }
 
 /// Whether a difference `a - b` of means (positive: `b` is better) is supported at about two
@@ -877,13 +964,14 @@ fn write_report(
          backend `{}`. Every number is the test split's, as mean ± standard deviation over the seeds \
          (no ± with one seed). Paper columns are the numbers the paper reports **on the real datasets**; \
          {paper_text}.\n\n\
-         This invocation trained {ran} new cells and took {seconds:.0} s; the {} cells used took \
-         {train_total:.0} s of training and evaluation in all. Machine: {}.\n\n",
+         Written {}. This invocation trained {ran} new cells and took {seconds:.0} s; the {} cells \
+         used took {train_total:.0} s of training and evaluation in all. Machine: {}.\n\n",
         p.name,
         p.base.model,
         p.base.steps,
         p.seeds,
         p.backend,
+        utc_now(),
         cells.len(),
         machine()
     ));
@@ -954,6 +1042,11 @@ fn write_report(
     let dir = ctx.dir();
     std::fs::create_dir_all(&dir)?;
     write_file(&dir.join("tables.md"), &md)?;
+    // The README shows the committed synthetic `cpu` run; a partial (`--only`) or real-data
+    // report leaves it alone.
+    if p.name == "cpu" && ctx.real_roots.is_empty() && tables.len() == self::tables().len() {
+        update_readme(&ctx.root.join("README.md"), &md, "results/cpu/")?;
+    }
     let cells_json: Vec<&CellResult> = cells.values().collect();
     write_file(
         &dir.join("tables.json"),
@@ -1034,15 +1127,30 @@ fn claims(lookup: &dyn Fn(&str, &Source) -> Option<Aggregate>) -> String {
 /// The CPU model and core count, from `/proc/cpuinfo` where there is one.
 fn machine() -> String {
     let cpus = std::thread::available_parallelism().map_or(0, |n| n.get());
-    let model = std::fs::read_to_string("/proc/cpuinfo")
+    format!("{}, {cpus} threads", cpu_model())
+}
+
+/// This machine's CPU model from `/proc/cpuinfo` ("unknown CPU" elsewhere).
+pub fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
         .ok()
         .and_then(|t| {
             t.lines()
                 .find(|l| l.starts_with("model name"))
                 .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
         })
-        .unwrap_or_else(|| "unknown CPU".into());
-    format!("{model}, {cpus} threads")
+        .unwrap_or_else(|| "unknown CPU".into())
+}
+
+/// The current time as `YYYY-MM-DD HH:MM UTC`, from `date` (empty without it).
+pub fn utc_now() -> String {
+    Command::new("date")
+        .args(["-u", "+%Y-%m-%d %H:%M UTC"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_default()
 }
 
 #[cfg(test)]
@@ -1097,5 +1205,78 @@ mod tests {
         let text = serde_json::to_string(&CellResult { data: Some(real.clone()), ..cell }).unwrap();
         let back: CellResult = serde_json::from_str(&text).unwrap();
         assert_eq!(back.data, Some(real));
+    }
+
+    #[test]
+    fn report_only_needs_no_binary_and_trains_nothing() {
+        let committed = Path::new(env!("CARGO_MANIFEST_DIR")).join("../results/cpu");
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("results/cpu");
+        std::fs::create_dir_all(dir.join("cells")).unwrap();
+        let mut stale = None;
+        for entry in std::fs::read_dir(committed.join("cells")).unwrap() {
+            let path = entry.unwrap().path();
+            let name = path.file_name().unwrap().to_str().unwrap().to_string();
+            let mut text = std::fs::read_to_string(&path).unwrap();
+            // One pets cell goes stale: a report-only run must not retrain it.
+            if stale.is_none() && name.starts_with("pets-") {
+                let mut cell: serde_json::Value = serde_json::from_str(&text).unwrap();
+                cell["config_hash"] = "stale".into();
+                text = cell.to_string();
+                stale = Some(name.clone());
+            }
+            std::fs::write(dir.join("cells").join(name), text).unwrap();
+        }
+        assert!(stale.is_some(), "no committed pets cells");
+        // Without the pets constant and without data, the binary would be needed: a clear error.
+        let table1 = ["table1".to_string()];
+        let err = reproduce(tmp.path(), "cpu", &table1, None, true, BTreeMap::new()).unwrap_err();
+        assert!(err.to_string().contains("--report-only was given no --binary"), "{err:#}");
+        assert!(!dir.join("tables.md").exists());
+
+        for benchmark in ["pets", "citystreet", "cvcs"] {
+            let name = format!("constant-{benchmark}.json");
+            std::fs::copy(committed.join(&name), dir.join(&name)).unwrap();
+        }
+        let figure = dir.join("figures/pets/birds-eye.png");
+        std::fs::create_dir_all(figure.parent().unwrap()).unwrap();
+        std::fs::write(&figure, b"png").unwrap();
+        reproduce(tmp.path(), "cpu", &[], None, true, BTreeMap::new()).unwrap();
+        let tables = std::fs::read_to_string(dir.join("tables.md")).unwrap();
+        assert!(tables.contains("Table 1: PETS2009") && tables.contains("Table 6"), "{tables}");
+        assert!(tables.contains("trained 0 new cells"), "{tables}");
+        assert!(tables.contains("(figures/pets/birds-eye.png)"), "{tables}");
+        assert!(!dir.join("runs").exists() && !dir.join("data").exists());
+        let json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("tables.json")).unwrap()).unwrap();
+        let used = json["cells"].as_array().unwrap().len();
+        assert_eq!(
+            used + 1,
+            std::fs::read_dir(dir.join("cells")).unwrap().count(),
+            "the stale cell is left out"
+        );
+    }
+
+    #[test]
+    fn the_readme_region_is_replaced_and_the_rest_kept() {
+        let tmp = tempfile::tempdir().unwrap();
+        let readme = tmp.path().join("README.md");
+        std::fs::write(&readme, format!("intro\n{README_BEGIN}\nold tables\n{README_END}\nafter\n")).unwrap();
+        let md = "# Reproduction: profile `cpu`\n\nMeasured.\n\n## Table 1\n\n![figures/pets/a.png](figures/pets/a.png)\n";
+        update_readme(&readme, md, "results/cpu/").unwrap();
+        let text = std::fs::read_to_string(&readme).unwrap();
+        assert_eq!(
+            text,
+            format!(
+                "intro\n{README_BEGIN}\n\nMeasured.\n\n#### Table 1\n\n\
+                 ![figures/pets/a.png](results/cpu/figures/pets/a.png)\n\n{README_END}\nafter\n"
+            )
+        );
+        // Idempotent, and a README without markers is left alone.
+        update_readme(&readme, md, "results/cpu/").unwrap();
+        assert_eq!(std::fs::read_to_string(&readme).unwrap(), text);
+        std::fs::write(&readme, "no markers\n").unwrap();
+        update_readme(&readme, md, "results/cpu/").unwrap();
+        assert_eq!(std::fs::read_to_string(&readme).unwrap(), "no markers\n");
     }
 }

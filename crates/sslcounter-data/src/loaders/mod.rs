@@ -493,7 +493,7 @@ pub(crate) mod tests {
 
     /// Writes a grey JPEG.
     pub(crate) fn write_jpeg(path: &Path, w: u32, h: u32) {
-        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        create_parent(path).unwrap();
         image::RgbImage::from_pixel(w, h, image::Rgb([120, 130, 140])).save(path).unwrap();
     }
 
