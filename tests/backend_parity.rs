@@ -9,10 +9,19 @@
 //!   GPU, a different order of summation and different `exp` / `log` kernels) round differently,
 //! - [`STEP_TOLERANCE`] for the loss terms before and after one AdamW step.
 //!
-//! Measured on lavapipe (Mesa's software Vulkan) and burn-flex against ndarray on x86-64: at
-//! most 6.3e-5 for forward values (compositing's colour and density, from different `exp`
-//! kernels), 1.1e-4 for gradients (compositing's `beta`), 1.7e-6 for the step's loss terms;
-//! everything else 2.4e-6 or less. The tolerances leave room for other CPUs and GPUs.
+//! Measured on lavapipe (Mesa's software Vulkan) and burn-flex against ndarray (with its SIMD
+//! kernels, as the workspace's test build has them):
+//!
+//! - on an Intel Xeon (AVX-512): at most 6.3e-5 for forward values (compositing's colour and
+//!   density, from different `exp` kernels), 1.1e-4 for gradients (compositing's `beta`), 1.7e-6
+//!   for the step's loss terms; everything else 2.4e-6 or less;
+//! - on an AMD EPYC (AVX2): at most 2.9e-4 forward (compositing's colour and density), 5.6e-4
+//!   for gradients (compositing's SDF gradient; the lifting's feature-map gradients 2.6e-4),
+//!   3.2e-6 for the step's losses. flex and wgpu differ from ndarray there by the same amount,
+//!   output by output, which points at ndarray's SIMD kernels on that CPU.
+//!
+//! The tolerances leave room for other CPUs and GPUs, though the AVX2 numbers are within a
+//! factor of two of them.
 //!
 //! The wgpu part needs a Vulkan (or Metal / DirectX) adapter. CI installs Mesa's software
 //! Vulkan driver (lavapipe) and sets `SSLCOUNTER_REQUIRE_WGPU=1`, which turns a missing adapter
@@ -73,21 +82,25 @@ fn flex_matches_ndarray() {
     check("flex", &expected, &got);
 }
 
-/// The default wgpu device if one works: burn panics when there is no adapter, so the probe runs
-/// one small operation under `catch_unwind`.
-fn wgpu_device() -> Option<burn::backend::wgpu::WgpuDevice> {
-    let device = burn::backend::wgpu::WgpuDevice::default();
+/// The default wgpu device if one works, with the adapter wgpu chose for it (so the output says
+/// whether a GPU or a software driver ran the passes): burn panics when there is no adapter, so
+/// the probe runs under `catch_unwind`.
+fn wgpu_device() -> Option<(burn::backend::wgpu::WgpuDevice, String)> {
+    use burn::backend::wgpu::{graphics::AutoGraphicsApi, init_setup, RuntimeOptions, WgpuDevice};
+    let device = WgpuDevice::default();
     let probe = device.clone();
-    let works = std::panic::catch_unwind(move || Tensor::<Wgpu, 1>::ones([4], &probe).sum().into_scalar())
-        .map(|sum| sum == 4.0)
-        .unwrap_or(false);
-    works.then_some(device)
+    let works = std::panic::catch_unwind(move || {
+        let info = init_setup::<AutoGraphicsApi>(&probe, RuntimeOptions::default()).adapter.get_info();
+        let sum = Tensor::<Wgpu, 1>::ones([4], &probe).sum().into_scalar();
+        (sum == 4.0).then(|| format!("{}, {:?} via {:?}", info.name, info.device_type, info.backend))
+    });
+    works.ok().flatten().map(|adapter| (device, adapter))
 }
 
 #[test]
 fn wgpu_matches_ndarray() {
     let required = std::env::var("SSLCOUNTER_REQUIRE_WGPU").is_ok_and(|v| v == "1");
-    let Some(device) = wgpu_device() else {
+    let Some((device, adapter)) = wgpu_device() else {
         assert!(
             !required,
             "SSLCOUNTER_REQUIRE_WGPU=1 but wgpu found no usable adapter \
@@ -101,6 +114,7 @@ fn wgpu_matches_ndarray() {
         return;
     };
     let (case, expected) = reference();
+    eprintln!("wgpu adapter: {adapter}");
     let got = run_passes::<Autodiff<Wgpu>>(&case, &device).unwrap();
     check("wgpu", &expected, &got);
 }

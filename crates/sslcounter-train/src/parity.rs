@@ -369,6 +369,20 @@ mod tests {
         assert!(mean.abs() < 0.1, "mean {mean}");
     }
 
+    /// How far two runs of the same passes in one process may differ. Forward values and the
+    /// step's losses agree to 1e-5. Gradients get the parity suite's gradient tolerance: with
+    /// burn-ndarray's SIMD kernels on an AVX2 CPU (AMD EPYC), the lifting's feature-map
+    /// gradients of two runs differed by up to 8.7e-5 (relative to the largest), and which of a
+    /// few values a run got followed the allocator's memory (glibc's `MALLOC_PERTURB_` made the
+    /// runs agree); without the SIMD kernels, and on an AVX-512 CPU, they agreed to 1e-5.
+    fn self_tolerance(name: &str) -> f64 {
+        if name.contains(".grad_") {
+            1e-3
+        } else {
+            1e-5
+        }
+    }
+
     #[test]
     fn a_backend_agrees_with_itself_and_weights_round_trip() {
         let device = Default::default();
@@ -377,7 +391,7 @@ mod tests {
         let b = run_passes::<B>(&case, &device).unwrap();
         assert!(a.len() >= 20, "{} outputs", a.len());
         for d in compare(&a, &b) {
-            assert!(d.relative < 1e-5, "{d:?}");
+            assert!(d.relative < self_tolerance(&d.name), "{d:?}");
         }
         // Every pass produced something non-trivial (a pass that silently returned zeros would
         // agree with itself on every backend).
