@@ -42,6 +42,11 @@ enum Task {
         /// Only rewrite bench/results.md from the JSON already in bench/.
         #[arg(long)]
         report_only: bool,
+        /// Re-measure only these backends of the pipeline harness (comma-separated: ndarray,
+        /// flex, wgpu), keeping the other backends' runs in bench/pipeline.json; the decoder and
+        /// generator harnesses are not run. Implies --flex / --wgpu for the backends named.
+        #[arg(long, value_delimiter = ',', value_name = "LIST")]
+        backends: Vec<String>,
     },
     /// Regenerate the paper's tables and figures under results/<profile>/ (cached per cell,
     /// resumable).
@@ -73,7 +78,9 @@ enum Task {
 
 fn main() -> Result<()> {
     match Cli::parse().task {
-        Task::Bench { quick, flex, wgpu, report_only } => bench(quick, flex, wgpu, report_only),
+        Task::Bench { quick, flex, wgpu, report_only, backends } => {
+            bench(&BenchPlan { quick, flex, wgpu, report_only, backends })
+        }
         Task::ReproduceTables { profile, only, report_only, binary, data_roots } => {
             let real_roots = tables::parse_data_roots(&data_roots)?;
             // A report-only run trains nothing, so it builds nothing unless given a binary.
@@ -120,8 +127,16 @@ fn root() -> PathBuf {
         .unwrap_or_else(|| PathBuf::from("."))
 }
 
-/// Runs one benchmark target in release mode with `features`, passing it `out` (and `--quick`).
-fn cargo_bench(package: &str, bench: &str, features: &[&str], out: &Path, quick: bool) -> Result<()> {
+/// Runs one benchmark target in release mode with `features`, passing it `out`, `--quick` when
+/// asked and `extra`.
+fn cargo_bench(
+    package: &str,
+    bench: &str,
+    features: &[&str],
+    out: &Path,
+    quick: bool,
+    extra: &[String],
+) -> Result<()> {
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     let mut cmd = Command::new(cargo);
     cmd.current_dir(root()).args(["bench", "-p", package, "--bench", bench]);
@@ -132,6 +147,7 @@ fn cargo_bench(package: &str, bench: &str, features: &[&str], out: &Path, quick:
     if quick {
         cmd.arg("--quick");
     }
+    cmd.args(extra);
     let status = cmd.status().context("running cargo bench")?;
     if !status.success() {
         bail!("the {bench} benchmark of {package} failed ({status})");
@@ -139,25 +155,57 @@ fn cargo_bench(package: &str, bench: &str, features: &[&str], out: &Path, quick:
     Ok(())
 }
 
-fn bench(quick: bool, flex: bool, wgpu: bool, report_only: bool) -> Result<()> {
+/// What `cargo xtask bench` was asked to do.
+struct BenchPlan {
+    quick: bool,
+    flex: bool,
+    wgpu: bool,
+    report_only: bool,
+    /// Pipeline backends to re-measure alone; empty: every harness, every backend compiled in.
+    backends: Vec<String>,
+}
+
+/// The pipeline harness's backends.
+const PIPELINE_BACKENDS: [&str; 3] = ["ndarray", "flex", "wgpu"];
+
+fn bench(plan: &BenchPlan) -> Result<()> {
     let root = root();
     let dir = root.join("bench");
     std::fs::create_dir_all(&dir)?;
     let decoder_json = dir.join("decoder.json");
-    if !report_only {
+    if let Some(unknown) = plan.backends.iter().find(|b| !PIPELINE_BACKENDS.contains(&b.as_str())) {
+        bail!("--backends: unknown backend '{unknown}' (ndarray, flex, wgpu)");
+    }
+    let flex = plan.flex || plan.backends.iter().any(|b| b == "flex");
+    let wgpu = plan.wgpu || plan.backends.iter().any(|b| b == "wgpu");
+    if !plan.report_only {
         // ndarray as the command line builds it (SIMD kernels, threaded matmul).
         let mut features = vec!["ndarray-threads"];
         if flex {
             features.push("flex");
         }
-        cargo_bench("sslcounter-render", "decoder", &features, &decoder_json, quick)?;
+        let all = plan.backends.is_empty();
+        if all {
+            cargo_bench("sslcounter-render", "decoder", &features, &decoder_json, plan.quick, &[])?;
+        }
         if wgpu {
             features.push("wgpu");
         }
-        cargo_bench("sslcounter-train", "pipeline", &features, &dir.join("pipeline.json"), quick)?;
-        cargo_bench("sslcounter-data", "generator", &[], &dir.join("generator.json"), quick)?;
-        // Recorded when the numbers are measured, so a later report names the right machine.
-        std::fs::write(dir.join("machine.txt"), machine())?;
+        let only = if all { vec![] } else { vec![format!("--backends={}", plan.backends.join(","))] };
+        cargo_bench(
+            "sslcounter-train",
+            "pipeline",
+            &features,
+            &dir.join("pipeline.json"),
+            plan.quick,
+            &only,
+        )?;
+        if all {
+            cargo_bench("sslcounter-data", "generator", &[], &dir.join("generator.json"), plan.quick, &[])?;
+            // Recorded when the numbers are measured, so a later report names the right machine
+            // (pipeline runs also carry their own date, as a partial re-run keeps older ones).
+            std::fs::write(dir.join("machine.txt"), machine())?;
+        }
     }
     let merged = merged_results(&dir)?;
     std::fs::write(dir.join("results.json"), format!("{}\n", serde_json::to_string_pretty(&merged)?))?;
@@ -186,7 +234,7 @@ fn merged_results(dir: &Path) -> Result<Value> {
 /// The machine a report describes: CPU model, logical cores, date.
 fn machine() -> String {
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0);
-    format!("{}, {cores} logical cores, {}", tables::cpu_model(), tables::utc_now())
+    format!("{}, {cores} logical cores, {}", tables::cpu_model(), sslcounter_render::bench::utc_now())
 }
 
 fn report(decoder_json: &Path) -> Result<String> {

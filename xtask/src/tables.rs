@@ -25,6 +25,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
+use sslcounter_render::bench::utc_now;
 use sslcounter_train::{config::fnv1a_hex as fnv1a, Evaluation, TrainConfig};
 
 /// A reproduction profile: data size, model, steps, seeds and backend.
@@ -1140,17 +1141,6 @@ pub fn cpu_model() -> String {
                 .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
         })
         .unwrap_or_else(|| "unknown CPU".into())
-}
-
-/// The current time as `YYYY-MM-DD HH:MM UTC`, from `date` (empty without it).
-pub fn utc_now() -> String {
-    Command::new("date")
-        .args(["-u", "+%Y-%m-%d %H:%M UTC"])
-        .output()
-        .ok()
-        .filter(|o| o.status.success())
-        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
-        .unwrap_or_default()
 }
 
 #[cfg(test)]

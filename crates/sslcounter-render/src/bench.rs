@@ -432,6 +432,17 @@ pub fn bench_args(default_out: &str) -> (std::path::PathBuf, bool) {
     (out, quick)
 }
 
+/// The current UTC time as `YYYY-MM-DD HH:MM UTC`, for stamping a report with when it was
+/// measured or written (from `date -u`; "unknown" where `date` is missing or fails).
+pub fn utc_now() -> String {
+    std::process::Command::new("date")
+        .args(["-u", "+%Y-%m-%d %H:%M UTC"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map_or_else(|| "unknown".into(), |o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+}
+
 /// Least-squares slope of `ln y` against `ln x` (1 for cost linear in `x`); `None` with fewer
 /// than two distinct positive `x` or any non-positive value.
 pub fn loglog_slope(points: &[(f64, f64)]) -> Option<f64> {

@@ -27,7 +27,7 @@ use sslcounter_data::{generate, Dataset, Frame, Labels, Preset, Size, Split, Syn
 use sslcounter_geometry::{Camera, VoxelGrid};
 use sslcounter_model::encoder::pyramid_sizes;
 use sslcounter_model::{FeatureSampler, LiftingConfig, LiftingPlan};
-use sslcounter_render::bench::{bench_args, loglog_slope, time_runs, Timing};
+use sslcounter_render::bench::{bench_args, loglog_slope, time_runs, utc_now, Timing};
 use sslcounter_train::batch::frame_inputs;
 use sslcounter_train::step::{frame_losses, StepKind};
 use sslcounter_train::trainer::{frame_grid, init_system, model_config};
@@ -154,16 +154,6 @@ fn run_key(run: &serde_json::Value) -> String {
     }
 }
 
-/// The current UTC time as `YYYY-MM-DD HH:MM UTC` (from `date`; "unknown" without it).
-fn now_utc() -> String {
-    std::process::Command::new("date")
-        .args(["-u", "+%Y-%m-%d %H:%M UTC"])
-        .output()
-        .ok()
-        .filter(|o| o.status.success())
-        .map_or_else(|| "unknown".into(), |o| String::from_utf8_lossy(&o.stdout).trim().to_string())
-}
-
 struct Plan {
     warmup: usize,
     repetitions: usize,
@@ -273,7 +263,7 @@ fn run<B: AutodiffBackend>(
     device: B::Device,
 ) -> Result<serde_json::Value, Error> {
     eprintln!("== {backend}");
-    let measured = now_utc();
+    let measured = utc_now();
     // Lifting at the fixed shape.
     let mut lifting = Vec::new();
     for sampler in [FeatureSampler::Trilinear, FeatureSampler::GridSample] {
@@ -403,13 +393,20 @@ fn cpu_peak() -> Option<Peak> {
     })
 }
 
+/// The default wgpu device and the adapter wgpu chose for it (name, device type, API, driver),
+/// or `None` where there is no usable adapter (burn panics then; the probe catches it).
 #[cfg(feature = "wgpu")]
-fn wgpu_device() -> Option<burn::backend::wgpu::WgpuDevice> {
-    let device = burn::backend::wgpu::WgpuDevice::default();
+fn wgpu_device() -> Option<(burn::backend::wgpu::WgpuDevice, String)> {
+    use burn::backend::wgpu::{graphics::AutoGraphicsApi, init_setup, RuntimeOptions, WgpuDevice};
+    let device = WgpuDevice::default();
     let probe = device.clone();
-    std::panic::catch_unwind(move || Tensor::<burn::backend::Wgpu, 1>::ones([4], &probe).sum().into_scalar())
-        .ok()
-        .map(|_| device)
+    std::panic::catch_unwind(move || {
+        let info = init_setup::<AutoGraphicsApi>(&probe, RuntimeOptions::default()).adapter.get_info();
+        Tensor::<burn::backend::Wgpu, 1>::ones([4], &probe).sum().into_scalar();
+        format!("{}, {:?} via {:?}, driver {}", info.name, info.device_type, info.backend, info.driver_info)
+    })
+    .ok()
+    .map(|adapter| (device, adapter))
 }
 
 fn main() -> Result<(), Error> {
@@ -463,8 +460,8 @@ fn main() -> Result<(), Error> {
     #[cfg(feature = "wgpu")]
     if selected.contains(&"wgpu") {
         match wgpu_device() {
-            Some(device) => {
-                let name = format!("wgpu ({}): Autodiff<Wgpu<f32>>", adapter_name());
+            Some((device, adapter)) => {
+                let name = format!("wgpu ({adapter}): Autodiff<Wgpu<f32>>");
                 measured
                     .push(run::<burn::backend::Autodiff<burn::backend::Wgpu>>("wgpu", &name, &plan, device)?)
             }
@@ -505,11 +502,4 @@ fn main() -> Result<(), Error> {
     println!("{json}");
     eprintln!("wrote {}", out.display());
     Ok(())
-}
-
-/// The adapter wgpu picks, as named by `SSLCOUNTER_WGPU_ADAPTER` (set by the caller from
-/// `vulkaninfo`), or "default adapter".
-#[cfg(feature = "wgpu")]
-fn adapter_name() -> String {
-    std::env::var("SSLCOUNTER_WGPU_ADAPTER").unwrap_or_else(|_| "default adapter".into())
 }

@@ -128,19 +128,32 @@ pub fn dispatch<J: BackendJob>(choice: BackendChoice, job: J) -> Result<J::Outpu
     }
 }
 
-/// The wgpu device, checked by running one small operation on it: burn panics when no adapter
-/// exists, which is turned into an error here.
+/// The default wgpu device (the highest-performance adapter wgpu finds: a discrete GPU before an
+/// integrated one, a software driver such as lavapipe last), set up here so that the adapter it
+/// chose is logged, then checked by running one small operation on it. burn panics when no
+/// adapter exists, which is turned into an error here.
 #[cfg(feature = "wgpu")]
 fn wgpu_device() -> Result<burn::backend::wgpu::WgpuDevice> {
+    use burn::backend::wgpu::{graphics::AutoGraphicsApi, init_setup, RuntimeOptions, WgpuDevice};
     use burn::tensor::Tensor;
-    let device = burn::backend::wgpu::WgpuDevice::default();
+    let device = WgpuDevice::default();
     let probe = device.clone();
     let ok = std::panic::catch_unwind(move || {
+        let info = init_setup::<AutoGraphicsApi>(&probe, RuntimeOptions::default()).adapter.get_info();
         let t = Tensor::<burn::backend::Wgpu, 1>::ones([4], &probe);
-        t.sum().into_scalar()
+        (info, t.sum().into_scalar())
     });
     match ok {
-        Ok(_) => Ok(device),
+        Ok((info, _)) => {
+            tracing::info!(
+                adapter = %info.name,
+                device_type = ?info.device_type,
+                api = ?info.backend,
+                driver = %info.driver_info,
+                "wgpu adapter"
+            );
+            Ok(device)
+        }
         Err(_) => anyhow::bail!(
             "the wgpu backend found no usable GPU adapter (install a Vulkan driver; on a CPU-only Linux machine `apt-get install mesa-vulkan-drivers` provides a software one)"
         ),
