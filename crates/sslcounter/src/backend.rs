@@ -75,6 +75,8 @@ pub fn peer_devices<B: Backend>(
     (0..n).map(|i| Ok(B::Device::from_id(DeviceId { type_id, index_id: index(i)? }))).collect()
 }
 
+// Unused in a build with every backend compiled in.
+#[cfg_attr(all(feature = "ndarray", feature = "flex", feature = "wgpu"), allow(dead_code))]
 fn not_compiled(choice: BackendChoice) -> anyhow::Error {
     let have: Vec<&str> = BackendChoice::compiled().into_iter().map(BackendChoice::name).collect();
     anyhow::anyhow!(
