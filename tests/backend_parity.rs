@@ -18,7 +18,7 @@
 //! - on an AMD EPYC (AVX2): at most 2.9e-4 forward (compositing's colour and density), 5.6e-4
 //!   for gradients (compositing's SDF gradient; the lifting's feature-map gradients 2.6e-4),
 //!   3.2e-6 for the step's losses. flex and wgpu differ from ndarray there by the same amount,
-//!   output by output, which points at ndarray's SIMD kernels on that CPU.
+//!   output by output, which points at ndarray's side (likely its SIMD kernels; not confirmed).
 //!
 //! The tolerances leave room for other CPUs and GPUs, though the AVX2 numbers are within a
 //! factor of two of them.

@@ -169,13 +169,14 @@ struct BenchPlan {
 const PIPELINE_BACKENDS: [&str; 3] = ["ndarray", "flex", "wgpu"];
 
 fn bench(plan: &BenchPlan) -> Result<()> {
+    // Checked here as well as by the harness, so that a typo fails before a release build.
+    if let Some(unknown) = plan.backends.iter().find(|b| !PIPELINE_BACKENDS.contains(&b.as_str())) {
+        bail!("--backends: unknown backend '{unknown}' (ndarray, flex, wgpu)");
+    }
     let root = root();
     let dir = root.join("bench");
     std::fs::create_dir_all(&dir)?;
     let decoder_json = dir.join("decoder.json");
-    if let Some(unknown) = plan.backends.iter().find(|b| !PIPELINE_BACKENDS.contains(&b.as_str())) {
-        bail!("--backends: unknown backend '{unknown}' (ndarray, flex, wgpu)");
-    }
     let flex = plan.flex || plan.backends.iter().any(|b| b == "flex");
     let wgpu = plan.wgpu || plan.backends.iter().any(|b| b == "wgpu");
     if !plan.report_only {

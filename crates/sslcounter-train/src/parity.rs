@@ -374,7 +374,8 @@ mod tests {
     /// burn-ndarray's SIMD kernels on an AVX2 CPU (AMD EPYC), the lifting's feature-map
     /// gradients of two runs differed by up to 8.7e-5 (relative to the largest), and which of a
     /// few values a run got followed the allocator's memory (glibc's `MALLOC_PERTURB_` made the
-    /// runs agree); without the SIMD kernels, and on an AVX-512 CPU, they agreed to 1e-5.
+    /// runs agree); a build without the SIMD kernels passed 6 of 6 runs there, and the 1e-5
+    /// check passed on an AVX-512 CPU (Intel Xeon).
     fn self_tolerance(name: &str) -> f64 {
         if name.contains(".grad_") {
             1e-3
