@@ -4,7 +4,14 @@
 //! (a capsule body 1.5-1.9 m tall with varied widths and clothing colours, and a head sphere;
 //! the annotation is the head centre). People walk in groups between waypoints and linger at
 //! hotspots, forming congested clusters ([`crowd`]); consecutive frames are consecutive
-//! simulation states. Calibrated cameras stand around and above the area looking down, with
+//! simulation states.
+//!
+//! Every split is made of several clips (separately simulated sequences). Each clip's crowd size
+//! is drawn over the preset's range ([`SynthConfig::people`], stratified over a split's clips so
+//! that even a split of a few clips spans it), drifts within the clip, and is reached by groups
+//! arriving from and leaving through the edge of the walking area, so scene counts vary over a
+//! split as they do over the real benchmarks ([`Generator::count_stats`] measures them without
+//! rendering; the written manifest records them). Calibrated cameras stand around and above the area looking down, with
 //! optional lens distortion. The ray caster ([`raycast`]) renders RGB, metric depth along the
 //! ray and an instance mask per view; the labels are exact ([`crate::sample::Labels`]), and a
 //! Depth Anything-like prior ([`prior`]) is derived from the true depth.
@@ -28,13 +35,14 @@ pub mod speed;
 pub mod world;
 
 use nalgebra::{Point2, Point3, Vector3};
-use rand::seq::IndexedRandom;
+use rand::seq::{IndexedRandom, SliceRandom};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use sslcounter_geometry::{Aabb, Camera, Distortion, Intrinsics, Pose, Rejection};
 
+use crate::counts::CountStats;
 use crate::density::{ground_density, image_density, volume_density, DensitySpec};
 use crate::error::DataError;
 use crate::sample::{Dataset, Frame, HeadObservation, LabeledFrame, Labels, Split, Splits, View, ViewLabels};
@@ -178,10 +186,12 @@ pub enum SplitMode {
     /// One scene and one continuous sequence cut into consecutive train, val and test chunks.
     Temporal,
     /// Disjoint scenes per split: `scenes[i]` scenes for split `i`; the frame counts are per
-    /// scene.
+    /// scene, cut into `clips_per_scene` clips (separately simulated crowds) per scene.
     CrossScene {
         /// Scenes per split.
         scenes: [usize; 3],
+        /// Clips per scene.
+        clips_per_scene: usize,
     },
 }
 
@@ -204,8 +214,17 @@ pub struct SynthConfig {
     pub scene_height_m: f64,
     /// People may walk this far outside the scene box (so they enter and leave it), metres.
     pub walk_margin_m: f64,
-    /// Number of people per sequence, inclusive range.
+    /// The range each clip's crowd size is drawn over: people in the walking area (the scene box
+    /// grown by `walk_margin_m`; about 0.8 of them are inside the box, where the hotspots are).
+    /// The size is drawn at the clip's start and end (the end within `clip_drift` of the range
+    /// from the start) and moves linearly in between.
     pub people: [usize; 2],
+    /// How far a clip's crowd size may drift from its start to its end, as a fraction of the
+    /// `people` range.
+    pub clip_drift: f64,
+    /// Mean time a group stays in the walking area before it leaves (others arrive to keep the
+    /// crowd at its size), seconds.
+    pub mean_stay_s: f64,
     /// Camera rig.
     pub rig: RigSpec,
     /// Whether cameras get lens distortion (division model for `pets`, radial-tangential
@@ -272,7 +291,12 @@ impl SynthConfig {
             scene_extent_m: extent,
             scene_height_m: scene_h,
             walk_margin_m: 2.0,
-            people: [20, 40],
+            // PETS2009: about 20-40 people per frame; the walking area's range is set so that the
+            // box holds about 16-44 (a little wider than the real range, so that a split's counts
+            // spread with a coefficient of variation of about 0.3, measured by the tests).
+            people: [20, 54],
+            clip_drift: 0.25,
+            mean_stay_s: 60.0,
             rig: RigSpec {
                 layout: RigLayout::Around,
                 cameras: 3,
@@ -283,9 +307,9 @@ impl SynthConfig {
             },
             distortion: true,
             occluders: OccluderCounts { boxes: 2, poles: 3, trees: 1 },
-            split_mode: SplitMode::Clips { clips: [2, 1, 2] },
+            split_mode: SplitMode::Clips { clips: [[2, 1, 1], [8, 4, 6], [20, 4, 16]][si] },
             frames: [[2, 1, 1], [80, 20, 60], [1000, 105, 794]][si],
-            frame_interval_s: 0.25,
+            frame_interval_s: 0.5,
             noise_sigma: 0.01,
             shadows: true,
             prior: Some(PriorParams::default()),
@@ -295,7 +319,9 @@ impl SynthConfig {
             Preset::Pets => base,
             Preset::CityStreet => SynthConfig {
                 walk_margin_m: 3.0,
-                people: [70, 150],
+                // CityStreet's refined labels: 40-136 people per frame, mean about 86; the box
+                // holds about 0.9 of the walking area's people.
+                people: [45, 152],
                 rig: RigSpec {
                     layout: RigLayout::OneSide,
                     cameras: 3,
@@ -305,13 +331,15 @@ impl SynthConfig {
                     hfov_deg: [60.0, 75.0],
                 },
                 occluders: OccluderCounts { boxes: 4, poles: 10, trees: 6 },
-                split_mode: SplitMode::Temporal,
+                split_mode: SplitMode::Clips { clips: [[2, 1, 1], [6, 3, 5], [9, 3, 8]][si] },
                 frames: [[2, 1, 1], [60, 10, 30], [270, 30, 200]][si],
-                frame_interval_s: 0.5,
+                frame_interval_s: 1.0,
                 ..base
             },
             Preset::Cvcs => SynthConfig {
-                people: [90, 180],
+                // CVCS: 90-180 people per scene; the scene count is of those that the frame's
+                // sampled views see, a part of the people in the box.
+                people: [CVCS_PEOPLE[0], CVCS_PEOPLE[1]],
                 rig: RigSpec {
                     layout: RigLayout::Scattered,
                     cameras: [8, 16, 60][si],
@@ -322,7 +350,10 @@ impl SynthConfig {
                 },
                 distortion: false,
                 occluders: OccluderCounts { boxes: 8, poles: 12, trees: 8 },
-                split_mode: SplitMode::CrossScene { scenes: [[1, 1, 1], [4, 1, 2], [20, 3, 8]][si] },
+                split_mode: SplitMode::CrossScene {
+                    scenes: [[1, 1, 1], [4, 1, 2], [20, 3, 8]][si],
+                    clips_per_scene: [1, 4, 10][si],
+                },
                 frames: [[2, 2, 2], [20, 20, 20], [100, 100, 100]][si],
                 frame_interval_s: 1.0,
                 ..base
@@ -373,6 +404,21 @@ impl SynthConfig {
         if !(self.frame_interval_s.is_finite() && self.frame_interval_s > 0.0) {
             return Err(DataError::config("frame_interval_s", "must be positive"));
         }
+        if !(self.clip_drift.is_finite() && (0.0..=1.0).contains(&self.clip_drift)) {
+            return Err(DataError::config(
+                "clip_drift",
+                format!("must be in [0, 1], got {}", self.clip_drift),
+            ));
+        }
+        if !(self.mean_stay_s > 0.0) {
+            return Err(DataError::config(
+                "mean_stay_s",
+                format!("must be positive, got {}", self.mean_stay_s),
+            ));
+        }
+        if let SplitMode::CrossScene { clips_per_scene: 0, .. } = self.split_mode {
+            return Err(DataError::config("split_mode.clips_per_scene", "must be at least 1"));
+        }
         Ok(())
     }
 
@@ -391,6 +437,11 @@ impl SynthConfig {
         format!("synthetic-{}-{}", self.preset.name(), self.size.name())
     }
 }
+
+/// The `cvcs` preset's crowd range (people in the walking area per clip). CVCS holds 90-180
+/// people per scene; its scene count is of those the frame's sampled views see, about 0.8 of the
+/// people in the box here, hence the larger range.
+const CVCS_PEOPLE: [usize; 2] = [110, 220];
 
 /// A synthetic scene: place, static content and camera rig.
 #[derive(Debug, Clone)]
@@ -553,68 +604,94 @@ pub struct Generator {
 /// Seconds of simulation before a clip's first frame, so that groups are under way.
 const WARMUP_S: f64 = 20.0;
 
+/// A clip: its scene index, split and number of frames.
+type Clip = (usize, Split, usize);
+
+/// The scenes' splits and the clips of a configuration, in generation order.
+fn clip_layout(config: &SynthConfig) -> (Vec<Split>, Vec<Clip>) {
+    const SPLITS: [Split; 3] = [Split::Train, Split::Val, Split::Test];
+    // `frames` frames cut into `n` clips, the first ones a frame longer; empty clips dropped.
+    let cut = |frames: usize, n: usize| {
+        let n = n.max(1);
+        (0..n).map(move |c| frames / n + usize::from(c < frames % n)).filter(|&f| f > 0)
+    };
+    match config.split_mode {
+        SplitMode::Clips { clips } => {
+            let out = SPLITS
+                .into_iter()
+                .enumerate()
+                .flat_map(|(si, split)| cut(config.frames[si], clips[si]).map(move |f| (0, split, f)))
+                .collect();
+            (vec![Split::Train], out)
+        }
+        SplitMode::Temporal => (
+            vec![Split::Train],
+            SPLITS.into_iter().zip(config.frames).filter(|(_, n)| *n > 0).map(|(s, n)| (0, s, n)).collect(),
+        ),
+        SplitMode::CrossScene { scenes, clips_per_scene } => {
+            let mut splits = Vec::new();
+            let mut out = Vec::new();
+            for (si, split) in SPLITS.into_iter().enumerate() {
+                for _ in 0..scenes[si] {
+                    out.extend(cut(config.frames[si], clips_per_scene).map(|f| (splits.len(), split, f)));
+                    splits.push(split);
+                }
+            }
+            (splits, out)
+        }
+    }
+}
+
+/// Each clip's crowd size at its start and end (people in the box). Within a split the start
+/// sizes are stratified over the `people` range (clip `i` of `n`, in a seeded order, draws from
+/// the `i`-th of `n` equal parts), so a split's clips span the range; the end lies within
+/// `clip_drift` of the range from the start.
+fn clip_targets(config: &SynthConfig, clips: &[Clip]) -> Vec<(f64, f64)> {
+    let (lo, hi) = (config.people[0] as f64, config.people[1] as f64);
+    let span = hi - lo;
+    let mut targets = vec![(lo, lo); clips.len()];
+    for (si, split) in [Split::Train, Split::Val, Split::Test].into_iter().enumerate() {
+        let members: Vec<usize> = (0..clips.len()).filter(|&c| clips[c].1 == split).collect();
+        let mut rng = ChaCha8Rng::seed_from_u64(sub_seed(config.seed, 3_000 + si as u64));
+        let mut strata: Vec<usize> = (0..members.len()).collect();
+        strata.shuffle(&mut rng);
+        for (&c, &stratum) in members.iter().zip(&strata) {
+            let u = (stratum as f64 + rng.random_range(0.0..1.0)) / members.len() as f64;
+            let start = lo + u * span;
+            let drift = config.clip_drift * span * rng.random_range(-1.0..1.0);
+            targets[c] = (start, (start + drift).clamp(lo, hi));
+        }
+    }
+    targets
+}
+
 impl Generator {
     /// Builds the scenes and simulates every clip (cheap next to rendering).
     pub fn new(config: &SynthConfig) -> Result<Self, DataError> {
         config.validate()?;
-        let (scene_splits, clips): (Vec<Split>, Vec<(usize, Split, usize)>) = match config.split_mode {
-            SplitMode::Clips { clips } => {
-                let mut out = Vec::new();
-                for (si, split) in [Split::Train, Split::Val, Split::Test].into_iter().enumerate() {
-                    let n = clips[si].max(1);
-                    let total = config.frames[si];
-                    for c in 0..n {
-                        let frames = total / n + usize::from(c < total % n);
-                        if frames > 0 {
-                            out.push((0, split, frames));
-                        }
-                    }
-                }
-                (vec![Split::Train], out)
-            }
-            SplitMode::Temporal => (
-                vec![Split::Train],
-                [Split::Train, Split::Val, Split::Test]
-                    .into_iter()
-                    .zip(config.frames)
-                    .filter(|(_, n)| *n > 0)
-                    .map(|(s, n)| (0, s, n))
-                    .collect(),
-            ),
-            SplitMode::CrossScene { scenes } => {
-                let mut splits = Vec::new();
-                let mut out = Vec::new();
-                for (si, split) in [Split::Train, Split::Val, Split::Test].into_iter().enumerate() {
-                    for _ in 0..scenes[si] {
-                        if config.frames[si] > 0 {
-                            out.push((splits.len(), split, config.frames[si]));
-                        }
-                        splits.push(split);
-                    }
-                }
-                (splits, out)
-            }
-        };
+        let (scene_splits, clips) = clip_layout(config);
         let scenes =
             (0..scene_splits.len()).map(|i| build_scene(config, i)).collect::<Result<Vec<_>, _>>()?;
+        let targets = clip_targets(config, &clips);
         let continuous = matches!(config.split_mode, SplitMode::Temporal);
         let mut plan = Vec::new();
         let mut running: Option<(Crowd, u32)> = None;
-        for (clip_index, &(scene, split, frames)) in clips.iter().enumerate() {
+        for (clip_index, (&(scene, split, frames), &(start, end))) in clips.iter().zip(&targets).enumerate() {
             let s = &scenes[scene];
+            let b = &s.scene_box;
+            let m = config.walk_margin_m;
+            let walkers = |size: f64| size.round().max(1.0) as usize;
             let (mut crowd, mut time) = match running.take().filter(|_| continuous) {
                 Some(state) => state,
                 None => {
-                    let mut rng = ChaCha8Rng::seed_from_u64(sub_seed(config.seed, 2_000 + clip_index as u64));
-                    let count = rng.random_range(config.people[0]..=config.people[1]);
-                    let m = config.walk_margin_m;
-                    let b = &s.scene_box;
+                    let rng = ChaCha8Rng::seed_from_u64(sub_seed(config.seed, 2_000 + clip_index as u64));
                     let params = CrowdParams {
-                        count,
+                        count: walkers(start),
                         area: (Point2::new(b.min.x - m, b.min.y - m), Point2::new(b.max.x + m, b.max.y + m)),
                         hotspots: s.hotspots.clone(),
                         hotspot_probability: 0.45,
                         max_group: 8,
+                        mean_stay_s: config.mean_stay_s,
                     };
                     let obstacles = s.world.occluders.iter().filter_map(Occluder::footprint).collect();
                     let mut crowd = Crowd::new(params, obstacles, 0, rng);
@@ -622,19 +699,69 @@ impl Generator {
                     (crowd, 0)
                 }
             };
-            for _ in 0..frames {
+            for f in 0..frames {
                 let id = if continuous {
                     format!("{}-t{time:05}", s.name)
                 } else {
                     format!("{}-c{clip_index:02}-t{time:05}", s.name)
                 };
                 plan.push(PlannedFrame { id, scene, time_index: time, split, people: crowd.people() });
+                let progress = (f + 1) as f64 / frames.max(2).saturating_sub(1) as f64;
+                crowd.set_target(walkers(start + (end - start) * progress.min(1.0)));
                 crowd.advance(config.frame_interval_s);
                 time += 1;
             }
             running = Some((crowd, time));
         }
         Ok(Self { config: config.clone(), scenes, plan })
+    }
+
+    /// The scene and camera indices of frame `index`'s views: all cameras, or the frame's seeded
+    /// sample of `views_per_frame` of them.
+    fn chosen_views(&self, index: usize, scene: &SynthScene) -> Vec<usize> {
+        let cfg = &self.config;
+        if cfg.rig.views_per_frame < scene.cameras.len() {
+            let mut rng = ChaCha8Rng::seed_from_u64(sub_seed(cfg.seed, 1_000_000 + index as u64));
+            let all: Vec<usize> = (0..scene.cameras.len()).collect();
+            let mut pick: Vec<usize> =
+                all.choose_multiple(&mut rng, cfg.rig.views_per_frame).copied().collect();
+            pick.sort_unstable();
+            pick
+        } else {
+            (0..scene.cameras.len()).collect()
+        }
+    }
+
+    /// Frame `index`'s scene count and per-view counts (by the rules of the module docs),
+    /// computed from the simulation and the cameras, without rendering.
+    pub fn counts(&self, index: usize) -> Option<(usize, Vec<usize>)> {
+        let p = self.plan.get(index)?;
+        let scene = &self.scenes[p.scene];
+        let heads: Vec<Point3<f64>> = p.people.iter().map(|q| q.head_centre()).collect();
+        let chosen = self.chosen_views(index, scene);
+        let inside: Vec<Vec<bool>> = chosen
+            .iter()
+            .map(|&ci| heads.iter().map(|h| scene.cameras[ci].1.project(h).is_ok()).collect())
+            .collect();
+        let views = inside.iter().map(|v| v.iter().filter(|&&x| x).count()).collect();
+        let scene_count = (0..heads.len())
+            .filter(|&k| {
+                scene.scene_box.contains(&heads[k])
+                    && (self.config.preset != Preset::Cvcs || inside.iter().any(|v| v[k]))
+            })
+            .count();
+        Some((scene_count, views))
+    }
+
+    /// The distribution of scene and per-view counts over each split, without rendering.
+    pub fn count_stats(&self) -> CountStats {
+        let pairs: Vec<(Split, (usize, Vec<usize>))> = (0..self.plan.len())
+            .into_par_iter()
+            .filter_map(|i| Some((self.plan[i].split, self.counts(i)?)))
+            .collect();
+        CountStats::from_frames(
+            pairs.iter().map(|(split, (scene, views))| (*split, *scene, views.as_slice())),
+        )
     }
 
     /// The configuration.
@@ -694,16 +821,7 @@ impl Generator {
         world.people = p.people.clone();
         let cfg = &self.config;
         let frame_seed = sub_seed(cfg.seed, 1_000_000 + index as u64);
-        let chosen: Vec<usize> = if cfg.rig.views_per_frame < scene.cameras.len() {
-            let mut rng = ChaCha8Rng::seed_from_u64(frame_seed);
-            let all: Vec<usize> = (0..scene.cameras.len()).collect();
-            let mut pick: Vec<usize> =
-                all.choose_multiple(&mut rng, cfg.rig.views_per_frame).copied().collect();
-            pick.sort_unstable();
-            pick
-        } else {
-            (0..scene.cameras.len()).collect()
-        };
+        let chosen = self.chosen_views(index, scene);
         let heads: Vec<Point3<f64>> = world.people.iter().map(|q| q.head_centre()).collect();
         let rendered: Vec<(View, ViewLabels)> = chosen
             .par_iter()
@@ -840,7 +958,83 @@ mod tests {
             }
             assert!((l.volume_density.sum() - l.scene_count as f64).abs() < 1e-3);
             assert!((l.ground_density.sum() - l.scene_count as f64).abs() < 1e-3);
-            assert!(l.heads_world.len() >= cfg.people[0] && l.heads_world.len() <= cfg.people[1]);
+        }
+    }
+
+    /// The count distributions of a preset at a size, by simulation only (no rendering).
+    fn stats(preset: Preset, size: Size) -> CountStats {
+        Generator::new(&SynthConfig::preset(preset, size, 0)).unwrap().count_stats()
+    }
+
+    #[test]
+    fn counts_vary_over_every_split_and_span_the_real_ranges() {
+        // (preset, the real benchmark's range of people per frame).
+        for (preset, [lo, hi]) in
+            [(Preset::Pets, [20, 40]), (Preset::CityStreet, [40, 136]), (Preset::Cvcs, [90, 180])]
+        {
+            for size in [Size::Small, Size::Full] {
+                let st = stats(preset, size);
+                println!("{preset:?} {size:?}\n{}", st.table());
+                for split in [Split::Train, Split::Val, Split::Test] {
+                    let c = st.get(split);
+                    assert!(c.scene.cv >= 0.2, "{preset:?} {size:?} {split:?}: scene counts {}", c.scene);
+                    assert!(c.view.cv >= 0.2, "{preset:?} {size:?} {split:?}: view counts {}", c.view);
+                }
+                // At full size the test split's mean lies inside the real range and its extremes
+                // reach towards both ends.
+                if size == Size::Full {
+                    let c = st.test.scene;
+                    let span = (hi - lo) as f64;
+                    assert!(c.mean > lo as f64 && c.mean < hi as f64, "{preset:?}: {c}");
+                    assert!((c.min as f64) < lo as f64 + 0.3 * span, "{preset:?}: {c}");
+                    assert!((c.max as f64) > hi as f64 - 0.3 * span, "{preset:?}: {c}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn people_arrive_and_leave_within_a_clip() {
+        let g = Generator::new(&SynthConfig::preset(Preset::CityStreet, Size::Small, 0)).unwrap();
+        // The first training clip: frames whose id shares the clip prefix.
+        let clip: Vec<usize> = (0..g.len()).filter(|&i| g.plan[i].id.starts_with("scene00-c00-")).collect();
+        assert!(clip.len() >= 5);
+        let ids = |i: usize| g.plan[i].people.iter().map(|p| p.id).collect::<std::collections::BTreeSet<_>>();
+        let (first, last) = (ids(clip[0]), ids(clip[clip.len() - 1]));
+        assert!(last.difference(&first).count() > 0, "nobody arrived");
+        assert!(first.difference(&last).count() > 0, "nobody left");
+    }
+
+    #[test]
+    fn counts_without_rendering_match_the_rendered_labels() {
+        for preset in Preset::ALL {
+            let cfg = SynthConfig::preset(preset, Size::Tiny, 2);
+            let g = Generator::new(&cfg).unwrap();
+            for i in 0..g.len() {
+                let l = g.frame(i).unwrap();
+                let (scene, views) = g.counts(i).unwrap();
+                assert_eq!(scene, l.labels().scene_count, "{preset:?} frame {i}");
+                let rendered: Vec<usize> = l.labels().views.iter().map(|v| v.count).collect();
+                assert_eq!(views, rendered, "{preset:?} frame {i}");
+            }
+        }
+    }
+
+    #[test]
+    fn clips_of_different_splits_are_disjoint() {
+        for preset in Preset::ALL {
+            let g = Generator::new(&SynthConfig::preset(preset, Size::Small, 0)).unwrap();
+            let clip_of = |i: usize| g.plan[i].id.rsplit_once("-t").map(|(c, _)| c.to_string()).unwrap();
+            let mut split_of_clip = std::collections::BTreeMap::new();
+            for i in 0..g.len() {
+                let split = g.plan[i].split;
+                assert_eq!(
+                    *split_of_clip.entry(clip_of(i)).or_insert(split),
+                    split,
+                    "{preset:?}: clip in two splits"
+                );
+            }
+            assert!(split_of_clip.len() >= 6, "{preset:?}: {} clips", split_of_clip.len());
         }
     }
 
@@ -873,13 +1067,17 @@ mod tests {
 
     #[test]
     fn consecutive_frames_are_correlated() {
-        let cfg = SynthConfig::preset(Preset::CityStreet, Size::Tiny, 3);
+        // Frames 0 and 1 of the small preset lie in the first clip (of 10 frames).
+        let cfg = SynthConfig::preset(Preset::CityStreet, Size::Small, 3);
         let g = Generator::new(&cfg).unwrap();
         let (a, b) = (g.world(0).unwrap(), g.world(1).unwrap());
-        assert_eq!(a.people.len(), b.people.len());
-        let mean_step: f64 =
-            a.people.iter().zip(&b.people).map(|(p, q)| (p.position - q.position).norm()).sum::<f64>()
-                / a.people.len() as f64;
+        let steps: Vec<f64> = a
+            .people
+            .iter()
+            .filter_map(|p| b.people.iter().find(|q| q.id == p.id).map(|q| (p.position - q.position).norm()))
+            .collect();
+        assert!(steps.len() * 10 >= a.people.len() * 9, "most people stay from one frame to the next");
+        let mean_step = steps.iter().sum::<f64>() / steps.len() as f64;
         assert!(mean_step > 0.0 && mean_step < 1.5, "mean step {mean_step} m");
     }
 

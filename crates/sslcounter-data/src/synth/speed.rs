@@ -42,7 +42,7 @@ pub fn measure_generator_speed(
     let wanted = frames.max(1);
     config.frames = [wanted, 0, 0];
     config.split_mode = match config.split_mode {
-        SplitMode::CrossScene { .. } => SplitMode::CrossScene { scenes: [1, 0, 0] },
+        SplitMode::CrossScene { .. } => SplitMode::CrossScene { scenes: [1, 0, 0], clips_per_scene: 1 },
         SplitMode::Clips { .. } => SplitMode::Clips { clips: [1, 0, 0] },
         SplitMode::Temporal => SplitMode::Temporal,
     };
