@@ -159,13 +159,18 @@ pub fn splat_3d(points: &[Point3<f64>], shape: [usize; 3], sigma: f64) -> Volume
 /// The image density map of a view: heads at `pixels` (OpenCV pixel coordinates of a
 /// `width x height` image; pass only heads inside the image) splatted at the spec's stride.
 ///
-/// The map has shape [`DensitySpec::image_map_shape`] and sums to `pixels.len()` (the view
-/// count) up to `f32` rounding.
+/// Map cell `j` is centred on pixel `stride * j`, the centre of the encoder's feature cell `j`
+/// (its stride-2, pad-1 convolutions; `sslcounter_model::encoder::pixel_to_feature`): pixel `u`
+/// is at cell coordinate `u / stride`. Heads in the last `stride / 2` pixels of a row or column,
+/// past the last cell's centre by more than half a cell, are clamped into the last cell, so the
+/// map has shape [`DensitySpec::image_map_shape`] and sums to `pixels.len()` (the view count) up
+/// to `f32` rounding.
 pub fn image_density(pixels: &[Point2<f64>], width: u32, height: u32, spec: &DensitySpec) -> Map2 {
     let [h, w] = spec.image_map_shape(width, height);
     let s = spec.image_stride.max(1) as f64;
+    let inside = |c: f64, n: usize| c.clamp(-0.5, n as f64 - 0.5 - 1e-9);
     let cells: Vec<Point2<f64>> =
-        pixels.iter().map(|p| Point2::new((p.x + 0.5) / s - 0.5, (p.y + 0.5) / s - 0.5)).collect();
+        pixels.iter().map(|p| Point2::new(inside(p.x / s, w), inside(p.y / s, h))).collect();
     splat_2d(&cells, h, w, spec.image_sigma_cells)
 }
 
@@ -206,6 +211,22 @@ pub fn volume_density(heads: &[Point3<f64>], scene_box: &Aabb, spec: &DensitySpe
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
+
+    #[test]
+    fn image_cell_j_is_centred_on_pixel_stride_times_j() {
+        let spec = DensitySpec { image_sigma_cells: 0.0, ..spec() };
+        let s = spec.image_stride as f64;
+        // A head on pixel (8, 4) at stride 4 is all in cell (2, 1); one on the last pixel of a
+        // 64 x 48 image (past the last cell's centre 60 by more than half a cell) stays in the map.
+        let m = image_density(&[Point2::new(2.0 * s, s), Point2::new(63.0, 47.0)], 64, 48, &spec);
+        assert_eq!(m.get(1, 2), 1.0);
+        assert_eq!(m.get(11, 15), 1.0);
+        assert!((m.sum() - 2.0).abs() < 1e-6);
+        // Half a cell either side of a centre is the cell's edge.
+        let m = image_density(&[Point2::new(2.0 * s + 1.9, s - 1.9)], 64, 48, &spec);
+        assert_eq!(m.get(1, 2), 1.0);
+    }
+
     use super::*;
     use proptest::prelude::*;
 
@@ -231,7 +252,8 @@ mod tests {
     fn zero_sigma_is_a_point_count() {
         let mut s = spec();
         s.image_sigma_cells = 0.0;
-        let m = image_density(&[Point2::new(5.0, 5.0), Point2::new(6.0, 6.0)], 64, 48, &s);
+        // Cell 1 is centred on pixel 4 and covers pixels [2, 6) at stride 4.
+        let m = image_density(&[Point2::new(3.0, 3.0), Point2::new(5.0, 5.0)], 64, 48, &s);
         assert_eq!(m.get(1, 1), 2.0);
     }
 

@@ -30,6 +30,29 @@ pub const IMAGE_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 /// ImageNet channel standard deviations (see [`IMAGE_MEAN`]).
 pub const IMAGE_STD: [f32; 3] = [0.229, 0.224, 0.225];
 
+/// The one pixel-to-feature convention of the pyramid: the continuous feature-map coordinate
+/// `x_l = u / s` of image pixel coordinate `u` (OpenCV convention: pixel `u` has its centre at
+/// `u`) at a level of stride `s`, per axis. Feature cell `j` is therefore centred on pixel `s j`.
+///
+/// This is where the encoder's convolutions put their outputs. Every stride-2 convolution has a
+/// 3x3 kernel and padding 1, so its output `j` reads inputs `2 j - 1, 2 j, 2 j + 1` and is centred
+/// on input `2 j`; every stride-1 convolution (odd kernel `k`, dilation `d`, padding
+/// `d (k - 1) / 2`) keeps centres. The `log2 s` stride-2 convolutions down to a level compose to
+/// a centre at `s j`, not at `s j + (s - 1) / 2`, the centre of the pixel block `[s j, s j + s)`
+/// that an average pooling (or an image resize, [`sslcounter_geometry::Intrinsics::scaled`])
+/// would give; the two differ by 1.5, 3.5 and 7.5 pixels at strides 4, 8 and 16. The lifting
+/// ([`crate::lifting::LiftingPlan`]) projects voxel centres with it, and the image density map of
+/// [`DensityHead`] (stride 4) sits on the same cells.
+pub fn pixel_to_feature(pixel: f64, stride: usize) -> f64 {
+    pixel / stride.max(1) as f64
+}
+
+/// The inverse of [`pixel_to_feature`]: the pixel coordinate `s x_l` on which feature coordinate
+/// `x_l` of a level of stride `s` is centred.
+pub fn feature_to_pixel(feature: f64, stride: usize) -> f64 {
+    feature * stride.max(1) as f64
+}
+
 /// Feature-map sizes `[H_l, W_l]` of the pyramid levels for an `[H, W]` image: `ceil(H / s)`
 /// for `s` in [`STRIDES`] (what stride-2, padding-1 convolutions produce).
 pub fn pyramid_sizes(image_hw: [usize; 2]) -> [[usize; 2]; LEVELS] {
@@ -477,6 +500,78 @@ mod tests {
         assert!(density.iter().all(|v| *v >= 0.0 && v.is_finite()));
         let mean = density.iter().sum::<f32>() / density.len() as f32;
         assert!(mean < 0.1, "mean initial density {mean}");
+    }
+
+    /// The claim behind [`pixel_to_feature`], checked on the encoder's own convolution modules
+    /// (their strides, kernels, paddings and dilations, with the weights set to one and no bias
+    /// so that no path cancels): the pixels that reach feature cell `j` of the level of stride
+    /// `s` span a window centred on pixel `s j` on both axes, for every pyramid level (backbone
+    /// and neck) and for the stride-4 density map.
+    #[test]
+    fn feature_cell_j_is_centred_on_pixel_s_j() {
+        use burn::backend::Autodiff;
+        type Grad = Autodiff<NdArray>;
+        let d = Default::default();
+        let enc = config().init::<Grad>(&d);
+        let ones = |c: &Conv2d<Grad>| {
+            let mut c = c.clone();
+            c.weight = Param::from_tensor(c.weight.val().ones_like());
+            c.bias = None;
+            c
+        };
+        let residual = |blocks: &[Residual<Grad>]| -> Vec<Conv2d<Grad>> {
+            blocks.iter().flat_map(|r| [ones(&r.first.conv), ones(&r.second.conv)]).collect()
+        };
+        let b = &enc.backbone;
+        let mut chain4 = vec![ones(&b.stem1.conv), ones(&b.stem2.conv)];
+        chain4.extend(residual(&b.stage4));
+        let mut chain8 = chain4.clone();
+        chain8.push(ones(&b.down8.conv));
+        chain8.extend(residual(&b.stage8));
+        let mut chain16 = chain8.clone();
+        chain16.push(ones(&b.down16.conv));
+        chain16.extend(residual(&b.stage16));
+        let neck = |l: usize| [ones(&enc.fpn.lateral[l]), ones(&enc.fpn.smooth[l].conv)];
+        let mut density = chain4.clone();
+        density.extend(neck(0));
+        density.extend(enc.density.hidden.iter().map(|h| ones(&h.conv)));
+        density.push(ones(&enc.density.output));
+        let mut levels: Vec<(String, usize, Vec<Conv2d<Grad>>)> = Vec::new();
+        for (l, chain) in [chain4, chain8, chain16].into_iter().enumerate() {
+            let mut with_neck = chain.clone();
+            with_neck.extend(neck(l));
+            levels.push((format!("backbone stride {}", STRIDES[l]), STRIDES[l], chain));
+            levels.push((format!("pyramid stride {}", STRIDES[l]), STRIDES[l], with_neck));
+        }
+        levels.push(("density map".into(), STRIDES[0], density));
+
+        let (h, w) = (224usize, 240usize); // neither a multiple of 16 in cells per side
+        let sizes = pyramid_sizes([h, w]);
+        for (name, s, chain) in &levels {
+            // Cells centred on pixels (96, 128) and (112, 144): receptive fields clear of the border.
+            for [py, px] in [[96usize, 128usize], [112, 144]] {
+                let (jy, jx) = (py / s, px / s);
+                let image = Tensor::<Grad, 4>::zeros([1, 3, h, w], &d).require_grad();
+                let out = chain.iter().fold(image.clone(), |x, c| c.forward(x));
+                let level = STRIDES.iter().position(|v| v == s).unwrap();
+                assert_eq!(out.dims()[2..], sizes[level], "{name}");
+                let channels = out.dims()[1];
+                let cell = out.slice([0..1, 0..channels, jy..jy + 1, jx..jx + 1]).sum();
+                let grad = image.grad(&cell.backward()).unwrap();
+                let reach: Vec<f32> = grad.sum_dim(1).into_data().convert::<f32>().to_vec().unwrap();
+                let rows: Vec<usize> = (0..h).filter(|y| (0..w).any(|x| reach[y * w + x] > 0.0)).collect();
+                let cols: Vec<usize> = (0..w).filter(|x| (0..h).any(|y| reach[y * w + x] > 0.0)).collect();
+                let (r0, r1, c0, c1) = (rows[0], rows[rows.len() - 1], cols[0], cols[cols.len() - 1]);
+                assert!(r0 > 0 && c0 > 0 && r1 < h - 1 && c1 < w - 1, "{name}: field clipped by the border");
+                let centre = [(r0 + r1) as f64 / 2.0, (c0 + c1) as f64 / 2.0];
+                let want = [feature_to_pixel(jy as f64, *s), feature_to_pixel(jx as f64, *s)];
+                assert_eq!(
+                    centre, want,
+                    "{name}: cell ({jy}, {jx}) reads rows {r0}..={r1}, cols {c0}..={c1}"
+                );
+                assert_eq!(pixel_to_feature(want[0], *s), jy as f64);
+            }
+        }
     }
 
     #[test]

@@ -16,8 +16,10 @@
 //! `[-sdf_init_scale, sdf_init_scale]` and zero bias. At initialisation the field is therefore
 //! (within about `sdf_init_scale` times the hidden activations' norm) the signed distance to the
 //! ground plane `u_z = ground_z`, positive above it, in *normalised z units* (one unit is half the
-//! box height), so NeuS rendering sees a well-posed surface from step one. The residual can
-//! reshape it freely during training.
+//! box height), so NeuS rendering sees a well-posed surface from step one: rays that leave the
+//! box through its floor are sampled past it ([`sslcounter_render::rays::FLOOR_MARGIN`]), so this
+//! zero level lies inside their samples and they can become opaque. The residual can reshape it
+//! freely during training.
 //!
 //! **Colour** `c = sigmoid(h_RGB(trunk, PE(d)))`, in `[0, 1]`.
 //!

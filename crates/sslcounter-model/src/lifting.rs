@@ -1,11 +1,14 @@
 //! Lifting the multi-view feature pyramid into a scene-level feature volume (CountFormer-style).
 //!
 //! 1. [`LiftingPlan::new`] projects the voxel centres of a [`VoxelGrid`] into every view with the
-//!    geometry crate's host projection ([`Camera::project`], in f64), once per pyramid level,
-//!    using each camera resized to that level's feature-map size ([`Camera::resized`]). A pixel `(u, v)` becomes the
-//!    `grid_sample` coordinate `((u + 0.5) / W_l * 2 - 1, (v + 0.5) / H_l * 2 - 1)`
-//!    (`align_corners = false`). The plan depends only on the cameras and the grid, so a trainer
-//!    with fixed cameras can build it once.
+//!    geometry crate's host projection ([`Camera::project`], in f64), once, with each camera
+//!    resized to the input image size ([`Camera::resized`]). The image pixel `(u, v)` then maps to
+//!    every level of stride `s` with the encoder's pixel-to-feature convention
+//!    ([`pixel_to_feature`]: feature coordinate `(u / s, v / s)`, feature cell `j` centred on
+//!    pixel `s j`, where the stride-2, padding-1 convolutions put it), and the feature coordinate
+//!    `x` to the `grid_sample` coordinate `(x + 0.5) / W_l * 2 - 1` (`align_corners = false`,
+//!    [`feature_to_grid`]). The plan depends only on the cameras and the grid, so a trainer with
+//!    fixed cameras can build it once.
 //! 2. [`Lifting::forward`] samples every level bilinearly at the projected centres (with the
 //!    [`FeatureSampler`] of its config) and fuses the
 //!    views that see a voxel with a masked mean and a masked variance (the variance tells the
@@ -20,13 +23,13 @@ use burn::module::{Module, Param};
 use burn::tensor::backend::Backend;
 use burn::tensor::ops::{GridSampleOptions, GridSamplePaddingMode, InterpolateMode};
 use burn::tensor::{Tensor, TensorData};
-use nalgebra::Point3;
+use nalgebra::Point2;
 use sslcounter_geometry::{Camera, Rejection, VoxelGrid};
 
 use serde::{Deserialize, Serialize};
 use sslcounter_render::{trilinear, TrilinearMethod};
 
-use crate::encoder::{pyramid_sizes, LEVELS};
+use crate::encoder::{pixel_to_feature, pyramid_sizes, LEVELS, STRIDES};
 use crate::error::{invalid, ModelError, ModelResult};
 
 /// How the pyramid features are sampled at the projected voxel centres. Both are bilinear with
@@ -48,12 +51,13 @@ pub enum FeatureSampler {
 /// Projection of the voxel centres into the views at one pyramid level.
 #[derive(Debug, Clone)]
 pub struct LevelPlan<B: Backend> {
-    /// Sampling coordinates `[V, N, 3]`: `(gx, gy, 0)` with `gx = (u + 0.5) / W_l * 2 - 1`,
-    /// `gy = (v + 0.5) / H_l * 2 - 1` (clamped to `[-2, 2]` where the point is not visible;
-    /// those entries are masked out).
+    /// Sampling coordinates `[V, N, 3]`: `(gx, gy, 0)` with `gx = (u / s + 0.5) / W_l * 2 - 1`,
+    /// `gy = (v / s + 0.5) / H_l * 2 - 1` for the voxel centre's image pixel `(u, v)` and the
+    /// level's stride `s` ([`pixel_to_feature`], then [`feature_to_grid`]); clamped to `[-2, 2]`
+    /// (where the point is not visible; those entries are masked out).
     pub sample_points: Tensor<B, 3>,
     /// Visibility `[V, N, 1]`: 1 where the voxel centre is in front of the camera and inside the
-    /// feature map, else 0.
+    /// image, else 0 (the same at every level).
     pub mask: Tensor<B, 3>,
     /// Feature-map size `[H_l, W_l]` the projection was made for.
     pub size: [usize; 2],
@@ -90,25 +94,29 @@ pub fn normalised_centres<B: Backend>(grid: &VoxelGrid, device: &B::Device) -> T
     Tensor::from_data(TensorData::new(flat, [grid.len(), 3]), device)
 }
 
+/// The `grid_sample` coordinate (`align_corners = false`) of continuous feature coordinate `x`
+/// on an axis of `size` cells: `(x + 0.5) / size * 2 - 1`, so cell `j`'s centre is at
+/// `(2 j + 1) / size - 1` and the map's edges at `-1` and `1`.
+pub fn feature_to_grid(feature: f64, size: usize) -> f64 {
+    (feature + 0.5) * (2.0 / size.max(1) as f64) - 1.0
+}
+
 /// Appends the sampling coordinates (`[N, 3]`, see [`LevelPlan::sample_points`]) and the
-/// visibility (`[N]`) of `centres` in one camera at a level of size `[H_l, W_l]`.
-///
-/// The projection runs on the host in f64 with the geometry crate's [`Camera::project_all`], the
-/// reference that the batched tensor projection is tested against: the plan is constant data
-/// (no gradient flows through it), and the tensor form cost one chain of about 60 element-wise
-/// ops per level on every forward pass (about 7 % of a `small` training step on burn-ndarray).
+/// visibility (`[N]`) of the voxel centres projected to image pixels `projected` (from a camera
+/// at the input image size) at a level of stride `stride` and size `[H_l, W_l]`.
 fn level_coordinates(
-    camera: &Camera,
-    centres: &[Point3<f64>],
+    projected: &[Result<Point2<f64>, Rejection>],
+    stride: usize,
     [h, w]: [usize; 2],
     coords: &mut Vec<f32>,
     mask: &mut Vec<f32>,
 ) {
-    let to_grid = |pixel: f64, size: usize| ((pixel + 0.5) * (2.0 / size as f64) - 1.0).clamp(-2.0, 2.0);
-    for projected in camera.project_all(centres) {
+    let to_grid =
+        |pixel: f64, size: usize| feature_to_grid(pixel_to_feature(pixel, stride), size).clamp(-2.0, 2.0);
+    for projected in projected {
         let (pixel, visible) = match projected {
-            Ok(pixel) => (Some(pixel), true),
-            Err(Rejection::OutsideImage { pixel }) => (Some(pixel), false),
+            Ok(pixel) => (Some(*pixel), true),
+            Err(Rejection::OutsideImage { pixel }) => (Some(*pixel), false),
             Err(Rejection::BehindCamera | Rejection::BeyondDistortionRange) => (None, false),
         };
         // Points that do not project are parked outside the map so that the lookup stays
@@ -126,8 +134,12 @@ impl<B: Backend> LiftingPlan<B> {
     /// images of size `image_size = [H, W]`.
     ///
     /// The cameras may be at any resolution (for example the dataset's native one): each is
-    /// resized to the feature-map size of every level, which assumes the `[H, W]` image is the
-    /// camera's full view resampled.
+    /// resized to `[H, W]` first, which assumes the `[H, W]` image is the camera's full view
+    /// resampled (pixel-centre convention, [`Camera::resized`]). The projection runs on the host
+    /// in f64 with the geometry crate's [`Camera::project_all`], the reference that the batched
+    /// tensor projection is tested against: the plan is constant data (no gradient flows through
+    /// it), and the tensor form cost one chain of about 60 element-wise ops per level on every
+    /// forward pass (about 7 % of a `small` training step on burn-ndarray).
     pub fn new(
         cameras: &[Camera],
         grid: &VoxelGrid,
@@ -140,14 +152,23 @@ impl<B: Backend> LiftingPlan<B> {
         let centres = grid.centres();
         let n = centres.len();
         let v = cameras.len();
+        let [h, w] = image_size.map(|side| side as u32);
+        let projected = cameras
+            .iter()
+            .map(|camera| {
+                if [camera.height, camera.width] == [h, w] {
+                    Ok(camera.project_all(&centres))
+                } else {
+                    Ok(camera.resized(w, h)?.project_all(&centres))
+                }
+            })
+            .collect::<ModelResult<Vec<_>>>()?;
         let mut levels = Vec::with_capacity(LEVELS);
-        for size in pyramid_sizes(image_size) {
-            let [h, w] = size;
+        for (size, stride) in pyramid_sizes(image_size).into_iter().zip(STRIDES) {
             let mut coords = Vec::with_capacity(v * n * 3);
             let mut mask = Vec::with_capacity(v * n);
-            for camera in cameras {
-                let resized = camera.resized(w as u32, h as u32)?;
-                level_coordinates(&resized, &centres, size, &mut coords, &mut mask);
+            for view in &projected {
+                level_coordinates(view, stride, size, &mut coords, &mut mask);
             }
             levels.push(LevelPlan {
                 sample_points: Tensor::from_data(TensorData::new(coords, [v, n, 3]), device),
@@ -344,9 +365,10 @@ mod tests {
         let g = values(plan.levels[0].sample_points.clone());
         let centre = grid.centre(1, 2, 0);
         let idx = grid.flat_index(1, 2, 0);
-        let px = cam.resized(16, 12).unwrap().project(&centre).unwrap();
-        assert!((g[3 * idx] - ((px.x + 0.5) / 16.0 * 2.0 - 1.0) as f32).abs() < 1e-4);
-        assert!((g[3 * idx + 1] - ((px.y + 0.5) / 12.0 * 2.0 - 1.0) as f32).abs() < 1e-4);
+        // Image pixel u is feature coordinate u / 4 at stride 4 (cell j centred on pixel 4 j).
+        let px = cam.project(&centre).unwrap();
+        assert!((g[3 * idx] - ((px.x / 4.0 + 0.5) / 16.0 * 2.0 - 1.0) as f32).abs() < 1e-4);
+        assert!((g[3 * idx + 1] - ((px.y / 4.0 + 0.5) / 12.0 * 2.0 - 1.0) as f32).abs() < 1e-4);
         let c = values(plan.centres_normalised.clone());
         assert_eq!(&c[3 * idx..3 * idx + 3], &[-0.25, 0.25, -0.5]);
         assert!(LiftingPlan::<TestBackend>::new(&[], &grid, [48, 64], &d).is_err());
@@ -379,25 +401,27 @@ mod tests {
         let flat: Vec<f32> = centres.iter().flat_map(|p| [p.x as f32, p.y as f32, p.z as f32]).collect();
         let points = Tensor::<TestBackend, 2>::from_data(TensorData::new(flat, [centres.len(), 3]), &d);
         let (mut compared, mut hidden) = (0, 0);
-        for (lp, [h, w]) in plan.levels.iter().zip(pyramid_sizes([240, 320])) {
-            let resized: Vec<Camera> = cams.iter().map(|c| c.resized(w as u32, h as u32).unwrap()).collect();
-            let packed = CameraTensors::<TestBackend>::new(&resized, &d).unwrap();
-            let reference = project_points(&packed, points.clone());
-            let px = values(reference.pixels);
-            let valid: Vec<bool> = reference.valid.into_data().to_vec().unwrap();
+        // The cameras are at the image size: one projection serves every level.
+        let packed = CameraTensors::<TestBackend>::new(&cams, &d).unwrap();
+        let reference = project_points(&packed, points.clone());
+        let px = values(reference.pixels);
+        let valid: Vec<bool> = reference.valid.into_data().to_vec().unwrap();
+        let (width, height) = (320.0, 240.0);
+        for ((lp, [h, w]), s) in plan.levels.iter().zip(pyramid_sizes([240, 320])).zip(STRIDES) {
             let coords = values(lp.sample_points.clone());
             let mask = values(lp.mask.clone());
             for j in 0..valid.len() {
                 let (u, v) = (f64::from(px[2 * j]), f64::from(px[2 * j + 1]));
                 let near_border =
-                    [u + 0.5, v + 0.5, w as f64 - 0.5 - u, h as f64 - 0.5 - v].iter().any(|m| m.abs() < 1e-3);
+                    [u + 0.5, v + 0.5, width - 0.5 - u, height - 0.5 - v].iter().any(|m| m.abs() < 1e-3);
                 if near_border {
                     continue;
                 }
                 assert_eq!(mask[j] == 1.0, valid[j], "visibility of entry {j} at level {w}x{h}");
                 if valid[j] {
-                    let gx = (u + 0.5) * 2.0 / w as f64 - 1.0;
-                    let gy = (v + 0.5) * 2.0 / h as f64 - 1.0;
+                    let s = s as f64;
+                    let gx = (u / s + 0.5) * 2.0 / w as f64 - 1.0;
+                    let gy = (v / s + 0.5) * 2.0 / h as f64 - 1.0;
                     assert!((f64::from(coords[3 * j]) - gx).abs() < 1e-4, "gx of entry {j}");
                     assert!((f64::from(coords[3 * j + 1]) - gy).abs() < 1e-4, "gy of entry {j}");
                     compared += 1;
@@ -408,6 +432,67 @@ mod tests {
             }
         }
         assert!(compared > 100 && hidden > 100, "{compared} visible and {hidden} hidden entries compared");
+    }
+
+    /// A single bright feature cell, lifted through the real plan and fusion, lands in the voxel
+    /// whose centre projects onto that cell's centre (pixel `s j`, [`pixel_to_feature`]), with
+    /// its full value, at every stride and with both samplers. The image (100 x 76) is not a
+    /// multiple of any stride, so a plan that scaled by `W_l / W` instead of `1 / s`, or used the
+    /// pixel-block centre `s j + (s - 1) / 2`, would read the cell with bilinear weight well
+    /// below one (about 0.39 at stride 4 and 0.57 at stride 16 for the old convention).
+    #[test]
+    fn a_bright_feature_cell_lifts_into_the_voxel_that_projects_onto_it() {
+        use crate::encoder::feature_to_pixel;
+        let d = Default::default();
+        let aabb = Aabb::new(Point3::new(-2.0, -2.0, 0.0), Point3::new(2.0, 2.0, 1.0)).unwrap();
+        let grid = VoxelGrid::new(aabb, [8, 8, 2]).unwrap();
+        let (ix, iy, iz) = (3, 4, 0);
+        let target = grid.centre(ix, iy, iz);
+        let target_index = grid.flat_index(ix, iy, iz);
+        // The camera looks straight at the target voxel's centre, so it projects onto the
+        // principal point, pixel (48, 32): the centre of feature cell (32 / s, 48 / s) at every
+        // stride s in 4, 8, 16.
+        let (h, w) = (76usize, 100usize);
+        let (px, py) = (48.0, 32.0);
+        let k = Intrinsics::new(70.0, 70.0, px, py).unwrap();
+        let pose = Pose::look_at(Point3::new(1.5, -7.0, 6.0), target, Vector3::z()).unwrap();
+        let cam = Camera::new(k, Distortion::None, pose, w as u32, h as u32).unwrap();
+        let at = cam.project(&target).unwrap();
+        assert!((at.x - px).abs() < 1e-9 && (at.y - py).abs() < 1e-9);
+        let plan = LiftingPlan::<TestBackend>::new(std::slice::from_ref(&cam), &grid, [h, w], &d).unwrap();
+        let f = 1;
+        let sizes = pyramid_sizes([h, w]);
+        for sampler in [FeatureSampler::Trilinear, FeatureSampler::GridSample] {
+            let lifting = LiftingConfig::new(f).with_sampler(sampler).init::<TestBackend>(&d);
+            for (level, s) in STRIDES.iter().enumerate() {
+                let (jx, jy) = (px as usize / s, py as usize / s);
+                assert_eq!([feature_to_pixel(jx as f64, *s), feature_to_pixel(jy as f64, *s)], [px, py]);
+                let pyramid: [Tensor<TestBackend, 4>; LEVELS] = std::array::from_fn(|l| {
+                    let [hl, wl] = sizes[l];
+                    let mut map = vec![0.0f32; hl * wl];
+                    if l == level {
+                        map[jy * wl + jx] = 1.0;
+                    }
+                    Tensor::from_data(TensorData::new(map, [1, f, hl, wl]), &d)
+                });
+                let fused = values(lifting.forward(&pyramid, &plan).unwrap()); // [1, 2 F L, N]
+                let n = grid.len();
+                // Channel 2 F level is this level's mean over the (one) view.
+                let mean = &fused[2 * f * level * n..(2 * f * level + 1) * n];
+                let (best, value) =
+                    mean.iter()
+                        .enumerate()
+                        .fold((0, f32::MIN), |a, (i, &v)| if v > a.1 { (i, v) } else { a });
+                assert_eq!(best, target_index, "{sampler:?} stride {s}: brightest voxel");
+                assert!((value - 1.0).abs() < 1e-4, "{sampler:?} stride {s}: the voxel reads {value}, not 1");
+                let others = mean.iter().enumerate().filter(|(i, _)| *i != target_index);
+                assert!(others.clone().all(|(_, v)| *v < 0.999), "{sampler:?} stride {s}");
+                // Nothing leaks into the other levels' channels.
+                for l in (0..LEVELS).filter(|l| *l != level) {
+                    assert!(fused[2 * f * l * n..(2 * f * l + 1) * n].iter().all(|v| *v == 0.0));
+                }
+            }
+        }
     }
 
     #[test]

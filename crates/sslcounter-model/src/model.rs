@@ -587,6 +587,72 @@ mod tests {
         assert!(worst < 0.05, "SDF departs from the plane by {worst}");
     }
 
+    /// At the initial parameters (the SDF is the floor plane plus a small residual, the NeuS
+    /// sharpness at its initial value), rays from the views that meet the floor inside the box
+    /// are opaque and render the distance to the floor, with the preset-sized 32 samples a ray.
+    ///
+    /// Depth tolerance, per ray: the weights are the logistic masses of the intervals, each read
+    /// at its midpoint, so the error is at most half the longest interval; the residual moves
+    /// the zero level by at most `max |s - (u_z + 1)| / |ds/dt|` along the ray; plus the `1e-5`
+    /// opacity guard's leak in front of the surface and f32 rounding.
+    #[test]
+    fn the_initial_model_renders_floor_rays_opaque_at_the_floor_distance() {
+        use sslcounter_render::trilinear::normalise_points_in_box;
+        use sslcounter_render::{
+            composite, stratified_samples, HostRay, HostRays, PixelSample, SharpnessConfig, StratifiedConfig,
+        };
+        let d = Default::default();
+        let model = tiny::<TestBackend>(&d);
+        let cams = cameras(3);
+        let grid = grid();
+        let out = model.forward(images(3, &d), &cams, &grid).unwrap();
+        let pixels: Vec<PixelSample> = (0..3)
+            .flat_map(|v| {
+                (0..4).flat_map(move |i| {
+                    (0..3).map(move |j| PixelSample { view: v, x: 8 + 16 * i, y: 12 + 12 * j })
+                })
+            })
+            .collect();
+        let host = HostRays::from_cameras(&cams, &grid.aabb, &pixels).unwrap();
+        let floor: Vec<HostRay> = host
+            .rays
+            .iter()
+            .filter(|r| {
+                let t = -r.origin[2] / r.direction[2];
+                let (x, y) = (r.origin[0] + t * r.direction[0], r.origin[1] + t * r.direction[1]);
+                r.valid && r.direction[2] < 0.0 && x.abs() < 4.0 && y.abs() < 4.0
+            })
+            .copied()
+            .collect();
+        assert!(floor.len() >= 20, "{} floor rays", floor.len());
+        let (k, m) = (floor.len(), 32);
+        let batch = HostRays { rays: floor.clone() }.to_batch::<TestBackend>(&d).unwrap();
+        let s =
+            stratified_samples(&batch, &StratifiedConfig { samples_per_ray: m, jitter: true }, 3).unwrap();
+        let points = normalise_points_in_box(s.points.clone().reshape([k * m, 3]), &grid.aabb).unwrap();
+        let dirs = s.expanded_directions().reshape([k * m, 3]);
+        let fields = model.query_fields(out.volume, points.clone(), dirs).unwrap();
+        let sdf = fields.sdf.reshape([k, m]);
+        let plane = values(points.narrow(1, 2, 1).reshape([k, m]) + 1.0);
+        let residual: Vec<f32> = values(sdf.clone()).iter().zip(&plane).map(|(s, p)| (s - p).abs()).collect();
+        let beta = SharpnessConfig::new().init::<TestBackend>(&d).beta();
+        let comp =
+            composite(&s, sdf, fields.rgb.reshape([k, m, 3]), fields.density.reshape([k, m]), beta).unwrap();
+        let (opacity, depth, t) = (values(comp.opacity), values(comp.depth), values(s.t));
+        let height = grid.aabb.max.z - grid.aabb.min.z;
+        for (i, r) in floor.iter().enumerate() {
+            assert!(opacity[i] > 0.95, "ray {i}: opacity {}", opacity[i]);
+            let t_floor = -r.origin[2] / r.direction[2];
+            let ts = &t[i * m..(i + 1) * m];
+            let dt_max = f64::from(ts.windows(2).map(|w| w[1] - w[0]).fold(0.0f32, f32::max));
+            let slope = 2.0 * r.direction[2].abs() / height; // |ds/dt| of the plane, per metre
+            let shift = f64::from(residual[i * m..(i + 1) * m].iter().fold(0.0f32, |a, v| a.max(*v))) / slope;
+            let tol = dt_max / 2.0 + shift + 1e-5 * m as f64 * (t_floor - r.near) + 1e-5 * t_floor;
+            let err = (f64::from(depth[i]) - t_floor).abs();
+            assert!(err < tol, "ray {i}: depth {} vs floor at {t_floor}: error {err} >= {tol}", depth[i]);
+        }
+    }
+
     #[test]
     fn densities_and_colours_are_in_range() {
         let d = Default::default();

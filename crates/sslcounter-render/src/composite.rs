@@ -4,11 +4,18 @@
 //! runs the NeuS opacity and all of them:
 //! `Z_r = sum_i w_i t_i`, `C_r = sum_i w_i c_i`, `D_r = sum_i w_i d_i`, opacity `= sum_i w_i`.
 //!
-//! For depth, `t_i` is the midpoint of interval `i` ([`RaySamples::interval_midpoints`]):
-//! weight `w_i` is the probability that the ray stops between samples `i` and `i + 1`, so its
-//! midpoint is the unbiased depth of that interval (the sample `t_i` itself would bias depth
-//! short by half an interval). Colour and density use the sample values `c_i` and `d_i` as in
-//! the paper.
+//! Weight `w_i` is the probability that the ray stops between samples `i` and `i + 1`, so every
+//! quantity is read at that interval's midpoint, as NeuS does (its code evaluates all fields at
+//! section midpoints):
+//! - depth: `t_i` is the midpoint `(t_i + t_{i + 1}) / 2` ([`RaySamples::interval_midpoints`]);
+//! - colour and density: `c_i` and `d_i` are the means of the interval's two end samples
+//!   ([`interval_values`]), the linear interpolation of the field at the midpoint.
+//!
+//! Reading the interval's start sample instead would shift every quantity by half an interval
+//! towards the camera (for a field linear along the ray, by half its change over one interval),
+//! and disagree with the depth. With midpoint values, a field linear in `t` renders exactly
+//! `a O + b Z` for `f(t) = a + b t` (opacity `O`, depth `Z`), its value at the rendered depth for
+//! an opaque ray.
 
 use burn::tensor::{backend::Backend, Tensor};
 
@@ -67,16 +74,31 @@ pub fn render_density<B: Backend>(weights: Tensor<B, 2>, densities: Tensor<B, 2>
     (weights * densities).sum_dim(1).squeeze_dim(1)
 }
 
+/// Per-interval values from per-sample values along axis 1: `[K, M, ...]` -> `[K, M, ...]`.
+/// Entry `i < M - 1` is `(v_i + v_{i + 1}) / 2`, the field linearly interpolated at the midpoint
+/// of interval `i` (between samples `i` and `i + 1`, the interval that NeuS weight `w_i` belongs
+/// to); entry `M - 1`, whose weight is always 0 ([`crate::neus::neus_alpha`]), keeps `v_{M - 1}`.
+/// A single-sample ray keeps its value.
+pub fn interval_values<B: Backend, const D: usize>(values: Tensor<B, D>) -> Tensor<B, D> {
+    let m = values.dims()[1];
+    if m < 2 {
+        return values;
+    }
+    let mids = (values.clone().narrow(1, 0, m - 1) + values.clone().narrow(1, 1, m - 1)) * 0.5; // [K, M-1, ...]
+    Tensor::cat(vec![mids, values.narrow(1, m - 1, 1)], 1) // [K, M, ...]
+}
+
 /// Accumulated opacity `sum_i w_i`: `weights` `[K, M]` -> `[K]`.
 pub fn accumulation<B: Backend>(weights: Tensor<B, 2>) -> Tensor<B, 1> {
     weights.sum_dim(1).squeeze_dim(1)
 }
 
 /// NeuS compositing of per-sample fields along the rays of `samples` (`K` rays, `M` samples).
+/// Depth, colour and density are read at the interval midpoints (see the module docs).
 ///
-/// - `sdf`: `[K, M]` SDF values.
-/// - `colours`: `[K, M, 3]` colours.
-/// - `densities`: `[K, M]` scene densities.
+/// - `sdf`: `[K, M]` SDF values at the samples.
+/// - `colours`: `[K, M, 3]` colours at the samples.
+/// - `densities`: `[K, M]` scene densities at the samples.
 /// - `beta`: `[1]` sharpness ([`crate::neus::Sharpness::beta`]).
 pub fn composite<B: Backend>(
     samples: &RaySamples<B>,
@@ -93,8 +115,8 @@ pub fn composite<B: Backend>(
     let weights = weights_from_alpha(neus_alpha(sdf, beta)); // [K, M]
     Ok(Composited {
         depth: render_depth(weights.clone(), samples.interval_midpoints()),
-        colour: render_colour(weights.clone(), colours),
-        density: render_density(weights.clone(), densities),
+        colour: render_colour(weights.clone(), interval_values(colours)),
+        density: render_density(weights.clone(), interval_values(densities)),
         opacity: accumulation(weights.clone()),
         weights,
     })
@@ -158,6 +180,111 @@ mod tests {
         }
         assert!(errors[4] < errors[0] / 10.0, "{errors:?}");
         assert!(errors[4] < 5e-4, "{errors:?}");
+    }
+
+    /// Colour and density linear along the ray, `f(t) = a + b t`, render `a O + b Z` exactly:
+    /// each interval's weight meets the field at that interval's midpoint, where the depth reads
+    /// it too. The start value of each interval would be short by `b dt / 2` (about 8e-3 here).
+    #[test]
+    fn fields_linear_along_the_ray_render_their_value_at_the_rendered_depth() {
+        let (near, far, t0, m) = (0.0, 1.0, 0.437, 32);
+        let r = rays::<TestBackend>(3, near, far);
+        let s = stratified_samples(&r, &StratifiedConfig { samples_per_ray: m, jitter: true }, 21).unwrap();
+        let (a, b) = (0.2, 0.5);
+        let linear = s.t.clone() * b + a; // [K, M]
+        let colours = linear.clone().unsqueeze_dim::<3>(2).expand([3, m, 3]);
+        let out = composite(&s, planar(&s, t0), colours, linear.clone() * 2.0, beta(40.0)).unwrap();
+        let (opacity, depth) = (to_vec(out.opacity), to_vec(out.depth));
+        let (colour, density) = (to_vec(out.colour), to_vec(out.density));
+        let start = to_vec(render_density(out.weights.clone(), linear));
+        for ray in 0..3 {
+            assert!((opacity[ray] - 1.0).abs() < 1e-4, "ray {ray}: opacity {}", opacity[ray]);
+            let want = a * opacity[ray] + b * depth[ray];
+            for ch in 0..3 {
+                assert!(
+                    (colour[3 * ray + ch] - want).abs() < 1e-5,
+                    "ray {ray}: {} vs {want}",
+                    colour[3 * ray]
+                );
+            }
+            assert!(
+                (density[ray] - 2.0 * want).abs() < 2e-5,
+                "ray {ray}: {} vs {}",
+                density[ray],
+                2.0 * want
+            );
+            // The colour is the field's value at the surface up to the depth's own error.
+            let at_surface = a + b * t0;
+            assert!((colour[3 * ray] - at_surface).abs() <= b * (depth[ray] - t0).abs() + 2e-5);
+            // The interval-start reading this replaced is visibly biased towards the camera.
+            assert!(want - start[ray] > 1e-3, "ray {ray}: start values give {}", start[ray]);
+        }
+    }
+
+    /// Rays from a camera through the scene box whose SDF is the fields' initial one, the plane
+    /// of the floor (`s = u_z + 1` in normalised box coordinates, `ground_z = -1`), at NeuS's
+    /// initial sharpness: with the rays sampled past the floor ([`crate::rays::FLOOR_MARGIN`])
+    /// every ray is opaque and renders the distance to the floor. Ending at the floor, the same
+    /// rays had opacity below 0.5 and depth about half the distance.
+    ///
+    /// Depth tolerance, per ray: the weights are the exact masses of the logistic law of the
+    /// surface crossing over the intervals (NeuS's discrete opacity on a plane), read at interval
+    /// midpoints, so the error is the midpoint rule's, at most `beta_t dt_max^2 / 24` with
+    /// `beta_t = beta |ds/dt|` the law's rate per metre and `dt_max` the longest interval
+    /// (doubled for the higher-order terms); plus the `1e-5` guard's leak in front of the
+    /// surface (at most `1e-5` per interval times the distance from `near`); plus f32 rounding
+    /// (`1e-5` of the distance). About 5 mm on 11.7 m here.
+    #[test]
+    fn rays_through_the_initial_floor_surface_are_opaque_with_unbiased_depth() {
+        use crate::neus::SharpnessConfig;
+        use crate::trilinear::normalise_points_in_box;
+        use nalgebra::{Point3, Vector3};
+        use sslcounter_geometry::{Aabb, Camera, Distortion, Intrinsics, Pose};
+        let device = Default::default();
+        let aabb = Aabb::new(Point3::new(-4.0, -4.0, 0.0), Point3::new(4.0, 4.0, 2.0)).unwrap();
+        let k = Intrinsics::new(60.0, 60.0, 31.5, 23.5).unwrap();
+        let pose = Pose::look_at(Point3::new(0.0, -10.0, 6.0), Point3::origin(), Vector3::z()).unwrap();
+        let cam = Camera::new(k, Distortion::None, pose, 64, 48).unwrap();
+        let pixels: Vec<PixelSample> = (0..5)
+            .flat_map(|i| (0..5).map(move |j| PixelSample { view: 0, x: 16 + 8 * i, y: 16 + 5 * j }))
+            .collect();
+        let host = HostRays::from_cameras(std::slice::from_ref(&cam), &aabb, &pixels).unwrap();
+        // Keep the rays that meet the floor inside the box.
+        let floor: Vec<HostRay> = host
+            .rays
+            .iter()
+            .filter(|r| {
+                let t = -r.origin[2] / r.direction[2];
+                let (x, y) = (r.origin[0] + t * r.direction[0], r.origin[1] + t * r.direction[1]);
+                r.valid && r.direction[2] < 0.0 && x.abs() < 4.0 && y.abs() < 4.0
+            })
+            .copied()
+            .collect();
+        assert!(floor.len() >= 15, "{} floor rays", floor.len());
+        let batch = HostRays { rays: floor.clone() }.to_batch::<TestBackend>(&device).unwrap();
+        let m = 128;
+        let s =
+            stratified_samples(&batch, &StratifiedConfig { samples_per_ray: m, jitter: true }, 5).unwrap();
+        let kr = floor.len();
+        let u = normalise_points_in_box(s.points.clone(), &aabb).unwrap(); // [K, M, 3]
+        let sdf = u.narrow(2, 2, 1).reshape([kr, m]) + 1.0; // the initial plane, normalised units
+        let sharpness = SharpnessConfig::new().init::<TestBackend>(&device);
+        let b0 = to_vec(sharpness.beta())[0];
+        let zeros = Tensor::zeros([kr, m, 3], &device);
+        let out = composite(&s, sdf, zeros, Tensor::zeros([kr, m], &device), sharpness.beta()).unwrap();
+        let (opacity, depth, t) = (to_vec(out.opacity), to_vec(out.depth), to_vec(s.t));
+        let height = aabb.max.z - aabb.min.z;
+        for (i, r) in floor.iter().enumerate() {
+            assert!(opacity[i] > 0.95, "ray {i}: opacity {}", opacity[i]);
+            let t_floor = -r.origin[2] / r.direction[2];
+            let ts = &t[i * m..(i + 1) * m];
+            let dt_max = ts.windows(2).map(|w| w[1] - w[0]).fold(0.0, f64::max);
+            let beta_t = b0 * 2.0 * r.direction[2].abs() / height;
+            let tol =
+                2.0 * beta_t * dt_max * dt_max / 24.0 + 1e-5 * m as f64 * (t_floor - r.near) + 1e-5 * t_floor;
+            let err = (depth[i] - t_floor).abs();
+            assert!(err < tol, "ray {i}: depth {} vs floor at {t_floor}: error {err} >= {tol}", depth[i]);
+        }
     }
 
     #[test]

@@ -4,6 +4,12 @@
 //! ([`HostRays::to_batch`]). A ray that misses the box (or only grazes it) stays in the batch,
 //! masked: its `valid` entry is `false` and its near and far are both `0`, so every later stage
 //! sees finite numbers and the loss can drop it with [`RayBatch::valid_weights`].
+//!
+//! **Past the floor.** A ray that leaves the box through its floor `z = min.z` is sampled
+//! [`FLOOR_MARGIN`] box heights beyond it ([`extend_through_floor`]): the floor is the SDF's
+//! initial zero level, and a ray that ended there could never become opaque. Samples below the
+//! floor lie outside the box; the trilinear lookup of the volume clamps them to the floor layer
+//! ([`crate::trilinear()`]), so every lookup stays defined.
 
 use burn::tensor::{backend::Backend, Bool, Int, Tensor, TensorData};
 use nalgebra::Point2;
@@ -24,7 +30,9 @@ pub struct HostRay {
     pub direction: [f64; 3],
     /// Distance along the ray where it enters the scene box (`>= 0`).
     pub near: f64,
-    /// Distance along the ray where it leaves the scene box (`> near` for a valid ray).
+    /// Distance along the ray where sampling ends (`> near` for a valid ray): where the ray
+    /// leaves the scene box, or, for a ray that leaves through the floor, where it is
+    /// [`FLOOR_MARGIN`] box heights below the floor ([`HostRays::from_cameras`]).
     pub far: f64,
     /// Whether the ray crosses the box over a non-empty interval.
     pub valid: bool,
@@ -67,6 +75,47 @@ impl HostRay {
     }
 }
 
+/// How far below the scene box's floor a ray that leaves the box through the floor is sampled,
+/// as a fraction of the box height (the default of [`HostRays::from_cameras`]).
+///
+/// Why 0.25: the fields' SDF starts as the plane of the floor (`ground_z = -1` in normalised box
+/// coordinates, where one unit is half the box height), so the last samples of such a ray lie
+/// `2 FLOOR_MARGIN = 0.5` normalised units below the initial zero level. A ray that ended at the
+/// floor had `s >= 0` at every sample and a NeuS opacity `1 - Phi(s_last) / Phi(s_first)` of at
+/// most 0.5; with the margin, `Phi(-0.5) = sigmoid(-0.5 beta)` is `4.5e-5` at NeuS's initial
+/// sharpness (`beta = e^3 ~ 20`) and still `7e-3` at `beta = 10`, so the ray can be opaque and
+/// its depth is the distance to the surface. It costs a fifth of the samples of a vertical ray.
+pub const FLOOR_MARGIN: f64 = 0.25;
+
+/// The far bound of the ray `origin + t direction` that leaves `aabb` at `far`
+/// ([`Aabb::intersect`]), moved to where the ray reaches `z = min.z - margin (max.z - min.z)`
+/// when it leaves through the floor (it points down and its exit point lies on `z = min.z`);
+/// every other ray, and any `margin <= 0`, keeps `far`. Distances are in the units of
+/// `direction` (metres for a unit direction).
+pub fn extend_through_floor(
+    origin: [f64; 3],
+    direction: [f64; 3],
+    far: f64,
+    aabb: &Aabb,
+    margin: f64,
+) -> f64 {
+    let dz = direction[2];
+    if !(dz < 0.0 && margin > 0.0 && far.is_finite()) {
+        return far;
+    }
+    let t_floor = (aabb.min.z - origin[2]) / dz;
+    if !((far - t_floor).abs() <= 1e-9 * far.abs().max(1.0)) {
+        return far;
+    }
+    let below = aabb.min.z - margin * (aabb.max.z - aabb.min.z);
+    let t_below = (below - origin[2]) / dz;
+    if t_below.is_finite() && t_below > far {
+        t_below
+    } else {
+        far
+    }
+}
+
 /// The rays of a step on the host, in the order they will have on the device.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct HostRays {
@@ -76,8 +125,27 @@ pub struct HostRays {
 
 impl HostRays {
     /// Rays through the centres of `pixels` (view indices into `cameras`), back-projected with
-    /// [`Camera::pixel_to_ray`] and clipped to `aabb` with [`Aabb::intersect`].
+    /// [`Camera::pixel_to_ray`] and clipped to `aabb` with [`Aabb::intersect`]; rays that leave
+    /// through the floor are sampled [`FLOOR_MARGIN`] box heights past it
+    /// ([`extend_through_floor`]).
     pub fn from_cameras(cameras: &[Camera], aabb: &Aabb, pixels: &[PixelSample]) -> Result<Self> {
+        Self::from_cameras_with_floor_margin(cameras, aabb, pixels, FLOOR_MARGIN)
+    }
+
+    /// [`HostRays::from_cameras`] with an explicit floor margin (a fraction of the box height,
+    /// finite and `>= 0`; 0 ends the rays at the floor).
+    pub fn from_cameras_with_floor_margin(
+        cameras: &[Camera],
+        aabb: &Aabb,
+        pixels: &[PixelSample],
+        floor_margin: f64,
+    ) -> Result<Self> {
+        if !(floor_margin.is_finite() && floor_margin >= 0.0) {
+            return Err(RenderError::Invalid {
+                name: "floor margin",
+                detail: format!("{floor_margin} is not a finite fraction >= 0 of the box height"),
+            });
+        }
         let rays = pixels
             .iter()
             .map(|p| {
@@ -86,12 +154,12 @@ impl HostRays {
                     detail: format!("view {} of {} cameras", p.view, cameras.len()),
                 })?;
                 let ray = camera.pixel_to_ray(Point2::new(f64::from(p.x), f64::from(p.y)));
-                HostRay::new(
-                    *p,
-                    [ray.origin.x, ray.origin.y, ray.origin.z],
-                    [ray.direction.x, ray.direction.y, ray.direction.z],
-                    aabb.intersect(&ray),
-                )
+                let origin = [ray.origin.x, ray.origin.y, ray.origin.z];
+                let direction = [ray.direction.x, ray.direction.y, ray.direction.z];
+                let hit = aabb.intersect(&ray).map(|(near, far)| {
+                    (near, extend_through_floor(origin, direction, far, aabb, floor_margin))
+                });
+                HostRay::new(*p, origin, direction, hit)
             })
             .collect::<Result<Vec<_>>>()?;
         Ok(Self { rays })
@@ -311,6 +379,51 @@ mod tests {
         assert!(!rays.rays[1].valid);
         let bad = [PixelSample { view: 1, x: 0, y: 0 }];
         assert!(HostRays::from_cameras(&cams, &aabb, &bad).is_err());
+    }
+
+    #[test]
+    fn rays_leaving_through_the_floor_are_sampled_past_it() {
+        use nalgebra::{Point3, Vector3};
+        use sslcounter_geometry::{Distortion, Intrinsics, Pose};
+        let aabb = Aabb::new(Point3::new(-4.0, -4.0, 0.0), Point3::new(4.0, 4.0, 2.0)).unwrap();
+        // Straight down from 5 m through the box: it enters at z = 2 and would end at z = 0.
+        let ray = sslcounter_geometry::Ray { origin: Point3::new(0.5, 0.0, 5.0), direction: -Vector3::z() };
+        let (near, far) = aabb.intersect(&ray).unwrap();
+        assert!((near - 3.0).abs() < 1e-12 && (far - 5.0).abs() < 1e-12);
+        let down = [0.0, 0.0, -1.0];
+        let extended = extend_through_floor([0.5, 0.0, 5.0], down, far, &aabb, FLOOR_MARGIN);
+        assert!((extended - (5.0 + FLOOR_MARGIN * 2.0)).abs() < 1e-12, "{extended}");
+        assert_eq!(extend_through_floor([0.5, 0.0, 5.0], down, far, &aabb, 0.0), far);
+        // A ray that leaves through a side wall keeps its exit distance.
+        let side = [1.0, 0.0, -0.1];
+        let n = (1.0f64 + 0.01).sqrt();
+        let side = side.map(|v| v / n);
+        let ray = sslcounter_geometry::Ray {
+            origin: Point3::new(0.0, 0.0, 1.0),
+            direction: Vector3::new(side[0], side[1], side[2]),
+        };
+        let (_, far) = aabb.intersect(&ray).unwrap();
+        assert_eq!(extend_through_floor([0.0, 0.0, 1.0], side, far, &aabb, FLOOR_MARGIN), far);
+
+        // Through a camera: the centre ray meets the floor near the origin and is sampled to
+        // z = -0.5.
+        let k = Intrinsics::new(60.0, 60.0, 31.5, 23.5).unwrap();
+        let pose = Pose::look_at(Point3::new(0.0, -10.0, 6.0), Point3::origin(), Vector3::z()).unwrap();
+        let cam = Camera::new(k, Distortion::None, pose, 64, 48).unwrap();
+        let pixels = [PixelSample { view: 0, x: 31, y: 23 }];
+        let rays = HostRays::from_cameras(std::slice::from_ref(&cam), &aabb, &pixels).unwrap();
+        let r = rays.rays[0];
+        assert!(r.valid);
+        let z_end = r.origin[2] + r.far * r.direction[2];
+        assert!((z_end + FLOOR_MARGIN * 2.0).abs() < 1e-9, "the ray ends at z = {z_end}");
+        let z_near = r.origin[2] + r.near * r.direction[2];
+        assert!((z_near - 2.0).abs() < 1e-9, "it enters through the top, z = {z_near}");
+        let at_floor =
+            HostRays::from_cameras_with_floor_margin(std::slice::from_ref(&cam), &aabb, &pixels, 0.0)
+                .unwrap()
+                .rays[0];
+        assert!((at_floor.origin[2] + at_floor.far * at_floor.direction[2]).abs() < 1e-9);
+        assert!(HostRays::from_cameras_with_floor_margin(&[cam], &aabb, &pixels, f64::NAN).is_err());
     }
 
     #[test]

@@ -156,8 +156,9 @@ pub fn sample_rays<B: Backend>(
         prior.push(if usable { value } else { 0.0 });
         prior_mask.push(if usable { 1.0f32 } else { 0.0 });
         valid.push(if ray.valid { 1.0f32 } else { 0.0 });
-        let cy = (p.y as usize / spec.map_stride).min(mh - 1);
-        let cx = (p.x as usize / spec.map_stride).min(mw - 1);
+        // The map cell whose centre (pixel `stride * j`, the encoder's convention) is nearest.
+        let nearest = |u: usize, n: usize| ((u + spec.map_stride / 2) / spec.map_stride).min(n - 1);
+        let (cy, cx) = (nearest(p.y as usize, mh), nearest(p.x as usize, mw));
         cells.push((p.view * mh * mw + cy * mw + cx) as i64);
     }
     let rays = host.to_batch::<B>(device).map_err(render)?;

@@ -66,7 +66,9 @@ pub fn fuse_density_maps(
                 continue;
             }
             let (cy, cx) = ((i / mw) as f64, (i % mw) as f64);
-            let pixel = Point2::new((cx + 0.5) * sx - 0.5, (cy + 0.5) * sy - 0.5);
+            // Cell j is centred on pixel `stride * j` (the encoder's and the ground truth's
+            // convention); `sx`, `sy` are the stride when the image is a multiple of it.
+            let pixel = Point2::new(cx * sx, cy * sy);
             let ray = camera.pixel_to_ray(pixel);
             if ray.direction.z.abs() < 1e-9 {
                 continue;

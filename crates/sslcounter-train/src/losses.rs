@@ -12,6 +12,20 @@
 use burn::tensor::backend::Backend;
 use burn::tensor::Tensor;
 
+/// The opacity below which [`expected_depth`] stops dividing (a ray this transparent has no
+/// meaningful surface; its normalised depth then shrinks towards 0 instead of amplifying noise).
+pub const DEPTH_OPACITY_FLOOR: f64 = 1e-3;
+
+/// The expected depth of the surface a ray meets, `Z_r / max(O_r, DEPTH_OPACITY_FLOOR)`, from
+/// the composited depth `Z_r = sum_i w_i t_i` and opacity `O_r = sum_i w_i` (both `[K]`, see
+/// `sslcounter_render::Composited`). `Z_r` alone is the expectation with the missing mass
+/// `1 - O_r` put at depth 0, so it scales with each ray's opacity; divided by `O_r` it is the
+/// mean depth given that the ray stops, which is what a depth prior (and `1 / Z` for a
+/// disparity prior) describes. Returns `[K]`.
+pub fn expected_depth<B: Backend>(depth: Tensor<B, 1>, opacity: Tensor<B, 1>) -> Tensor<B, 1> {
+    depth / opacity.clamp_min(DEPTH_OPACITY_FLOOR)
+}
+
 /// Mean squared error over all elements: `mean((a - b)^2)`. Shapes must match.
 pub fn mse<B: Backend, const D: usize>(prediction: Tensor<B, D>, target: Tensor<B, D>) -> Tensor<B, 1> {
     (prediction - target).powi_scalar(2).mean()
@@ -109,6 +123,17 @@ mod tests {
         assert!((scalar(masked_mse(a.clone(), b.clone(), t(&[1.0, 1.0, 0.0]))) - 2.0).abs() < 1e-6);
         assert_eq!(scalar(masked_mse(a.clone(), b.clone(), t(&[0.0, 0.0, 0.0]))), 0.0);
         assert!((scalar(mse(a, b)) - 13.0 / 3.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn expected_depth_undoes_the_opacity_of_each_ray() {
+        // Three rays stopping at 2, 5 and 8 m with opacities 0.35, 0.9 and 1: composited depths
+        // 0.7, 4.5 and 8; a transparent ray keeps a finite value.
+        let z = expected_depth(t(&[0.7, 4.5, 8.0, 0.0]), t(&[0.35, 0.9, 1.0, 0.0]));
+        let z: Vec<f32> = z.into_data().convert::<f32>().to_vec().unwrap();
+        for (got, want) in z.iter().zip([2.0, 5.0, 8.0, 0.0]) {
+            assert!((got - want).abs() < 1e-5, "{z:?}");
+        }
     }
 
     #[test]

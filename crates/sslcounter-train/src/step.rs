@@ -10,7 +10,7 @@ use sslcounter_render::{composite, trilinear, trilinear::normalise_points_in_box
 use crate::batch::{frame_inputs, frame_targets, sample_rays, RaySpec};
 use crate::config::{DepthLoss, TrainConfig};
 use crate::error::TrainError;
-use crate::losses::{masked_mse, mse, ssi_mse};
+use crate::losses::{expected_depth, masked_mse, mse, ssi_mse};
 
 /// Every loss term [`frame_losses`] can compute, in the order it computes them (the order the
 /// metrics log lists them in).
@@ -111,10 +111,14 @@ pub fn frame_losses<B: Backend>(
     let density = fields.density.reshape([k, m]);
     if let Some(t) = &targets {
         if w.point_density > 0.0 {
+            // Only samples inside the box: the rays that leave through the floor are sampled past
+            // it (sslcounter_render::rays::FLOOR_MARGIN), where the ground-truth volume has no
+            // value of its own (the lookup would repeat the floor layer).
+            let inside = points.clone().abs().max_dim(1).lower_equal_elem(1.0 + 1e-6).float().reshape([k, m]);
             let gt = trilinear(t.volume.clone(), points.unsqueeze_dim::<3>(0), TrilinearMethod::Gather)
                 .map_err(TrainError::render)?
                 .reshape([k, m]);
-            let mask = rays.valid.clone().unsqueeze_dim::<2>(1).expand([k, m]);
+            let mask = rays.valid.clone().unsqueeze_dim::<2>(1).expand([k, m]) * inside;
             terms.push(("point_density", masked_mse(density.clone(), gt, mask) * w.point_density));
         }
     }
@@ -139,7 +143,13 @@ pub fn frame_losses<B: Backend>(
                     "not resolved against the dataset's prior kind (TrainConfig::resolved_for)",
                 )
             })?;
-            let depth_term = per_view_depth_loss(depth_loss, comp.depth.clone(), &rays, config.rays_per_view);
+            let depth_term = per_view_depth_loss(
+                depth_loss,
+                expected_depth(comp.depth.clone(), comp.opacity.clone()),
+                rays.prior.clone(),
+                rays.prior_mask.clone(),
+                config.rays_per_view,
+            );
             terms.push(("ssl_depth", depth_term * w.ssl_depth));
         }
         if w.ssl_density > 0.0 {
@@ -157,10 +167,16 @@ pub fn frame_losses<B: Backend>(
 }
 
 /// Depth term, per view (the prior's unknown scale and shift differ between images).
+///
+/// `depth` `[K]` is each ray's expected depth given that it stops ([`expected_depth`]: the
+/// composited depth divided by the opacity), so that neither the disparity `1 / Z` nor the
+/// depth carries a per-ray opacity factor; `prior` and `prior_mask` are `[K]`, `per_view` rays
+/// per view in view order.
 fn per_view_depth_loss<B: Backend>(
     kind: DepthLoss,
     depth: Tensor<B, 1>,
-    rays: &crate::batch::RayTargets<B>,
+    prior: Tensor<B, 1>,
+    prior_mask: Tensor<B, 1>,
     per_view: usize,
 ) -> Tensor<B, 1> {
     let k = depth.dims()[0];
@@ -168,8 +184,8 @@ fn per_view_depth_loss<B: Backend>(
     let mut total: Option<Tensor<B, 1>> = None;
     for v in 0..views {
         let d = depth.clone().narrow(0, v * per_view, per_view);
-        let y = rays.prior.clone().narrow(0, v * per_view, per_view);
-        let m = rays.prior_mask.clone().narrow(0, v * per_view, per_view);
+        let y = prior.clone().narrow(0, v * per_view, per_view);
+        let m = prior_mask.clone().narrow(0, v * per_view, per_view);
         let term = match kind {
             DepthLoss::SsiDisparity => ssi_mse(d.clamp_min(1e-3).recip(), y, m),
             DepthLoss::SsiDepth => ssi_mse(d, y, m),
@@ -211,4 +227,44 @@ fn density_consistency<B: Backend>(
         });
     }
     total.map(|t| t / views.max(1) as f64).unwrap_or_else(|| rendered.sum() * 0.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::backend::NdArray;
+    use burn::tensor::TensorData;
+
+    type B = NdArray<f32>;
+
+    fn t(values: &[f32]) -> Tensor<B, 1> {
+        Tensor::from_data(TensorData::new(values.to_vec(), [values.len()]), &Default::default())
+    }
+
+    fn scalar(x: Tensor<B, 1>) -> f32 {
+        x.into_data().convert::<f32>().to_vec::<f32>().unwrap()[0]
+    }
+
+    /// One view whose rays stop at known depths with different opacities, against an exact
+    /// affine disparity prior: the disparity term vanishes once the depth is normalised by the
+    /// opacity, and does not when `1 / Z` is taken of the composited depth itself.
+    #[test]
+    fn the_disparity_term_sees_the_depth_not_the_opacity() {
+        let surface = [2.0f32, 3.0, 4.0, 6.0, 9.0];
+        let opacity = [0.35f32, 0.9, 0.5, 1.0, 0.7];
+        let composited: Vec<f32> = surface.iter().zip(&opacity).map(|(z, o)| z * o).collect();
+        let prior: Vec<f32> = surface.iter().map(|z| 3.0 / z + 0.2).collect();
+        let mask = t(&[1.0; 5]);
+        let normalised = expected_depth(t(&composited), t(&opacity));
+        for kind in [DepthLoss::SsiDisparity, DepthLoss::SsiDepth] {
+            let y = match kind {
+                DepthLoss::SsiDisparity => t(&prior),
+                _ => t(&surface) * 0.5 + 1.0,
+            };
+            let fixed = scalar(per_view_depth_loss(kind, normalised.clone(), y.clone(), mask.clone(), 5));
+            assert!(fixed < 1e-8, "{kind:?}: {fixed}");
+            let raw = scalar(per_view_depth_loss(kind, t(&composited), y, mask.clone(), 5));
+            assert!(raw > 1e-3, "{kind:?}: the composited depth alone gives {raw}");
+        }
+    }
 }
