@@ -148,6 +148,17 @@ pub enum DataError {
         /// The scene name.
         scene: String,
     },
+    /// A path read from a manifest or prior set leads outside the directory it must stay in
+    /// (absolute, climbing out with `..`, or through a symbolic link that points elsewhere).
+    #[error("{}: {field}: {detail}", path.display())]
+    PathOutside {
+        /// The manifest (or prior set manifest) that holds the path.
+        path: PathBuf,
+        /// The field holding it, e.g. `frames[0].views[1].image`.
+        field: String,
+        /// The path as written, why it is refused, and the directory it must stay inside.
+        detail: String,
+    },
     /// A geometry value (camera, pose, box) read from a file was invalid.
     #[error("{}: {field}: {source}", path.display())]
     Geometry {

@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 use sslcounter_geometry::{Aabb, Camera, Distortion, Intrinsics, Pose};
 
 use crate::array::{InstanceMask, Map2, RgbImage};
+use crate::counts::CountStats;
 use crate::density::DensitySpec;
 use crate::error::DataError;
 use crate::npy;
@@ -193,8 +194,35 @@ pub struct Manifest {
     /// [`crate::prior`]) whose files replace the views' `depth_prior`; its own kind applies.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub prior_set: Option<String>,
+    /// How scene and view counts are distributed per split: recomputed from the frames when a
+    /// manifest is written ([`DatasetWriter::finish`]), informational on read.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub count_stats: Option<CountStats>,
     /// Frames.
     pub frames: Vec<FrameRecord>,
+}
+
+impl Manifest {
+    /// The count distributions of the manifest's splits, from its frame records.
+    pub fn compute_count_stats(&self) -> CountStats {
+        let split_of: BTreeMap<&str, Split> = [
+            (&self.splits.train, Split::Train),
+            (&self.splits.val, Split::Val),
+            (&self.splits.test, Split::Test),
+        ]
+        .into_iter()
+        .flat_map(|(ids, split)| ids.iter().map(move |id| (id.as_str(), split)))
+        .collect();
+        let frames: Vec<(Split, usize, Vec<usize>)> = self
+            .frames
+            .iter()
+            .filter_map(|f| {
+                let split = *split_of.get(f.id.as_str())?;
+                Some((split, f.scene_count, f.views.iter().map(|v| v.count).collect()))
+            })
+            .collect();
+        CountStats::from_frames(frames.iter().map(|(s, c, v)| (*s, *c, v.as_slice())))
+    }
 }
 
 /// Whether any sampled point of the scene box (a 9 x 9 grid on its bottom and top faces, a
@@ -215,11 +243,18 @@ pub fn camera_sees_box(camera: &Camera, scene_box: &Aabb) -> bool {
     points.iter().any(|p| camera.project(p).is_ok())
 }
 
-/// Makes a string safe as one path component.
+/// Makes a string safe as one path component: characters other than ASCII letters, digits,
+/// `-`, `_` and `.` become `_`, and so do the whole of `""`, `.` and `..` (which would name
+/// the directory itself or its parent).
 pub(crate) fn safe_component(s: &str) -> String {
-    s.chars()
+    let out: String = s
+        .chars()
         .map(|c| if c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.') { c } else { '_' })
-        .collect()
+        .collect();
+    match out.as_str() {
+        "" | "." | ".." => "_".repeat(out.len().max(1)),
+        _ => out,
+    }
 }
 
 fn write_png_rgb(path: &Path, img: &RgbImage) -> Result<(), DataError> {
@@ -276,6 +311,7 @@ impl DatasetWriter {
                 splits: SplitsRecord::default(),
                 depth_prior_kind: DepthPriorKind::default(),
                 prior_set: None,
+                count_stats: None,
                 frames: Vec::new(),
             },
             scene_index: BTreeMap::new(),
@@ -421,8 +457,9 @@ impl DatasetWriter {
         Ok(())
     }
 
-    /// Writes the manifest and returns its path.
-    pub fn finish(self) -> Result<PathBuf, DataError> {
+    /// Writes the manifest (with its splits' count statistics) and returns its path.
+    pub fn finish(mut self) -> Result<PathBuf, DataError> {
+        self.manifest.count_stats = Some(self.manifest.compute_count_stats());
         let path = self.dir.join(MANIFEST);
         let text = serde_json::to_string_pretty(&self.manifest)
             .map_err(|e| DataError::Json { path: path.clone(), source: e })?;
@@ -493,6 +530,28 @@ enum PriorSource {
     Set(PriorSet),
     /// Nowhere: views load without priors.
     Skip,
+}
+
+/// Every file a frame record names, with its manifest field (`frames[i].views[j].image`, ...).
+fn frame_paths(f: &FrameRecord, fi: usize) -> Vec<(String, &str)> {
+    let field = format!("frames[{fi}]");
+    let mut out = vec![
+        (format!("{field}.ground_density"), f.ground_density.as_str()),
+        (format!("{field}.volume_density"), f.volume_density.as_str()),
+    ];
+    for (vi, v) in f.views.iter().enumerate() {
+        let vf = format!("{field}.views[{vi}]");
+        out.push((format!("{vf}.image"), v.image.as_str()));
+        out.push((format!("{vf}.density"), v.density.as_str()));
+        for (name, p) in
+            [("depth_prior", &v.depth_prior), ("depth", &v.depth), ("instance_mask", &v.instance_mask)]
+        {
+            if let Some(p) = p {
+                out.push((format!("{vf}.{name}"), p.as_str()));
+            }
+        }
+    }
+    out
 }
 
 fn parse_manifest(path: &Path) -> Result<Manifest, DataError> {
@@ -611,6 +670,9 @@ impl DatasetReader {
                     ));
                 }
             }
+            for (name, rel) in frame_paths(f, fi) {
+                check_relative(rel, dir, mp, &name)?;
+            }
             if index.insert(f.id.clone(), fi).is_some() {
                 return Err(DataError::invalid(
                     mp,
@@ -657,7 +719,8 @@ impl DatasetReader {
     /// Takes the views' priors from the manifest's `prior_set` when it names one.
     fn with_active_priors(mut self) -> Result<Self, DataError> {
         if let Some(rel) = &self.manifest.prior_set {
-            let set = PriorSet::open(&self.dir.join(rel)).map_err(|e| {
+            let set_dir = resolve_inside(rel, &self.dir, &self.manifest_path, "prior_set")?;
+            let set = PriorSet::open(&set_dir).map_err(|e| {
                 DataError::invalid(
                     &self.manifest_path,
                     "prior_set",
@@ -693,6 +756,12 @@ impl DatasetReader {
     /// The dataset directory.
     pub fn dir(&self) -> &Path {
         &self.dir
+    }
+
+    /// The file a manifest field names, resolved inside the dataset directory
+    /// ([`resolve_inside`]).
+    fn resolve(&self, relative: &str, field: &str) -> Result<PathBuf, DataError> {
+        resolve_inside(relative, &self.dir, &self.manifest_path, field)
     }
 
     /// Reads every frame into memory, validating everything (see the crate docs).
@@ -763,16 +832,19 @@ impl DatasetReader {
                 .ok_or_else(|| DataError::invalid(mp, format!("{vf}.camera"), "unknown camera"))?
                 .clone();
             let (w, h) = (camera.width, camera.height);
-            let image = read_rgb(&self.dir.join(&v.image), &format!("{vf}.image"), Some((w, h)))?;
+            let image_field = format!("{vf}.image");
+            let image = read_rgb(&self.resolve(&v.image, &image_field)?, &image_field, Some((w, h)))?;
+            let density_field = format!("{vf}.density");
             let density = npy::read_map2(
-                &self.dir.join(&v.density),
-                &format!("{vf}.density"),
+                &self.resolve(&v.density, &density_field)?,
+                &density_field,
                 Some(spec.image_map_shape(w, h)),
             )?;
             let hw = [h as usize, w as usize];
             let depth_prior = match (&self.priors, &v.depth_prior) {
                 (PriorSource::Inline, Some(p)) => {
-                    Some(read_prior(&self.dir.join(p), &format!("{vf}.depth_prior"), hw)?)
+                    let field = format!("{vf}.depth_prior");
+                    Some(read_prior(&self.resolve(p, &field)?, &field, hw)?)
                 }
                 (PriorSource::Set(set), _) => {
                     Some(set.read(&f.id, vi, &v.camera, (w, h), &format!("{vf} prior (prior set)"))?)
@@ -780,11 +852,17 @@ impl DatasetReader {
                 _ => None,
             };
             let depth = match &v.depth {
-                Some(p) => Some(npy::read_map2(&self.dir.join(p), &format!("{vf}.depth"), Some(hw))?),
+                Some(p) => {
+                    let field = format!("{vf}.depth");
+                    Some(npy::read_map2(&self.resolve(p, &field)?, &field, Some(hw))?)
+                }
                 None => None,
             };
             let instance_mask = match &v.instance_mask {
-                Some(p) => Some(read_mask(&self.dir.join(p), &format!("{vf}.instance_mask"), (w, h))?),
+                Some(p) => {
+                    let field = format!("{vf}.instance_mask");
+                    Some(read_mask(&self.resolve(p, &field)?, &field, (w, h))?)
+                }
                 None => None,
             };
             let mut heads = Vec::with_capacity(v.heads.len());
@@ -821,14 +899,16 @@ impl DatasetReader {
             views.push(View { camera_id: v.camera.clone(), camera, image, depth_prior });
             view_labels.push(ViewLabels { heads, count: v.count, density, depth, instance_mask });
         }
+        let ground_field = format!("{field}.ground_density");
         let ground_density = npy::read_map2(
-            &self.dir.join(&f.ground_density),
-            &format!("{field}.ground_density"),
+            &self.resolve(&f.ground_density, &ground_field)?,
+            &ground_field,
             Some(spec.ground_map_shape(scene_box)),
         )?;
+        let volume_field = format!("{field}.volume_density");
         let volume_density = npy::read_volume3(
-            &self.dir.join(&f.volume_density),
-            &format!("{field}.volume_density"),
+            &self.resolve(&f.volume_density, &volume_field)?,
+            &volume_field,
             spec.volume_shape(),
         )?;
         let frame = Frame {
@@ -861,7 +941,7 @@ pub fn read_dataset(dir: &Path) -> Result<Dataset, DataError> {
 pub fn activate_prior_set(dir: &Path, relative: &str) -> Result<PathBuf, DataError> {
     let path = dir.join(MANIFEST);
     let mut manifest = parse_manifest(&path)?;
-    PriorSet::open(&dir.join(relative))?;
+    PriorSet::open(&resolve_inside(relative, dir, &path, "prior_set")?)?;
     manifest.prior_set = Some(relative.replace('\\', "/"));
     manifest.format_version = FORMAT_VERSION;
     let text = serde_json::to_string_pretty(&manifest)
@@ -870,6 +950,59 @@ pub fn activate_prior_set(dir: &Path, relative: &str) -> Result<PathBuf, DataErr
     std::fs::write(&tmp, text).map_err(|e| DataError::io(&tmp, e))?;
     std::fs::rename(&tmp, &path).map_err(|e| DataError::io(&path, e))?;
     Ok(path)
+}
+
+/// The [`DataError::PathOutside`] of `relative` (field `field` of `source`) and `reason`.
+fn outside(relative: &str, reason: &str, root: &Path, source: &Path, field: &str) -> DataError {
+    DataError::PathOutside {
+        path: source.to_path_buf(),
+        field: field.to_string(),
+        detail: format!("`{relative}` {reason}; every path in a dataset must stay inside {}", root.display()),
+    }
+}
+
+/// Checks, without touching the disk, that `relative` (field `field` of the file `source`) names
+/// something inside the directory it is relative to: not empty, not absolute (no root, no drive
+/// prefix), and never climbing above that directory with `..`.
+pub fn check_relative(relative: &str, root: &Path, source: &Path, field: &str) -> Result<(), DataError> {
+    use std::path::Component;
+    let refuse = |reason: &str| outside(relative, reason, root, source, field);
+    if relative.is_empty() {
+        return Err(refuse("is empty"));
+    }
+    let mut depth = 0usize;
+    for component in Path::new(relative).components() {
+        match component {
+            Component::Prefix(_) | Component::RootDir => {
+                return Err(refuse("is absolute; write it relative to the dataset directory"))
+            }
+            Component::CurDir => {}
+            Component::ParentDir => {
+                depth = depth.checked_sub(1).ok_or_else(|| refuse("climbs out of the directory with `..`"))?
+            }
+            Component::Normal(_) => depth += 1,
+        }
+    }
+    Ok(())
+}
+
+/// Resolves `relative` (field `field` of the file `source`) inside the directory `root`: the
+/// checks of [`check_relative`], then, when the path exists, the real path (symbolic links
+/// followed, [`std::fs::canonicalize`]) must lie inside `root`'s real path. Returns
+/// `root/relative`; a path that does not exist is returned as it is, for the reader to report
+/// as missing.
+pub fn resolve_inside(relative: &str, root: &Path, source: &Path, field: &str) -> Result<PathBuf, DataError> {
+    check_relative(relative, root, source, field)?;
+    let joined = root.join(relative);
+    let Ok(real) = std::fs::canonicalize(&joined) else { return Ok(joined) };
+    let real_root = std::fs::canonicalize(root).map_err(|e| DataError::io(root, e))?;
+    if real.starts_with(&real_root) {
+        Ok(joined)
+    } else {
+        let reason =
+            format!("resolves (through a symbolic link) to {}, outside the directory", real.display());
+        Err(outside(relative, &reason, root, source, field))
+    }
 }
 
 /// Decodes an image file (format guessed from its content), mapping decoder failures (corrupt
@@ -1178,6 +1311,116 @@ mod tests {
         let err = DatasetReader::open(dir.path()).unwrap_err().to_string();
         assert!(err.contains("prior_set") && err.contains("priors/geometric"), "{err}");
         assert_eq!(DatasetReader::open_without_priors(dir.path()).unwrap().len(), d.samples.len());
+    }
+
+    #[test]
+    fn paths_that_leave_the_dataset_directory_are_refused() {
+        let (dir, _) = written();
+        let outside = tempfile::tempdir().unwrap();
+        let secret = outside.path().join("secret.png");
+        let image = first_view_file(dir.path(), "image");
+        let rel = image.strip_prefix(dir.path()).unwrap().to_string_lossy().to_string();
+        std::fs::copy(&image, &secret).unwrap();
+        for (bad, reason) in [
+            ("../../../../etc/passwd".to_string(), "climbs out of the directory"),
+            (secret.to_string_lossy().to_string(), "is absolute"),
+            ("frames/../..".to_string(), "climbs out"),
+            (String::new(), "is empty"),
+        ] {
+            edit_manifest(dir.path(), |v| v["frames"][0]["views"][0]["image"] = bad.clone().into());
+            let err = DatasetReader::open(dir.path()).unwrap_err();
+            assert!(matches!(err, DataError::PathOutside { .. }), "{err}");
+            let msg = err.to_string();
+            for needle in ["manifest.json", "frames[0].views[0].image", reason, &bad] {
+                assert!(msg.contains(needle), "{msg} lacks {needle}");
+            }
+        }
+        // `..` that stays inside is a relative path like any other.
+        edit_manifest(dir.path(), |v| {
+            v["frames"][0]["views"][0]["image"] = format!("frames/../{rel}").into()
+        });
+        read_dataset(dir.path()).unwrap();
+        // The prior set is held to the same rule.
+        edit_manifest(dir.path(), |v| {
+            v["frames"][0]["views"][0]["image"] = rel.clone().into();
+            v["prior_set"] = "../priors".into();
+        });
+        let err = DatasetReader::open(dir.path()).unwrap_err().to_string();
+        assert!(err.contains("prior_set") && err.contains("climbs out"), "{err}");
+        let err = activate_prior_set(dir.path(), "/tmp").unwrap_err().to_string();
+        assert!(err.contains("prior_set") && err.contains("is absolute"), "{err}");
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn symbolic_links_are_followed_and_must_stay_inside() {
+        let (dir, _) = written();
+        let outside = tempfile::tempdir().unwrap();
+        let image = first_view_file(dir.path(), "image");
+        let secret = outside.path().join("secret.png");
+        std::fs::copy(&image, &secret).unwrap();
+        // A link to another file of the dataset is fine.
+        let other = dir.path().join("same.png");
+        std::fs::copy(&image, &other).unwrap();
+        std::fs::remove_file(&image).unwrap();
+        std::os::unix::fs::symlink(&other, &image).unwrap();
+        read_dataset(dir.path()).unwrap();
+        // A link out of it is refused, naming the field and where it leads.
+        std::fs::remove_file(&image).unwrap();
+        std::os::unix::fs::symlink(&secret, &image).unwrap();
+        let err = read_dataset(dir.path()).unwrap_err();
+        assert!(matches!(err, DataError::PathOutside { .. }), "{err}");
+        let msg = err.to_string();
+        assert!(msg.contains("frames[0].views[0].image") && msg.contains("symbolic link"), "{msg}");
+        assert!(
+            msg.contains(&std::fs::canonicalize(&secret).unwrap().to_string_lossy().to_string()),
+            "{msg}"
+        );
+        // So is a linked directory.
+        std::fs::remove_file(&image).unwrap();
+        std::fs::copy(&secret, &image).unwrap();
+        let frames = dir.path().join("frames");
+        let moved = outside.path().join("frames");
+        std::fs::rename(&frames, &moved).unwrap();
+        std::os::unix::fs::symlink(&moved, &frames).unwrap();
+        let err = read_dataset(dir.path()).unwrap_err().to_string();
+        assert!(err.contains("frames[0].views[0].image") && err.contains("symbolic link"), "{err}");
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn prior_set_files_must_stay_inside_their_set() {
+        use crate::prior::{PriorSetManifest, PriorSetWriter};
+        let (dir, d) = written();
+        let set_dir = dir.path().join("priors/p");
+        let w = PriorSetWriter::create(&set_dir, PriorSetManifest::npy(DepthPriorKind::MetricDepth, "t"))
+            .unwrap();
+        let geo = crate::prior::with_geometric_priors(&d).unwrap();
+        for s in &geo.samples {
+            for (i, v) in s.frame().views.iter().enumerate() {
+                w.write(&s.frame().id, i, &v.camera_id, v.depth_prior.as_ref().unwrap()).unwrap();
+            }
+        }
+        let set = w.finish().unwrap();
+        let f = d.samples[0].frame();
+        let file = set.path_of(&f.id, 0, &f.views[0].camera_id);
+        let outside = tempfile::tempdir().unwrap();
+        let moved = outside.path().join("prior.npy");
+        std::fs::rename(&file, &moved).unwrap();
+        std::os::unix::fs::symlink(&moved, &file).unwrap();
+        activate_prior_set(dir.path(), "priors/p").unwrap();
+        let err = read_dataset(dir.path()).unwrap_err().to_string();
+        assert!(err.contains("prior.json") && err.contains("frames[0].views[0] prior"), "{err}");
+        assert!(err.contains("symbolic link"), "{err}");
+    }
+
+    #[test]
+    fn ids_that_name_a_directory_become_safe_components() {
+        assert_eq!(safe_component(".."), "__");
+        assert_eq!(safe_component("."), "_");
+        assert_eq!(safe_component(""), "_");
+        assert_eq!(safe_component("a/../b"), "a_.._b");
+        assert_eq!(safe_component("frame_0001.x"), "frame_0001.x");
     }
 
     #[test]

@@ -14,12 +14,14 @@
 //!   [`Labels`] (ground truth) kept apart; [`LabeledFrame`] pairs them, [`UnlabeledFrame`] holds a
 //!   frame only, so code handed unlabeled frames cannot reach labels. [`Dataset`] has train / val
 //!   / test [`Splits`] and a seeded labeled-fraction selector ([`Dataset::training_set`]).
+//! - [`counts`]: how scene and view counts are distributed over each split ([`CountStats`]).
 //! - [`density`]: normalised Gaussian density maps (image, ground plane, 3D volume).
 //! - [`format`](mod@format): [`write_dataset`] / [`read_dataset`] (and the streaming [`DatasetWriter`],
 //!   [`DatasetReader`]) for the on-disk format below; [`npy`] is a strict `.npy` reader/writer.
 //! - [`rig`]: a scene's cameras and box from a JSON file, and a [`Frame`] from one image per
 //!   camera (prediction on new images).
-//! - [`loaders`]: CityStreet, PETS2009 and CVCS in their released layouts.
+//! - [`loaders`]: CityStreet, PETS2009 and CVCS in their released layouts, and the MVDet layout
+//!   of Wildtrack and MultiviewX (also the layout for counting on your own cameras).
 //! - [`prior`]: what a depth prior means ([`DepthPriorKind`], declared per dataset), prior sets
 //!   beside a dataset ([`PriorSet`], [`PriorSetWriter`]) and the geometric prior from the
 //!   calibration alone ([`geometric_prior`], [`with_geometric_priors`]).
@@ -60,6 +62,8 @@
 //!   "source": "free text",
 //!   "depth_prior_kind": "relative_disparity" | "relative_depth" | "metric_depth",
 //!   "prior_set": "priors/<set name>",    (optional: the active prior set)
+//!   "count_stats": { "train": { "scene": { "n", "min", "mean", "max", "cv" }, "view": {...} },
+//!                    "val": {...}, "test": {...} },   (written, informational; ignored on read)
 //!   "density": { "image_stride": 4, "image_sigma_cells": 1.0, "ground_cell_m": 1.0,
 //!                "ground_sigma_cells": 1.0, "volume_cells": [20, 16, 4], "volume_sigma_cells": 1.0 },
 //!   "scenes": [{
@@ -141,9 +145,12 @@
 //! an image that cannot be decoded (corrupt or truncated) or whose size differs from its
 //! camera's, a map of the wrong shape or holding NaN / infinity, a camera that sees none of its
 //! scene box, an invalid camera (non-rotation, non-positive focal length), inconsistent counts,
-//! and split entries naming unknown frames.
+//! split entries naming unknown frames, and a path that leads outside the dataset directory
+//! (absolute, climbing out with `..`, or through a symbolic link pointing elsewhere:
+//! [`format::resolve_inside`]).
 
 pub mod array;
+pub mod counts;
 pub mod density;
 pub mod error;
 pub mod format;
@@ -157,13 +164,16 @@ pub mod sample;
 pub mod synth;
 
 pub use array::{InstanceMask, Map2, RgbImage, Volume3};
+pub use counts::{CountStats, CountSummary, SplitCounts};
 pub use density::DensitySpec;
 pub use error::DataError;
 pub use format::{
     activate_prior_set, read_dataset, write_dataset, write_synthetic, DatasetReader, DatasetWriter,
     FORMAT_VERSION,
 };
-pub use loaders::{load_benchmark, load_citystreet, load_cvcs, load_pets, LoadOptions};
+pub use loaders::{
+    load_benchmark, load_citystreet, load_cvcs, load_mvdet, load_pets, LoadOptions, MvdetDataset,
+};
 pub use prior::{
     geometric_prior, with_geometric_priors, DepthPriorKind, PriorEncoding, PriorResolution, PriorSet,
     PriorSetManifest, PriorSetWriter,

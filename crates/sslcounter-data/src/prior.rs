@@ -240,7 +240,8 @@ impl PriorSet {
 
     /// Reads one view's prior and returns it at the image size `(width, height)`: decoded,
     /// checked against the declared resolution, scaled, checked finite, and resampled when the
-    /// set's resolution is fixed. Errors name the file and `field`.
+    /// set's resolution is fixed. A file that resolves outside the set's directory (a symbolic
+    /// link pointing elsewhere) is refused. Errors name the file and `field`.
     pub fn read(
         &self,
         frame_id: &str,
@@ -249,7 +250,14 @@ impl PriorSet {
         (width, height): (u32, u32),
         field: &str,
     ) -> Result<Map2, DataError> {
-        let path = self.path_of(frame_id, view_index, camera_id);
+        // The file must stay inside the set's directory, symbolic links included.
+        let relative = prior_file(frame_id, view_index, camera_id, self.manifest.encoding);
+        let path = crate::format::resolve_inside(
+            &relative.to_string_lossy(),
+            &self.dir,
+            &self.dir.join(PRIOR_MANIFEST),
+            field,
+        )?;
         let (fw, fh) = match self.manifest.resolution {
             PriorResolution::Image => (width, height),
             PriorResolution::Fixed { width, height } => (width, height),

@@ -6,6 +6,8 @@
 //! - [`k_rt`] and [`citystreet`]: a 3x3 `K` with a 3x4 `[R|t]` (CityStreet, as its peer loaders
 //!   hard-code it), including the re-framing to this project's z-up metric world.
 //! - [`tsai`] / [`tsai_file`]: Tsai parameters in PETS2009's XML.
+//! - [`opencv_storage`]: OpenCV FileStorage files (XML or YAML, [`crate::filestorage`]) with
+//!   `camera_matrix`, `distortion_coefficients`, `rvec` and `tvec`, as in the MVDet layout.
 //!
 //! Every constructor validates (finite numbers, positive focal lengths, a proper rotation) and
 //! names the file and field on error.
@@ -170,6 +172,59 @@ fn flatten_numbers(v: &serde_json::Value) -> Option<Vec<f64>> {
         }
         _ => None,
     }
+}
+
+/// A camera from OpenCV FileStorage calibration files as the MVDet layout (Wildtrack,
+/// MultiviewX) stores them: `camera_matrix` (3x3) and `distortion_coefficients` (`k1 k2 p1 p2
+/// k3`; optional, absent means none; coefficients past the fifth must be zero) in `intrinsic`,
+/// `rvec` (Rodrigues) and `tvec` (world-to-camera, world units) in `extrinsic`. `unit` scales
+/// world units to metres (Wildtrack: centimetres, 0.01; MultiviewX: metres, 1.0). Errors name
+/// the file and the node.
+pub fn opencv_storage(
+    intrinsic: &crate::filestorage::FileStorage,
+    extrinsic: &crate::filestorage::FileStorage,
+    width: u32,
+    height: u32,
+    unit: f64,
+) -> Result<Camera, GeometryError> {
+    let in_file = |fs: &crate::filestorage::FileStorage, node: &str, e: GeometryError| match e {
+        GeometryError::Calibration { .. } | GeometryError::Io { .. } => e,
+        other => GeometryError::Calibration {
+            path: fs.path().to_path_buf(),
+            field: node.to_string(),
+            detail: other.to_string(),
+        },
+    };
+    let k = intrinsic.matrix("camera_matrix", 3, 3)?;
+    let k = Matrix3::from_row_slice(&k);
+    let intrinsics = Intrinsics::from_matrix(&k).map_err(|e| in_file(intrinsic, "camera_matrix", e))?;
+    let mut dist = match intrinsic.get("distortion_coefficients") {
+        None => Vec::new(),
+        Some(_) => intrinsic.numbers("distortion_coefficients")?,
+    };
+    if dist.len() > 5 {
+        if dist[5..].iter().any(|&v| v != 0.0) {
+            return Err(GeometryError::Calibration {
+                path: intrinsic.path().to_path_buf(),
+                field: "distortion_coefficients".into(),
+                detail: format!(
+                    "{} coefficients with a non-zero one past the fifth; only k1 k2 p1 p2 k3 are modelled",
+                    dist.len()
+                ),
+            });
+        }
+        dist.truncate(5);
+    }
+    let distortion =
+        Distortion::from_opencv(&dist).map_err(|e| in_file(intrinsic, "distortion_coefficients", e))?;
+    let three = |node: &str| -> Result<[f64; 3], GeometryError> {
+        let v = extrinsic.matrix(node, 3, 1)?;
+        Ok([v[0], v[1], v[2]])
+    };
+    let (rvec, tvec) = (three("rvec")?, three("tvec")?);
+    let pose = Pose::from_rodrigues(rvec, [tvec[0] * unit, tvec[1] * unit, tvec[2] * unit])
+        .map_err(|e| in_file(extrinsic, "rvec / tvec", e))?;
+    Camera::new(intrinsics, distortion, pose, width, height).map_err(|e| in_file(intrinsic, "camera", e))
 }
 
 /// Tsai's camera parameters, as PETS2009's XML lists them.
@@ -421,5 +476,42 @@ mod tests {
         let err = opencv(&k, &[], [0.0; 3], [0.0, 0.0, 5.0], 100, 100, 1.0).unwrap_err().to_string();
         assert!(err.contains("intrinsics.fx must be finite"), "{err}");
         let _ = Point3::<f64>::origin();
+    }
+
+    #[test]
+    fn opencv_storage_files_make_a_camera_in_metres() {
+        use crate::filestorage::FileStorage;
+        let intr = |dist: &str| {
+            format!(
+                "<?xml version=\"1.0\"?>\n<opencv_storage>\n<camera_matrix type_id=\"opencv-matrix\"><rows>3</rows><cols>3</cols><dt>d</dt><data>1000. 0. 959.5 0. 1000. 539.5 0. 0. 1.</data></camera_matrix>\n<distortion_coefficients type_id=\"opencv-matrix\"><rows>1</rows><cols>8</cols><dt>d</dt><data>{dist}</data></distortion_coefficients>\n</opencv_storage>\n"
+            )
+        };
+        let p = Path::new("intr_CVLab1.xml");
+        let i = FileStorage::parse(&intr("-0.1 0.01 0 0 0 0 0 0"), p).unwrap();
+        // Wildtrack-like: plain lists, centimetres.
+        let e = FileStorage::parse(
+            "<?xml version=\"1.0\"?>\n<opencv_storage>\n<rvec>0 0 0</rvec>\n<tvec>0 0 1000</tvec>\n</opencv_storage>\n",
+            Path::new("extr_CVLab1.xml"),
+        )
+        .unwrap();
+        let cam = opencv_storage(&i, &e, 1920, 1080, 0.01).unwrap();
+        assert!((cam.pose.centre() - Point3::new(0.0, 0.0, -10.0)).norm() < 1e-12);
+        assert_eq!(
+            cam.distortion,
+            Distortion::RadialTangential { k1: -0.1, k2: 0.01, p1: 0.0, p2: 0.0, k3: 0.0 }
+        );
+        let px = cam.project(&Point3::new(0.0, 0.0, 0.0)).unwrap();
+        assert!((px - Point2::new(959.5, 539.5)).norm() < 1e-9);
+        // A rational coefficient that is not zero, a bad K and a missing node are named.
+        let rational = FileStorage::parse(&intr("-0.1 0.01 0 0 0 0.5 0 0"), p).unwrap();
+        let err = opencv_storage(&rational, &e, 1920, 1080, 0.01).unwrap_err().to_string();
+        assert!(err.contains("intr_CVLab1.xml: distortion_coefficients: 8 coefficients"), "{err}");
+        let skewed =
+            FileStorage::parse(&intr("0 0 0 0 0 0 0 0").replace("0. 0. 1.</data>", "0. 1. 1.</data>"), p)
+                .unwrap();
+        let err = opencv_storage(&skewed, &e, 1920, 1080, 0.01).unwrap_err().to_string();
+        assert!(err.contains("intr_CVLab1.xml: camera_matrix") && err.contains("K[2][1]"), "{err}");
+        let err = opencv_storage(&i, &i, 1920, 1080, 0.01).unwrap_err().to_string();
+        assert!(err.contains("intr_CVLab1.xml: rvec: node is missing"), "{err}");
     }
 }

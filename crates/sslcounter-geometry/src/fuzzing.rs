@@ -38,6 +38,22 @@ pub fn cvcs_json(data: &[u8]) {
     }
 }
 
+/// An OpenCV FileStorage calibration (XML or YAML) read both as intrinsics and as extrinsics,
+/// as the MVDet layout's loader does, at 1920x1080.
+pub fn opencv_storage(data: &[u8]) {
+    let Ok(text) = std::str::from_utf8(data) else { return };
+    if let Ok(fs) = crate::filestorage::FileStorage::parse(text, Path::new("fuzz.xml")) {
+        for node in ["camera_matrix", "distortion_coefficients", "rvec", "tvec"] {
+            let _ = fs.numbers(node);
+            let _ = fs.matrix(node, 3, 3);
+            let _ = fs.matrix(node, 3, 1);
+        }
+        if let Ok(camera) = crate::calib::opencv_storage(&fs, &fs, 1920, 1080, 1.0) {
+            exercise(&camera);
+        }
+    }
+}
+
 /// The saved inputs of fuzz target `target` under the `fuzz/` directory `fuzz_dir`: its corpus
 /// (`corpus/<target>/`) and any crash kept from a run (`artifacts/<target>/`), sorted. The
 /// replay tests of this crate and of `sslcounter-data` run them through the harnesses.

@@ -9,7 +9,8 @@
 //!   and [`Camera`]: projection with a [`Rejection`] that says why a point has no pixel, and
 //!   back-projection of a pixel to a world [`Ray`] with iterative undistortion.
 //! - [`calib`]: cameras from the benchmarks' calibration forms (OpenCV K / rvec / tvec, CVCS json,
-//!   CityStreet's K with [R|t], PETS2009's Tsai XML), validated on construction.
+//!   CityStreet's K with [R|t], PETS2009's Tsai XML, the MVDet layout's OpenCV FileStorage files),
+//!   validated on construction; [`filestorage`] reads OpenCV's XML and YAML FileStorage files.
 //! - [`Aabb`] with slab ray intersection; [`VoxelGrid`] over a box with the normalised-coordinate
 //!   convention that trilinear lookup uses (see [`voxel`]); [`GroundGrid`] for bird's-eye maps.
 //! - [`tensor`]: projection of N points into V cameras (`[V, N, 2]` pixels and a `[V, N]` mask)
@@ -38,6 +39,7 @@ pub mod calib;
 mod camera;
 mod distortion;
 mod error;
+pub mod filestorage;
 #[doc(hidden)]
 pub mod fuzzing;
 mod intrinsics;

@@ -33,6 +33,11 @@ fn cvcs_json_corpus() {
 }
 
 #[test]
+fn opencv_storage_corpus() {
+    replay("opencv_storage", fuzzing::opencv_storage);
+}
+
+#[test]
 fn a_panicking_harness_is_reported() {
     let fuzz = manifest_dir().join("../../fuzz");
     let (_, panicked) = fuzzing::replay_saved_inputs(&fuzz, "tsai_xml", |_| panic!("harness bug")).unwrap();

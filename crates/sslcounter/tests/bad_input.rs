@@ -275,3 +275,40 @@ fn output_directory_that_holds_another_run() {
     assert_refused(&o, &[path(&other), "not empty and holds no run.json"]);
     assert_no_result(&other);
 }
+
+#[test]
+fn view_image_outside_the_dataset_directory() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = tiny_dataset(dir.path());
+    let run = dir.path().join("run");
+    let manifest_path = data.join("manifest.json");
+    // Climbing out with `..`: refused before anything is opened.
+    edit_manifest(&data, |m| m["frames"][0]["views"][0]["image"] = "../../../../etc/passwd".into());
+    refused_training(
+        &data,
+        &run,
+        &[path(&manifest_path), "frames[0].views[0].image", "`../../../../etc/passwd` climbs out"],
+    );
+    // An absolute path, even to a real image of the right size.
+    let elsewhere = dir.path().join("elsewhere.png");
+    let image = first_view_file(&data, "density").with_file_name("image.png");
+    std::fs::copy(&image, &elsewhere).unwrap();
+    edit_manifest(&data, |m| m["frames"][0]["views"][0]["image"] = path(&elsewhere).into());
+    refused_training(&data, &run, &[path(&manifest_path), "frames[0].views[0].image", "is absolute"]);
+}
+
+#[cfg(unix)]
+#[test]
+fn symbolic_link_pointing_outside_the_dataset_directory() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = tiny_dataset(dir.path());
+    let image = first_view_file(&data, "image");
+    let outside = dir.path().join("outside.png");
+    std::fs::rename(&image, &outside).unwrap();
+    std::os::unix::fs::symlink(&outside, &image).unwrap();
+    refused_training(
+        &data,
+        &dir.path().join("run"),
+        &["manifest.json", "frames[0].views[0].image", "symbolic link", "outside.png"],
+    );
+}

@@ -80,3 +80,25 @@ fn a_backend_that_was_not_compiled_in_is_a_clear_error() {
         assert!(stderr(&o).contains("the flex backend was not compiled into this binary"), "{}", stderr(&o));
     }
 }
+
+/// Logs piped to a file or a CI log are plain text: no ANSI colour codes (ESC bytes) when
+/// standard error is not a terminal, whatever `NO_COLOR` says.
+#[test]
+fn logs_to_a_pipe_carry_no_colour_codes() {
+    let dir = tempfile::tempdir().unwrap();
+    for no_color in [None, Some("1")] {
+        let run = dir.path().join(format!("run-{}", no_color.is_some()));
+        let mut c = Command::new(env!("CARGO_BIN_EXE_sslcounter"));
+        c.args(["train", "--size", "tiny", "--model", "tiny", "--steps", "1", "--out", path(&run)])
+            .env("RUST_LOG", "info")
+            .env_remove("NO_COLOR");
+        if let Some(v) = no_color {
+            c.env("NO_COLOR", v);
+        }
+        let o = c.output().expect("runs");
+        let e = stderr(&o);
+        assert!(o.status.success(), "{e}");
+        assert!(e.contains("INFO") && e.contains("training"), "an info line is logged: {e}");
+        assert!(!o.stderr.contains(&0x1b), "an ANSI escape reached a pipe: {e:?}");
+    }
+}

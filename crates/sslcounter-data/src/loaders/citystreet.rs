@@ -6,9 +6,16 @@
 //!   labels/via_region_data_view1.json        per-view head points (view1 = camera1,
 //!   labels/via_region_data_view2.json         view2 = camera3, view3 = camera4), VIA format,
 //!   labels/via_region_data_view3.json         pixels of the 2704 x 1520 calibration
-//!   labels/bev_labels/frame_0636.json        refined 3D heads {id: [[x, y, z], ...]}, mm
+//!   labels/bev_labels/frame_0636.json        refined 3D heads (CountFormer's release), mm
 //! PRIORS/camera1/frame_0636.npy (or .png)    optional depth priors (LoadOptions::prior_dir)
 //! ```
+//! The refined label files are read as CountFormer released them
+//! (`misc/refined_labels/citystreet/bev_labels/` of its repository): `{"0": [[x, y, z], [x2, y2,
+//! 1560], a, b, c], "1": ...}`, one entry per person whose first item is the head point; only
+//! that item is used (see [`read_bev_labels`]). Two released files are the subject of
+//! `tests/released_files.rs` (not shipped: the release has no licence; origin and blob ids in
+//! `crates/sslcounter-data/tests/released/README.md`).
+//!
 //! Cameras are the hard-coded calibration of [`sslcounter_geometry::calib::citystreet`]
 //! (2704 x 1520; images stored smaller with the same aspect ratio are accepted). World points
 //! of the label files `(x, y, z)` in millimetres (z = height, positive) map to this project's
@@ -40,39 +47,57 @@ pub const CAMERAS: [&str; 3] = ["camera1", "camera3", "camera4"];
 pub const LAST_TRAIN_FRAME: u32 = 1234;
 
 /// Parses a refined bird's-eye label file into project-frame head points (metres, z up).
+///
+/// The file is CountFormer's release: an object `{"<person id>": value, ...}` whose value is a
+/// list with the head point `[x, y, z]` (millimetres, z = head height, positive) as its first
+/// item, followed by items this loader does not use (a second point at z = 1560 and three
+/// integers). A value that is a bare `[x, y, z]` is accepted too, and so is a top-level list of
+/// values instead of an object. Heads are returned in the file's key order (keys sorted as
+/// strings). Errors name the file and the person's key (`12[0]` for item 0 of person `"12"`).
 pub fn read_bev_labels(path: &Path) -> Result<Vec<Point3<f64>>, DataError> {
     let value = read_json(path)?;
-    let mut raw: Vec<(String, &serde_json::Value)> = Vec::new();
-    match &value {
-        serde_json::Value::Object(o) => raw.extend(o.iter().map(|(k, v)| (k.clone(), v))),
-        serde_json::Value::Array(a) => raw.extend(a.iter().enumerate().map(|(i, v)| (format!("[{i}]"), v))),
+    parse_bev_labels(&value, path)
+}
+
+/// The heads of a parsed refined label file (see [`read_bev_labels`]); `path` names the file in
+/// errors.
+pub fn parse_bev_labels(value: &serde_json::Value, path: &Path) -> Result<Vec<Point3<f64>>, DataError> {
+    let raw: Vec<(String, &serde_json::Value)> = match value {
+        serde_json::Value::Object(o) => o.iter().map(|(k, v)| (k.clone(), v)).collect(),
+        serde_json::Value::Array(a) => a.iter().enumerate().map(|(i, v)| (format!("[{i}]"), v)).collect(),
         _ => {
-            return Err(DataError::invalid(path, "(top level)", "expected an object {id: [[x, y, z], ...]}"))
+            return Err(DataError::invalid(
+                path,
+                "(top level)",
+                "expected an object {id: [[x, y, z], ...]} of head points",
+            ))
         }
-    }
-    let mut heads = Vec::new();
-    let triple = |field: &str, v: &serde_json::Value| -> Result<Point3<f64>, DataError> {
-        let a = v
-            .as_array()
-            .filter(|a| a.len() == 3)
-            .ok_or_else(|| DataError::invalid(path, field, "expected [x, y, z]"))?;
-        let n: Vec<f64> = a.iter().filter_map(|x| x.as_f64()).filter(|x| x.is_finite()).collect();
-        if n.len() != 3 {
-            return Err(DataError::invalid(path, field, "expected three finite numbers"));
-        }
-        Ok(Point3::new(n[0] / 1000.0, -n[1] / 1000.0, n[2] / 1000.0))
     };
+    let mut heads = Vec::with_capacity(raw.len());
     for (key, v) in raw {
-        let items = v.as_array().ok_or_else(|| DataError::invalid(path, key.as_str(), "expected a list"))?;
-        if items.first().is_some_and(|x| x.is_array()) {
-            for (i, item) in items.iter().enumerate() {
-                heads.push(triple(&format!("{key}[{i}]"), item)?);
-            }
-        } else {
-            heads.push(triple(&key, v)?);
-        }
+        let items = v
+            .as_array()
+            .ok_or_else(|| DataError::invalid(path, key.as_str(), "expected a list [[x, y, z], ...]"))?;
+        // As released: the head point is the first item; a bare [x, y, z] is the head itself.
+        let (field, head) = match items.first() {
+            Some(first @ serde_json::Value::Array(_)) => (format!("{key}[0]"), first),
+            _ => (key, v),
+        };
+        heads.push(head_point(path, &field, head)?);
     }
     Ok(heads)
+}
+
+/// One head point `[x, y, z]` in millimetres (z = height) as a project-frame point in metres.
+fn head_point(path: &Path, field: &str, v: &serde_json::Value) -> Result<Point3<f64>, DataError> {
+    let a = v.as_array().filter(|a| a.len() == 3).ok_or_else(|| {
+        DataError::invalid(path, field, format!("expected a head point [x, y, z], got {v}"))
+    })?;
+    let n: Vec<f64> = a.iter().filter_map(|x| x.as_f64()).filter(|x| x.is_finite()).collect();
+    if n.len() != 3 {
+        return Err(DataError::invalid(path, field, format!("expected three finite numbers, got {v}")));
+    }
+    Ok(Point3::new(n[0] / 1000.0, -n[1] / 1000.0, n[2] / 1000.0))
 }
 
 /// Frame numbers found as `frame_NNNN.jpg` in a directory, sorted.
@@ -169,8 +194,9 @@ pub fn load_citystreet(root: &Path, options: &LoadOptions) -> Result<Dataset, Da
 
 /// Writes a small directory in CityStreet's released layout: grey JPEG images of `width` x
 /// `width * 1520 / 2704` pixels for `camera1`, `camera3` and `camera4`, per-view VIA head points
-/// and refined bird's-eye labels (millimetres) of four heads per frame on the 1.7 m plane, for
-/// the frame numbers `frames` (up to [`LAST_TRAIN_FRAME`] training, later ones test).
+/// and refined bird's-eye labels (millimetres, in the released form) of four heads per frame on
+/// the 1.7 m plane, for the frame numbers `frames` (up to [`LAST_TRAIN_FRAME`] training, later
+/// ones test).
 ///
 /// A stand-in for the real dataset, to try [`load_citystreet`] and `sslcounter import` end to
 /// end without it; it holds no crowd. Returns each frame's heads in the project frame (metres,
@@ -197,7 +223,11 @@ pub fn write_example_layout(
         let bev: serde_json::Map<String, serde_json::Value> = heads
             .iter()
             .enumerate()
-            .map(|(i, h)| (i.to_string(), serde_json::json!([[h.x * 1000.0, -h.y * 1000.0, h.z * 1000.0]])))
+            .map(|(i, h)| {
+                // As released: the head point first, then a point at z = 1560 and three integers.
+                let (x, y) = (h.x * 1000.0, -h.y * 1000.0);
+                (i.to_string(), serde_json::json!([[x, y, h.z * 1000.0], [x, y, 1560.0], 0, 3, 3]))
+            })
             .collect();
         write_text(
             &root.join(format!("labels/bev_labels/frame_{n:04}.json")),
@@ -307,6 +337,32 @@ mod tests {
         std::fs::remove_file(dir.path().join("labels/bev_labels/frame_1236.json")).unwrap();
         let err = load_citystreet(dir.path(), &LoadOptions::default()).unwrap_err();
         assert!(err.to_string().contains("frame_1236.json"), "{err}");
+    }
+
+    #[test]
+    fn refined_labels_read_the_head_item_and_accept_bare_points() {
+        let p = Path::new("frame_0636.json");
+        // The released form: the head first, then a point at z = 1560 and three integers.
+        let released = serde_json::json!({
+            "0": [[-11239.5, 5922.5, 1397.5], [-10781.5, 5016.5, 1560], 77, 3, 3],
+            "1": [1000.0, -2000.0, 1700.0],
+        });
+        let heads = parse_bev_labels(&released, p).unwrap();
+        assert_eq!(heads, vec![Point3::new(-11.2395, -5.9225, 1.3975), Point3::new(1.0, 2.0, 1.7)]);
+        // A top-level list of values reads too.
+        let list = serde_json::json!([[[1.0, 2.0, 3.0], 5], [4.0, 5.0, 6.0]]);
+        assert_eq!(parse_bev_labels(&list, p).unwrap().len(), 2);
+        // Errors name the file and the person's item.
+        for (bad, needle) in [
+            (serde_json::json!({"7": [[1.0, 2.0], [1.0, 2.0, 1560], 1, 2, 3]}), "frame_0636.json: 7[0]"),
+            (serde_json::json!({"8": [["a", 2.0, 3.0]]}), "8[0]: expected three finite numbers"),
+            (serde_json::json!({"9": 5}), "9: expected a list"),
+            (serde_json::json!({"3": [1.0, 2.0]}), "3: expected a head point"),
+            (serde_json::json!("heads"), "(top level)"),
+        ] {
+            let err = parse_bev_labels(&bad, p).unwrap_err().to_string();
+            assert!(err.contains(needle), "{err} lacks {needle}");
+        }
     }
 
     #[test]

@@ -9,9 +9,16 @@
 //! `<set>` is the single directory under `labels/` (or none, when `labels/train` exists). Each
 //! `json_paras` file holds the camera (`cameraMatrix` normalised by 1920 x 1080, `distCoeffs`,
 //! `rvec`, `tvec`, read by [`sslcounter_geometry::calib::cvcs_json`]) and `image_info`: a list of
-//! `{idx, pixel: [y, x] | null, world: [x, y, z]}` in 1920 x 1080 pixels and world units
+//! `{idx, pixel: [y, x] | null, world: [x, y, z] | null}` in 1920 x 1080 pixels and world units
 //! ([`LoadOptions::cvcs_world_unit_m`] converts them to metres; the world is taken to be z up
-//! with the ground at z = 0).
+//! with the ground at z = 0). A person whose `world` is null counts in the views where its pixel
+//! falls, and not in the scene (as the peers' loaders read it).
+//!
+//! No released CVCS file could be had to test against: the dataset is distributed by its
+//! authors only, and no public repository holds one of its `json_paras` files. This layout and
+//! the field meanings follow the dataset's description and the peers' loaders (CountFormer's
+//! `CrossViewCrossScene.py` reads `cameraMatrix`, `distCoeffs`, `rvec`, `tvec` and
+//! `image_info` the same way); the tests use files written from that description.
 //!
 //! Each item is one frame seen by [`LoadOptions::views_per_item`] cameras sampled (seeded by
 //! [`LoadOptions::seed`]) from those present for that frame. Following CVCS, the scene count is
@@ -71,7 +78,8 @@ fn file_stems(dir: &Path, ext: &str) -> Result<Vec<String>, DataError> {
 struct InfoEntry {
     idx: i64,
     pixel: Option<Point2<f64>>,
-    world: Point3<f64>,
+    /// `None` where the file has `"world": null` (the peers' loaders skip such points in 3D).
+    world: Option<Point3<f64>>,
 }
 
 fn parse_info(value: &serde_json::Value, path: &Path, unit: f64) -> Result<Vec<InfoEntry>, DataError> {
@@ -89,9 +97,12 @@ fn parse_info(value: &serde_json::Value, path: &Path, unit: f64) -> Result<Vec<I
         let nums = |key: &str| -> Option<Vec<f64>> {
             e.get(key)?.as_array()?.iter().map(|x| x.as_f64().filter(|v| v.is_finite())).collect()
         };
-        let world = nums("world").filter(|w| w.len() == 3).ok_or_else(|| {
-            DataError::invalid(path, format!("{field}.world"), "expected three finite numbers")
-        })?;
+        let world = match e.get("world") {
+            Some(serde_json::Value::Null) => None,
+            _ => Some(nums("world").filter(|w| w.len() == 3).ok_or_else(|| {
+                DataError::invalid(path, format!("{field}.world"), "expected three finite numbers or null")
+            })?),
+        };
         let pixel = match e.get("pixel") {
             None | Some(serde_json::Value::Null) => None,
             Some(_) => {
@@ -104,7 +115,7 @@ fn parse_info(value: &serde_json::Value, path: &Path, unit: f64) -> Result<Vec<I
         out.push(InfoEntry {
             idx,
             pixel,
-            world: Point3::new(world[0] * unit, world[1] * unit, world[2] * unit),
+            world: world.map(|w| Point3::new(w[0] * unit, w[1] * unit, w[2] * unit)),
         });
     }
     Ok(out)
@@ -161,7 +172,7 @@ pub fn load_cvcs(root: &Path, options: &LoadOptions) -> Result<Dataset, DataErro
                 })?;
                 let path = json_dir.join(format!("{first}.json"));
                 let info = parse_info(&read_json(&path)?, &path, options.cvcs_world_unit_m)?;
-                all_heads.extend(info.iter().map(|e| e.world));
+                all_heads.extend(info.iter().filter_map(|e| e.world));
                 per_frame.push((frame.clone(), cams, json_dir));
             }
             let scene_name = format!("{set}/{scene}");
@@ -206,22 +217,19 @@ pub fn load_cvcs(root: &Path, options: &LoadOptions) -> Result<Dataset, DataErro
                     let prior = load_prior(options, &prior_rel, &format!("{field} depth prior"), hw)?;
                     let mut heads = Vec::new();
                     for e in &info {
-                        let k = *index_of.entry(e.idx).or_insert_with(|| {
-                            heads_world.push(e.world);
-                            heads_world.len() - 1
+                        let k = e.world.map(|w| {
+                            *index_of.entry(e.idx).or_insert_with(|| {
+                                heads_world.push(w);
+                                heads_world.len() - 1
+                            })
                         });
                         if let Some(p) = e.pixel {
                             let pixel = crate::loaders::rescale_pixel(p, loaded.factor);
                             let in_image = loaded.camera.contains_pixel(&pixel);
-                            if in_image {
+                            if let (true, Some(k)) = (in_image, k) {
                                 seen.push(k);
                             }
-                            heads.push(HeadObservation {
-                                world_index: Some(k),
-                                pixel,
-                                in_image,
-                                occluded: None,
-                            });
+                            heads.push(HeadObservation { world_index: k, pixel, in_image, occluded: None });
                         }
                     }
                     raw.push(RawView { camera_id: cam.clone(), loaded, prior, heads });
@@ -378,6 +386,30 @@ mod tests {
                 .collect::<Vec<_>>()
         };
         assert_eq!(ids(&d), ids(&again));
+    }
+
+    #[test]
+    fn a_person_without_a_world_point_counts_in_views_only() {
+        let dir = tempfile::tempdir().unwrap();
+        write_frame(dir.path(), "train", "scene_01", "0", &heads(4, 0.0), 3);
+        let frame = dir.path().join("labels/set1/train/scene_01/0/json_paras");
+        for c in 0..3 {
+            let jp = frame.join(format!("cam{c}.json"));
+            let mut v: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(&jp).unwrap()).unwrap();
+            v["image_info"][0]["world"] = serde_json::Value::Null;
+            std::fs::write(&jp, v.to_string()).unwrap();
+        }
+        let d = load_cvcs(dir.path(), &LoadOptions::default()).unwrap();
+        let (f, l) = (d.samples[0].frame(), d.samples[0].labels());
+        assert_eq!(l.heads_world, heads(4, 0.0)[1..].to_vec());
+        let visible =
+            l.heads_world.iter().filter(|h| f.views.iter().any(|v| v.camera.project(h).is_ok())).count();
+        assert_eq!(l.scene_count, visible);
+        let seen = f.views[0].camera.project(&heads(4, 0.0)[0]).is_ok();
+        let first = &l.views[0].heads[0];
+        assert_eq!((first.world_index, first.in_image), (None, seen));
+        assert_eq!(l.views[0].count, l.views[0].heads.iter().filter(|h| h.in_image).count());
     }
 
     #[test]

@@ -1,5 +1,6 @@
-//! Loaders for the real benchmarks' layouts (CityStreet, PETS2009, CVCS), producing the same
-//! [`Dataset`](crate::sample::Dataset) as the synthetic generator.
+//! Loaders for the real benchmarks' layouts (CityStreet, PETS2009, CVCS, and the MVDet layout of
+//! Wildtrack and MultiviewX), producing the same [`Dataset`](crate::sample::Dataset) as the
+//! synthetic generator.
 //!
 //! What the real datasets lack, and how it is filled in:
 //! - **Depth priors**: none ship with the datasets. Compute them offline (Depth Anything or any
@@ -23,6 +24,7 @@
 
 pub mod citystreet;
 pub mod cvcs;
+pub mod mvdet;
 pub mod pets;
 
 use std::collections::BTreeMap;
@@ -39,6 +41,7 @@ use crate::sample::{Frame, HeadObservation, LabeledFrame, Labels, View, ViewLabe
 
 pub use citystreet::load_citystreet;
 pub use cvcs::load_cvcs;
+pub use mvdet::{load_mvdet, CalibrationCheck, MvdetDataset};
 pub use pets::load_pets;
 
 /// Loads a real benchmark from its released layout at `root`: [`load_pets`],
@@ -89,6 +92,12 @@ pub struct LoadOptions {
     pub seed: u64,
     /// World units to metres for CVCS's `world` coordinates and `tvec` (1.0: metres).
     pub cvcs_world_unit_m: f64,
+    /// Height of a person's head above their ground position in the MVDet layouts (Wildtrack,
+    /// MultiviewX), metres.
+    pub person_height_m: f64,
+    /// The MVDet layouts' calibration check warns when labelled feet project further than this
+    /// from the bottoms of their boxes (median per camera), calibration pixels.
+    pub reprojection_warn_px: f64,
 }
 
 impl Default for LoadOptions {
@@ -114,6 +123,8 @@ impl Default for LoadOptions {
             views_per_item: 5,
             seed: 0,
             cvcs_world_unit_m: 1.0,
+            person_height_m: 1.8,
+            reprojection_warn_px: 20.0,
         }
     }
 }
@@ -130,6 +141,18 @@ impl LoadOptions {
         if !(self.head_height_m.is_finite() && self.head_height_m > 0.0) {
             return Err(DataError::config("head_height_m", "must be positive"));
         }
+        if !(self.person_height_m.is_finite() && self.person_height_m > 0.0) {
+            return Err(DataError::config(
+                "person_height_m",
+                format!("must be positive, got {}", self.person_height_m),
+            ));
+        }
+        if !(self.reprojection_warn_px.is_finite() && self.reprojection_warn_px > 0.0) {
+            return Err(DataError::config(
+                "reprojection_warn_px",
+                format!("must be positive, got {}", self.reprojection_warn_px),
+            ));
+        }
         Ok(())
     }
 }
@@ -145,6 +168,10 @@ pub(crate) fn hold_out_validation(splits: &mut crate::sample::Splits, count: usi
 ///
 /// Accepts VIA 1 (`regions` as an object) and VIA 2 (`regions` as a list) exports; points are
 /// regions whose `shape_attributes` have `cx` and `cy` (point, circle or ellipse shapes).
+/// Entries are keyed as VIA writes them (file name and size) or by file name alone; the entry's
+/// `filename`, when present, names the image. No released VIA file of CityStreet or PETS2009
+/// could be had to test against (none is in a public repository); the shapes read are those
+/// of VIA's own exports and of the peers' loaders.
 pub fn read_via(path: &Path) -> Result<BTreeMap<String, Vec<Point2<f64>>>, DataError> {
     parse_via(&read_json(path)?, path)
 }

@@ -12,6 +12,15 @@
 //! The last [`LoadOptions::val_count`] training frames (in sequence and time order) become the
 //! validation split.
 //!
+//! The calibration files are PETS 2009's own Tsai XML (`<Geometry>`, `<Intrinsic>`,
+//! `<Extrinsic>`, millimetres, world z up), read by [`sslcounter_geometry::calib::tsai_file`].
+//! A released one (View_001, as MOTChallenge redistributes it with PETS09-S2L1) is the subject
+//! of `tests/released_files.rs` (not shipped: CC BY-NC-SA; origin in
+//! `crates/sslcounter-data/tests/released/README.md`): with it, the released ground
+//! positions project to the bottom centres of their released boxes within a pixel. No released
+//! per-view VIA head annotation of PETS2009 could be had (no public repository holds one), so
+//! the label side is tested on files written from the format's description.
+//!
 //! PETS2009's annotations are image points only, so 3D heads are **derived**: each annotated
 //! head pixel is back-projected to the plane `z = head_height_m` (1.75 m by default) and the
 //! points of different views within `merge_radius_m` of each other are merged (greedily, at most
