@@ -106,6 +106,13 @@ pub struct TrainConfig {
     pub ssl_on_train: bool,
     /// Self-supervised terms also on the validation frames, without their labels (transductive).
     pub ssl_on_val: bool,
+    /// Make as many supervised updates as the supervised-only run of the same seed and
+    /// fraction, on the same labeled frames in the same order with the same rays, and add the
+    /// unlabeled frames' steps between them (`steps` then counts the supervised-only run's steps;
+    /// the run makes more). Off: `steps` is the run's length, shared by labeled and unlabeled
+    /// frames. Left out of the JSON (and so of [`TrainConfig::hash`]) when off.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub equal_supervised_updates: bool,
     /// Loss weights.
     pub weights: LossWeights,
     /// How the depth term compares depth with the prior: absent (the default) follows the
@@ -143,6 +150,7 @@ impl TrainConfig {
             labeled_fraction: 0.7,
             ssl_on_train: true,
             ssl_on_val: false,
+            equal_supervised_updates: false,
             weights: LossWeights::default(),
             depth_loss: None,
             density_scale: 100.0,

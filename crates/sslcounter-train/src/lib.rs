@@ -45,5 +45,6 @@ pub use parallel::{train_parallel, ParallelConfig, RunAccess};
 pub use run_dir::RunDir;
 pub use system::System;
 pub use trainer::{
-    init_system, latest_checkpoint, load_model, model_config, read_model_config, train, StepLog, TrainOptions,
+    init_system, latest_checkpoint, load_model, model_config, read_model_config, step_plan, train, StepLog,
+    StepPlan, TrainOptions,
 };

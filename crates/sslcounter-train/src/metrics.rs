@@ -8,6 +8,10 @@
 //!   number of annotated people inside the scene box.
 //! - Camera-view count = sum of a view's predicted image density map; ground truth = the number of
 //!   heads whose pixel lies inside that view. Reported per view and averaged over views.
+//! - **Bias** = mean over frames of `p - g` (signed): an MAE equal to `|bias|` is a calibration
+//!   offset, not counting skill.
+//! - **r** = Pearson's correlation between `p` and `g` over the frames: whether the predictions
+//!   follow the true counts at all (`None` with fewer than two frames or a constant side).
 
 use serde::{Deserialize, Serialize};
 
@@ -23,6 +27,13 @@ pub struct CountErrors {
     pub nae: f64,
     /// Number of frames the means are over.
     pub frames: usize,
+    /// Mean signed error `p - g`, people (absent in evaluations written before it: 0).
+    #[serde(default)]
+    pub bias: f64,
+    /// Pearson correlation of predicted and true counts; `None` when undefined (fewer than two
+    /// frames, or either side constant) and in evaluations written before it.
+    #[serde(default)]
+    pub r: Option<f64>,
 }
 
 impl CountErrors {
@@ -34,8 +45,27 @@ impl CountErrors {
         let n = pairs.len() as f64;
         let mae = pairs.iter().map(|(p, g)| (p - g).abs()).sum::<f64>() / n;
         let nae = pairs.iter().map(|(p, g)| ((p - g).abs() / (g + NAE_EPSILON)).min(1.0)).sum::<f64>() / n;
-        Self { mae, nae, frames: pairs.len() }
+        let bias = pairs.iter().map(|(p, g)| p - g).sum::<f64>() / n;
+        Self { mae, nae, frames: pairs.len(), bias, r: pearson(pairs) }
     }
+}
+
+/// Pearson's correlation of the pairs' two sides; `None` for fewer than two pairs or a side
+/// without variance.
+pub fn pearson(pairs: &[(f64, f64)]) -> Option<f64> {
+    if pairs.len() < 2 {
+        return None;
+    }
+    let n = pairs.len() as f64;
+    let (mp, mg) = (pairs.iter().map(|p| p.0).sum::<f64>() / n, pairs.iter().map(|p| p.1).sum::<f64>() / n);
+    let (mut spp, mut sgg, mut spg) = (0.0, 0.0, 0.0);
+    for (p, g) in pairs {
+        spp += (p - mp).powi(2);
+        sgg += (g - mg).powi(2);
+        spg += (p - mp) * (g - mg);
+    }
+    let denom = (spp * sgg).sqrt();
+    (denom > 0.0 && denom.is_finite()).then(|| (spg / denom).clamp(-1.0, 1.0))
 }
 
 /// Scene-level and per-view errors of one evaluation.
@@ -60,10 +90,13 @@ impl Evaluation {
             CountErrors::default()
         } else {
             let n = per_view.len() as f64;
+            let rs: Vec<f64> = per_view.iter().filter_map(|e| e.r).collect();
             CountErrors {
                 mae: per_view.iter().map(|e| e.mae).sum::<f64>() / n,
                 nae: per_view.iter().map(|e| e.nae).sum::<f64>() / n,
                 frames: per_view.first().map_or(0, |e| e.frames),
+                bias: per_view.iter().map(|e| e.bias).sum::<f64>() / n,
+                r: (!rs.is_empty()).then(|| rs.iter().sum::<f64>() / rs.len() as f64),
             }
         };
         Self { scene: CountErrors::from_pairs(&scene_counts), per_view, view_mean, scene_counts }
@@ -71,6 +104,7 @@ impl Evaluation {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 
@@ -81,6 +115,24 @@ mod tests {
         // 2/12.001 + min(5/0.001, 1) + 0
         assert!((e.nae - (2.0 / 12.001 + 1.0) / 3.0).abs() < 1e-12);
         assert_eq!(e.frames, 3);
+        // (-2 + 5 + 0) / 3
+        assert!((e.bias - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn pearson_on_known_pairs() {
+        let line: Vec<(f64, f64)> = (0..5).map(|i| (2.0 * i as f64 + 1.0, i as f64)).collect();
+        assert!((pearson(&line).unwrap() - 1.0).abs() < 1e-12);
+        let anti: Vec<(f64, f64)> = (0..5).map(|i| (-(i as f64), i as f64)).collect();
+        assert!((pearson(&anti).unwrap() + 1.0).abs() < 1e-12);
+        // A constant prediction (the constant baseline) has no correlation.
+        assert_eq!(pearson(&[(3.0, 1.0), (3.0, 2.0)]), None);
+        assert_eq!(pearson(&[(1.0, 1.0)]), None);
+        // x = (1, 2, 3), y = (1, 3, 2): r = 0.5.
+        assert!((pearson(&[(1.0, 1.0), (2.0, 3.0), (3.0, 2.0)]).unwrap() - 0.5).abs() < 1e-12);
+        // Old evaluations without the new fields still read.
+        let old: CountErrors = serde_json::from_str(r#"{"mae": 1.0, "nae": 0.1, "frames": 2}"#).unwrap();
+        assert_eq!((old.bias, old.r), (0.0, None));
     }
 
     #[test]

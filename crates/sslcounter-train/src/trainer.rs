@@ -161,6 +161,101 @@ fn build_pool<'a>(set: &'a TrainingSet, config: &TrainConfig) -> Vec<Entry<'a>> 
     pool
 }
 
+/// Which pool entry, and which ray seed, every sample of a run uses.
+///
+/// The pool holds the `labeled` entries first, then `extra` unlabeled (training and validation)
+/// entries. By default sample `j` takes entry `pool_index(pool, seed, j)` and rays seeded by `j`.
+/// With `equal_supervised_updates` the labeled samples are exactly those of the supervised-only
+/// run of the same seed and fraction (its `k`-th labeled sample: entry `pool_index(labeled,
+/// seed, k)`, rays seeded by `k`), and the extra entries are spread evenly between them, in
+/// their own seeded order, `extra / labeled` of them per labeled sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Schedule {
+    labeled: usize,
+    extra: usize,
+    equal: bool,
+    seed: u64,
+}
+
+/// How many optimiser steps a run makes, and how many of its frame samples are labeled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct StepPlan {
+    /// Optimiser steps of the run (its learning-rate schedule spans them).
+    pub total_steps: usize,
+    /// Frame samples over the run (`total_steps * batch_size`).
+    pub samples: usize,
+    /// Of those, samples of labeled frames (supervised updates).
+    pub supervised_samples: usize,
+}
+
+impl Schedule {
+    fn pool_len(&self) -> usize {
+        self.labeled + self.extra
+    }
+
+    /// Labeled samples among the first `j` (equal mode): `floor(j * labeled / pool)`.
+    fn labeled_before(&self, j: usize) -> usize {
+        ((j as u128 * self.labeled as u128) / self.pool_len() as u128) as usize
+    }
+
+    /// `(pool entry, ray sample index)` of sample `j`. Ray sample indices of extra entries start
+    /// at `2^40`, apart from every labeled one.
+    fn sample(&self, j: usize) -> (usize, u64) {
+        if !self.equal || self.extra == 0 {
+            return (pool_index(self.pool_len(), self.seed, j), j as u64);
+        }
+        let k = self.labeled_before(j);
+        if self.labeled_before(j + 1) > k {
+            (pool_index(self.labeled, self.seed, k), k as u64)
+        } else {
+            let m = j - k;
+            (self.labeled + pool_index(self.extra, self.seed ^ 0x5eed_e47a, m), (1u64 << 40) + m as u64)
+        }
+    }
+
+    /// The run's plan for `config` (`steps` supervised-only steps in equal mode).
+    fn plan(&self, config: &TrainConfig) -> StepPlan {
+        let global = config.batch_size;
+        let base = config.steps * global;
+        let samples = if self.equal && self.extra > 0 {
+            // The first sample after the `base`-th labeled one is where the run may stop.
+            let mut n = (base as u128 * self.pool_len() as u128).div_ceil(self.labeled as u128) as usize;
+            while self.labeled_before(n) < base {
+                n += 1;
+            }
+            n
+        } else {
+            base
+        };
+        let total_steps = samples.div_ceil(global);
+        let samples = total_steps * global;
+        let supervised_samples = if self.equal && self.extra > 0 {
+            self.labeled_before(samples)
+        } else {
+            (0..samples).filter(|&j| self.sample(j).0 < self.labeled).count()
+        };
+        StepPlan { total_steps, samples, supervised_samples }
+    }
+}
+
+/// The step plan of training `config` on `dataset` (what [`train`] will do).
+pub fn step_plan(config: &TrainConfig, dataset: &Dataset) -> Result<StepPlan, TrainError> {
+    config.validate()?;
+    let set = dataset.training_set(config.labeled_fraction, config.seed)?;
+    let pool = build_pool(&set, config);
+    Ok(schedule_of(&pool, config).plan(config))
+}
+
+fn schedule_of(pool: &[Entry<'_>], config: &TrainConfig) -> Schedule {
+    let labeled = pool.iter().filter(|e| matches!(e, Entry::Labeled(..))).count();
+    Schedule {
+        labeled,
+        extra: pool.len() - labeled,
+        equal: config.equal_supervised_updates && labeled > 0,
+        seed: config.seed,
+    }
+}
+
 /// The pool index used at (0-based) `step`: a seeded permutation per epoch.
 fn pool_index(pool_len: usize, seed: u64, step: usize) -> usize {
     let epoch = step / pool_len;
@@ -350,13 +445,21 @@ pub(crate) fn run_peer<B: AutodiffBackend>(
             run.truncate_metrics(start)?;
         }
     }
+    let samples = schedule_of(&pool, config);
+    let plan = samples.plan(config);
+    if let RunAccess::Writer(run) = run {
+        if start == 0 {
+            crate::run_dir::write_json_atomic(&run.path("schedule.json"), &plan)?;
+        }
+    }
+    let total_steps = plan.total_steps;
     let schedule = WarmupCosine {
         peak: config.learning_rate,
         warmup_steps: config.warmup_steps,
-        total_steps: config.steps,
+        total_steps,
         final_fraction: config.final_lr_fraction,
     };
-    let end = options.stop_after.map_or(config.steps, |s| s.min(config.steps));
+    let end = options.stop_after.map_or(total_steps, |s| s.min(total_steps));
     if let Some(sync) = &peer.sync {
         sync.join::<B::InnerBackend>(device)?;
         let (sum, squares) = crate::parallel::weight_checksum(&model.clone().valid());
@@ -382,9 +485,9 @@ pub(crate) fn run_peer<B: AutodiffBackend>(
         let (mut term_sums, mut term_counts) = ([0.0f64; TERM_NAMES.len()], [0usize; TERM_NAMES.len()]);
         let mut totals: Vec<Tensor<B, 1>> = Vec::new();
         for slot in peer.rank * per_peer..(peer.rank + 1) * per_peer {
-            let sample = step * global + slot;
-            let step_seed = config.seed.wrapping_mul(0x9e37_79b9).wrapping_add(sample as u64);
-            let entry = &pool[pool_index(pool.len(), config.seed, sample)];
+            let (index, ray_sample) = samples.sample(step * global + slot);
+            let step_seed = config.seed.wrapping_mul(0x9e37_79b9).wrapping_add(ray_sample);
+            let entry = &pool[index];
             let (frame, labels, kind, _) = entry_step(entry, config, step_seed);
             let grid = frame_grid(dataset, frame)?;
             let losses = frame_losses(&model, &step_config, frame, labels, &grid, kind, device)?;
@@ -439,11 +542,11 @@ pub(crate) fn run_peer<B: AutodiffBackend>(
             return Err(non_finite(&checkpoints, step + 1, format!("gradient of {param}"), &values));
         }
         model = optim.step(lr, model, grads);
-        let first = pool_index(pool.len(), config.seed, step * global);
+        let first = samples.sample(step * global).0;
         let pool_kind = entry_step(&pool[first], config, 0).3;
         let log = StepLog { step: step + 1, lr, loss: loss_value, terms: values, kind: pool_kind };
         if let Some(run) = writer {
-            if (step + 1) % config.log_every == 0 || step + 1 == config.steps {
+            if (step + 1) % config.log_every == 0 || step + 1 == total_steps {
                 run.append_metrics(&log)?;
             }
         }
@@ -451,7 +554,7 @@ pub(crate) fn run_peer<B: AutodiffBackend>(
             on_step(&log);
         }
         if let Some(run) = writer {
-            if (step + 1) % config.checkpoint_every == 0 || step + 1 == config.steps {
+            if (step + 1) % config.checkpoint_every == 0 || step + 1 == total_steps {
                 save_checkpoint(run, config, step + 1, &model, &optim)?;
             }
         }
@@ -540,4 +643,44 @@ fn remove_leftovers(root: &Path) -> Result<(), TrainError> {
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn equal_supervised_updates_repeat_the_supervised_only_schedule() {
+        let (labeled, extra, seed) = (7, 10, 3);
+        let supervised_only = Schedule { labeled, extra: 0, equal: false, seed };
+        let ssl = Schedule { labeled, extra, equal: true, seed };
+        let config = TrainConfig { steps: 50, ..TrainConfig::tiny() };
+        let plan = ssl.plan(&config);
+        assert_eq!(plan.supervised_samples, 50);
+        assert_eq!(plan.total_steps, plan.samples);
+        // 50 labeled samples with 10 extra per 7 labeled: ceil(50 * 17 / 7) = 122.
+        assert_eq!(plan.total_steps, 122);
+        let run: Vec<(usize, u64)> = (0..plan.samples).map(|j| ssl.sample(j)).collect();
+        // Its labeled samples are the supervised-only run's, in order, with the same rays.
+        let own: Vec<(usize, u64)> = run.iter().copied().filter(|(e, _)| *e < labeled).collect();
+        let reference: Vec<(usize, u64)> = (0..50).map(|j| supervised_only.sample(j)).collect();
+        assert_eq!(own, reference);
+        // The extra entries come between them, evenly (at most two in a row for 10 per 7), each
+        // visited, with ray seeds apart from every labeled one.
+        let mut run_of_extra = 0;
+        for (e, _) in &run {
+            run_of_extra = if *e >= labeled { run_of_extra + 1 } else { 0 };
+            assert!(run_of_extra <= 2);
+        }
+        let extras: std::collections::BTreeSet<usize> =
+            run.iter().filter(|(e, _)| *e >= labeled).map(|(e, _)| *e).collect();
+        assert_eq!(extras.len(), extra);
+        assert!(run.iter().filter(|(e, _)| *e >= labeled).all(|(_, r)| *r >= 1 << 40));
+        // Off, or without extra entries, the schedule is the plain one.
+        let plain = Schedule { labeled, extra, equal: false, seed };
+        assert_eq!(plain.plan(&config).total_steps, 50);
+        assert_eq!(plain.sample(5), (pool_index(labeled + extra, seed, 5), 5));
+        let no_extra = Schedule { labeled, extra: 0, equal: true, seed };
+        assert_eq!(no_extra.plan(&config).total_steps, 50);
+    }
 }

@@ -16,8 +16,8 @@ use burn::tensor::backend::AutodiffBackend;
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use sslcounter_data::{
-    generate, load_benchmark, read_dataset, write_dataset, write_synthetic, Dataset, DepthPriorKind,
-    LoadOptions, Preset, Size, Split, SynthConfig,
+    generate, load_benchmark, load_mvdet, read_dataset, write_dataset, write_synthetic, Dataset,
+    DepthPriorKind, LoadOptions, MvdetDataset, Preset, Size, Split, SynthConfig,
 };
 use sslcounter_train::{
     constant_baseline, evaluate, train, train_parallel, Evaluation, ParallelConfig, RunAccess, RunDir,
@@ -38,8 +38,8 @@ struct Cli {
 enum Command {
     /// Generate a synthetic multi-view crowd dataset in the on-disk format.
     Synth(SynthArgs),
-    /// Convert a real benchmark (PETS2009, CityStreet, CVCS) from its released layout into the
-    /// on-disk format that --data reads.
+    /// Convert a real benchmark (PETS2009, CityStreet, CVCS, or Wildtrack / MultiviewX in the
+    /// MVDet layout) from its released layout into the on-disk format that --data reads.
     Import(ImportArgs),
     /// Train SSLCounter (or, with --no-ssl, the supervised-only baseline) into a run directory.
     Train(TrainArgs),
@@ -82,11 +82,54 @@ struct SynthArgs {
     out: PathBuf,
 }
 
+/// A released layout `import` reads: a benchmark's own (pets, citystreet, cvcs) or the MVDet
+/// layout of Wildtrack and MultiviewX.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Layout {
+    /// PETS2009, CityStreet or CVCS.
+    Benchmark(Preset),
+    /// Wildtrack or MultiviewX.
+    Mvdet(MvdetDataset),
+}
+
+impl std::str::FromStr for Layout {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        if let Ok(d) = s.parse::<MvdetDataset>() {
+            return Ok(Layout::Mvdet(d));
+        }
+        s.parse::<Preset>()
+            .map(Layout::Benchmark)
+            .map_err(|_| format!("unknown layout '{s}' (pets, citystreet, cvcs, wildtrack, multiviewx)"))
+    }
+}
+
+impl Layout {
+    /// The name used on the command line.
+    fn name(self) -> &'static str {
+        match self {
+            Layout::Benchmark(p) => p.name(),
+            Layout::Mvdet(d) => d.name(),
+        }
+    }
+
+    /// The synthetic preset whose sizes `--size` takes: the benchmark's own, and CityStreet's
+    /// (16:9 images, like the MVDet datasets' 1920 x 1080) for the MVDet layouts.
+    fn like(self) -> Preset {
+        match self {
+            Layout::Benchmark(p) => p,
+            Layout::Mvdet(_) => Preset::CityStreet,
+        }
+    }
+}
+
 #[derive(Args)]
 struct ImportArgs {
-    /// Which benchmark's released layout --root holds: pets, citystreet or cvcs.
+    /// Which released layout --root holds: pets, citystreet, cvcs, or the MVDet layout's
+    /// wildtrack or multiviewx (also the layout for your own cameras, see the README).
     #[arg(long)]
-    layout: Preset,
+    layout: Layout,
     /// The dataset's root directory, in its released layout (see the README).
     #[arg(long)]
     root: PathBuf,
@@ -94,7 +137,8 @@ struct ImportArgs {
     #[arg(long)]
     out: PathBuf,
     /// Import at the image width and density grids of this synthetic size (tiny, small or
-    /// full) of the same benchmark, so that a model config sized for it fits; without it,
+    /// full) of the same benchmark (CityStreet's for wildtrack and multiviewx), so that a model
+    /// config sized for it fits; without it,
     /// images keep their stored size and the grids are CountFormer's (0.4 m ground cells,
     /// 128 x 128 x 8 scene volume).
     #[arg(long)]
@@ -112,8 +156,8 @@ struct ImportArgs {
     /// relative_depth or metric_depth.
     #[arg(long, default_value = "relative_disparity")]
     prior_kind: DepthPriorKind,
-    /// Training frames (PETS2009, CityStreet: the last ones in time order) or training scenes
-    /// (CVCS) held out as the validation split.
+    /// Training frames (PETS2009, CityStreet, Wildtrack, MultiviewX: the last ones in time
+    /// order) or training scenes (CVCS) held out as the validation split.
     #[arg(long, default_value_t = 0)]
     val_count: usize,
     /// Views sampled per item (CVCS).
@@ -125,6 +169,14 @@ struct ImportArgs {
     /// Metres per CVCS world unit (for its `world` coordinates and `tvec`).
     #[arg(long, default_value_t = 1.0)]
     cvcs_world_unit_m: f64,
+    /// Height of each person's head above their ground position (wildtrack, multiviewx),
+    /// metres.
+    #[arg(long, default_value_t = 1.8)]
+    person_height: f64,
+    /// Warn when labelled feet project further than this from the bottoms of their boxes
+    /// (median per camera, 1920 x 1080 pixels; wildtrack, multiviewx).
+    #[arg(long, default_value_t = 20.0)]
+    reprojection_warn_px: f64,
 }
 
 impl ImportArgs {
@@ -137,10 +189,12 @@ impl ImportArgs {
             views_per_item: self.views_per_item,
             seed: self.seed,
             cvcs_world_unit_m: self.cvcs_world_unit_m,
+            person_height_m: self.person_height,
+            reprojection_warn_px: self.reprojection_warn_px,
             ..LoadOptions::default()
         };
         if let Some(size) = self.size {
-            let like = SynthConfig::preset(self.layout, size, 0);
+            let like = SynthConfig::preset(self.layout.like(), size, 0);
             options.width = Some(like.width);
             options.density = like.density;
         }
@@ -165,8 +219,14 @@ fn import(a: &ImportArgs) -> Result<()> {
         );
     }
     let start = Instant::now();
-    let dataset = load_benchmark(a.layout, &a.root, &a.options())
-        .with_context(|| format!("loading {} from {}", a.layout.name(), a.root.display()))?;
+    let context = || format!("loading {} from {}", a.layout.name(), a.root.display());
+    let (dataset, check) = match a.layout {
+        Layout::Benchmark(p) => (load_benchmark(p, &a.root, &a.options()).with_context(context)?, None),
+        Layout::Mvdet(d) => {
+            let (dataset, check) = load_mvdet(&a.root, d, &a.options()).with_context(context)?;
+            (dataset, Some(check))
+        }
+    };
     let manifest = write_dataset(&dataset, &a.out)?;
     let views = dataset.samples.first().map(|s| &s.frame().views);
     println!(
@@ -181,6 +241,12 @@ fn import(a: &ImportArgs) -> Result<()> {
         manifest.display(),
         start.elapsed().as_secs_f64()
     );
+    if let Some(check) = check {
+        println!("{}", check.summary());
+        for w in check.warnings() {
+            tracing::warn!("{w}");
+        }
+    }
     Ok(())
 }
 
@@ -236,6 +302,11 @@ struct TrainArgs {
     /// Also run the self-supervised terms on the validation frames (transductive).
     #[arg(long)]
     ssl_on_val: bool,
+    /// Make as many supervised updates as the supervised-only run (same labeled frames, order
+    /// and rays) and add the unlabeled frames' steps between them; --steps then counts the
+    /// supervised-only run's steps.
+    #[arg(long)]
+    equal_supervised_updates: bool,
     /// Master seed of the run.
     #[arg(long)]
     seed: Option<u64>,
@@ -354,11 +425,20 @@ fn main() {
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
         .with_writer(std::io::stderr)
+        .with_ansi(log_colours())
         .init();
     if let Err(e) = run(Cli::parse()) {
         eprintln!("error: {}", error_message(&e));
         std::process::exit(1);
     }
+}
+
+/// Whether log lines carry ANSI colour codes: only when standard error is a terminal and
+/// `NO_COLOR` is unset or empty (<https://no-color.org>), so that logs piped to a file or a CI
+/// log stay plain text.
+fn log_colours() -> bool {
+    use std::io::IsTerminal;
+    std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none_or(|v| v.is_empty())
 }
 
 /// The error and its causes joined by `: `, skipping a cause whose text the message already
@@ -384,6 +464,9 @@ fn run(cli: Cli) -> Result<()> {
             let start = Instant::now();
             let manifest = write_synthetic(&config, &a.out)?;
             println!("wrote {} in {:.1} s", manifest.display(), start.elapsed().as_secs_f64());
+            let text = std::fs::read_to_string(&manifest)?;
+            let written: sslcounter_data::format::Manifest = serde_json::from_str(&text)?;
+            print!("{}", written.compute_count_stats().table());
             Ok(())
         }
         Command::Import(a) => import(&a),
@@ -458,6 +541,9 @@ fn train_config(a: &TrainArgs) -> Result<TrainConfig> {
     if a.ssl_on_val {
         config.ssl_on_val = true;
     }
+    if a.equal_supervised_updates {
+        config.equal_supervised_updates = true;
+    }
     if let Some(b) = a.batch_size {
         config.batch_size = b;
     }
@@ -489,7 +575,7 @@ fn train_run<B: AutodiffBackend>(
 ) -> Result<sslcounter_train::System<B::InnerBackend>> {
     let run = RunDir::open(out, &config.hash())?;
     sslcounter_train::run_dir::write_json_atomic(&run.path("config.json"), config)?;
-    let bar = progress_bar(config.steps, label);
+    let bar = progress_bar(sslcounter_train::step_plan(config, dataset)?.total_steps, label);
     let model = train::<B>(config, dataset, &run, &options, device, &mut |log| {
         meter.record(log.step);
         bar.set_position(log.step as u64);
@@ -536,7 +622,7 @@ fn parallel_run<B: AutodiffBackend>(
     meter: &mut Meter,
 ) -> Result<()> {
     let label = format!("train (node {} of {})", parallel.node_rank, parallel.nodes);
-    let bar = progress_bar(config.steps, &label);
+    let bar = progress_bar(sslcounter_train::step_plan(config, dataset)?.total_steps, &label);
     let options = TrainOptions { resume: args.resume, stop_after: args.stop_after };
     let mut on_step = |log: &sslcounter_train::StepLog| {
         meter.record(log.step);
@@ -591,7 +677,8 @@ impl BackendJob for TrainJob {
         } else {
             parallel_run::<B>(&config, &dataset, &self.args, &devices, &parallel, &mut meter)?;
         }
-        let steps = self.args.stop_after.map_or(config.steps, |s| s.min(config.steps));
+        let total = sslcounter_train::step_plan(&config, &dataset)?.total_steps;
+        let steps = self.args.stop_after.map_or(total, |s| s.min(total));
         println!("trained {steps} steps into {}", self.args.out.display());
         if let Some(rate) = meter.steps_per_second() {
             println!(
@@ -674,7 +761,9 @@ impl BackendJob for DemoJob {
             config.steps = s;
         }
         config.labeled_fraction = 0.7;
-        let ssl = config.clone();
+        // SSLCounter makes the supervised-only run's supervised updates (same labeled frames,
+        // order and rays), with its unlabeled steps besides, so the two differ in the SSL terms.
+        let ssl = TrainConfig { equal_supervised_updates: true, ..config.clone() };
         let no_ssl = config.clone().without_ssl();
         let inner = device.clone();
         let resume = TrainOptions { resume: true, stop_after: None };
@@ -712,11 +801,17 @@ impl BackendJob for DemoJob {
             demo_figures(&dataset, &ssl_model, &base_model, &config, &a.out.join("figures"), &inner)?;
         let results = serde_json::json!({
             "sslcounter": ssl_eval, "no_ssl": base_eval, "late_fusion": fusion_eval, "constant": constant,
-            "steps": config.steps, "labeled_fraction": config.labeled_fraction,
+            "steps": config.steps, "ssl_steps": sslcounter_train::step_plan(&ssl, &dataset)?.total_steps,
+            "labeled_fraction": config.labeled_fraction,
             "backend": backend_name, "seconds": start.elapsed().as_secs_f64(),
         });
         sslcounter_train::run_dir::write_json_atomic(&a.out.join("results.json"), &results)?;
-        println!("\ntest split, {} labels, {} steps each:", config.labeled_fraction, config.steps);
+        println!(
+            "\ntest split, {} labels, {} supervised steps each (SSLCounter: {} steps in all):",
+            config.labeled_fraction,
+            config.steps,
+            sslcounter_train::step_plan(&ssl, &dataset)?.total_steps
+        );
         print_table(&[
             ("SSLCounter", &ssl_eval),
             ("no SSL (supervised only)", &base_eval),
