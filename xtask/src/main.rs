@@ -8,8 +8,12 @@
 //! - `reproduce-tables`: the paper's six tables and two figures from the project's own code
 //!   (see [`tables`]), under `results/<profile>/`.
 //!
+//! - `learning-curve`: validation error against training steps of a supervised-only run (see
+//!   [`curve`]), to choose a profile's budget.
+//!
 //! Tasks call `cargo` rather than reimplementing it.
 
+mod curve;
 mod tables;
 
 use std::path::{Path, PathBuf};
@@ -74,6 +78,29 @@ enum Task {
         #[arg(long = "data-root", value_name = "BENCHMARK=DIR")]
         data_roots: Vec<String>,
     },
+    /// Validation scene MAE against steps of one supervised-only run (100 % labels) of a
+    /// benchmark's synthetic preset, evaluated every --every steps; writes
+    /// results/<profile>/learning-curve-<benchmark>.{json,md}.
+    LearningCurve {
+        /// Profile whose size and base config are used (smoke, cpu, gpu).
+        #[arg(long, default_value = "cpu")]
+        profile: String,
+        /// pets, citystreet or cvcs.
+        #[arg(long)]
+        benchmark: String,
+        /// Steps of the run.
+        #[arg(long)]
+        steps: usize,
+        /// Evaluate every this many steps (must divide --steps).
+        #[arg(long)]
+        every: usize,
+        /// Seed of the run.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// An already-built `sslcounter` binary (default: build the profile's).
+        #[arg(long)]
+        binary: Option<PathBuf>,
+    },
 }
 
 fn main() -> Result<()> {
@@ -91,6 +118,14 @@ fn main() -> Result<()> {
                 None => Some(build_cli(&tables::Profile::named(&profile)?)?),
             };
             tables::reproduce(&root(), &profile, &only, binary, report_only, real_roots)
+        }
+        Task::LearningCurve { profile, benchmark, steps, every, seed, binary } => {
+            let binary = match binary {
+                Some(path) if path.is_file() => path,
+                Some(path) => bail!("--binary {}: no such file", path.display()),
+                None => build_cli(&tables::Profile::named(&profile)?)?,
+            };
+            curve::learning_curve(&root(), &profile, &benchmark, steps, every, seed, binary)
         }
     }
 }

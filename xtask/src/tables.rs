@@ -64,8 +64,7 @@ impl Profile {
                 features: &[],
                 render_stride: 2,
             },
-            // Small presets and model, three seeds: meant for about two hours on 2 CPU cores, measured
-            // at about six (a `cvcs` cell takes 11-12 min; see the README).
+            // Small presets and model, five seeds (paired comparisons need them; see the claims).
             "cpu" => Profile {
                 name: "cpu",
                 size: "small",
@@ -75,7 +74,7 @@ impl Profile {
                     checkpoint_every: 40,
                     ..TrainConfig::small()
                 },
-                seeds: vec![0, 1, 2],
+                seeds: vec![0, 1, 2, 3, 4],
                 release: true,
                 backend: "ndarray",
                 features: &[],
@@ -105,7 +104,7 @@ impl Profile {
 
 /// What a cell changes in the base config.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct Variant {
+pub(crate) struct Variant {
     /// Labeled fraction of the training frames.
     pub fraction: f64,
     /// Self-supervised terms on the training frames.
@@ -121,7 +120,8 @@ pub struct Variant {
 }
 
 impl Variant {
-    const fn no_ssl(fraction: f64) -> Self {
+    /// Supervised only, at a labeled fraction.
+    pub(crate) const fn no_ssl(fraction: f64) -> Self {
         Variant { fraction, ssl_train: false, ssl_val: false, depth: false, density: false, colour: false }
     }
     const fn ssl(fraction: f64, ssl_val: bool) -> Self {
@@ -155,14 +155,18 @@ impl Variant {
         s
     }
 
-    /// The base config with this variant and `seed` applied.
-    fn config(&self, base: &TrainConfig, seed: u64) -> TrainConfig {
+    /// The base config with this variant and `seed` applied. A self-supervised variant makes
+    /// as many supervised updates as the supervised-only run of its fraction, on the same
+    /// labeled frames in the same order with the same rays (`equal_supervised_updates`), its
+    /// unlabeled steps added between them, so the pair differs in the SSL terms only.
+    pub(crate) fn config(&self, base: &TrainConfig, seed: u64) -> TrainConfig {
         let mut c = base.clone();
         c.labeled_fraction = self.fraction;
         c.seed = seed;
         if !self.any_ssl() {
             return c.without_ssl();
         }
+        c.equal_supervised_updates = true;
         c.ssl_on_train = self.ssl_train;
         c.ssl_on_val = self.ssl_val;
         if !self.depth {
@@ -211,6 +215,9 @@ fn row(name: &str, source: Source, paper: Option<(f64, Option<f64>)>) -> Row {
     Row { name: name.into(), source, paper }
 }
 
+/// The labeled fractions of Tables 4 and 5 (the paper's 70 % and 100 %, and 10 % and 30 %).
+const LABEL_FRACTIONS: [f64; 4] = [0.1, 0.3, 0.7, 1.0];
+
 /// The six tables, with the paper's numbers (reported on the real datasets).
 fn tables() -> Vec<Table> {
     use Source::*;
@@ -227,27 +234,29 @@ fn tables() -> Vec<Table> {
             row("SSLCounter (SSL on training)", Run(Variant::ssl(1.0, false)), Some(paper[2])),
         ],
     };
-    let labels_table = |id, title: &str, benchmark, paper: [(f64, f64); 5]| Table {
-        id,
-        title: title.into(),
-        benchmark,
-        per_view: false,
-        rows: vec![
-            row("70 %, no SSL", Run(v(0.7)), Some((paper[0].0, Some(paper[0].1)))),
-            row("70 %, SSL on training", Run(Variant::ssl(0.7, false)), Some((paper[1].0, Some(paper[1].1)))),
-            row("70 %, SSL on training + validation", Run(Variant::ssl(0.7, true)), None),
-            row("100 %, no SSL", Run(v(1.0)), Some((paper[2].0, Some(paper[2].1)))),
-            row(
-                "100 %, SSL on training",
-                Run(Variant::ssl(1.0, false)),
-                Some((paper[3].0, Some(paper[3].1))),
-            ),
-            row(
-                "100 %, SSL on training + validation",
-                Run(Variant::ssl(1.0, true)),
-                Some((paper[4].0, Some(paper[4].1))),
-            ),
-        ],
+    let labels_table = |id, title: &str, benchmark, paper: [(f64, f64); 5]| {
+        let p = |i: usize| Some((paper[i].0, Some(paper[i].1)));
+        let mut rows = Vec::new();
+        // The paper reports 70 % and 100 %; 10 % and 30 % ask its label-efficiency question
+        // further down.
+        for f in LABEL_FRACTIONS {
+            let pct = (f * 100.0).round();
+            let (no, on_train, on_val) = match pct as u32 {
+                70 => (p(0), p(1), None),
+                100 => (p(2), p(3), p(4)),
+                _ => (None, None, None),
+            };
+            rows.push(row(&format!("{pct} %, no SSL"), Run(v(f)), no));
+            rows.push(row(&format!("{pct} %, SSL on training"), Run(Variant::ssl(f, false)), on_train));
+            if pct >= 70.0 {
+                rows.push(row(
+                    &format!("{pct} %, SSL on training + validation"),
+                    Run(Variant::ssl(f, true)),
+                    on_val,
+                ));
+            }
+        }
+        Table { id, title: title.into(), benchmark, per_view: false, rows }
     };
     let terms_rows = |paper: [(f64, f64); 4]| {
         vec![
@@ -335,6 +344,20 @@ struct CellResult {
     /// The real dataset the cell was trained and evaluated on; absent for the synthetic preset.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     data: Option<RealData>,
+    /// The FNV-1a hash of the dataset's manifest (synthetic or imported): a cell is reused only
+    /// on the very data it was computed on (absent in cells of earlier versions: never reused).
+    #[serde(default)]
+    data_hash: Option<String>,
+    /// Optimiser steps the run made, and how many of them were supervised (on labeled frames).
+    #[serde(default)]
+    steps: Option<StepCounts>,
+}
+
+/// A run's optimiser steps, and how many of them were on labeled frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+struct StepCounts {
+    total: usize,
+    supervised: usize,
 }
 
 /// A real benchmark imported for a reproduction (`--data-root BENCHMARK=DIR`).
@@ -402,15 +425,30 @@ pub fn parse_data_roots(values: &[String]) -> Result<BTreeMap<String, PathBuf>> 
     Ok(roots)
 }
 
-/// The dataset a benchmark's cells use: its directory and, for real data, what it is.
-struct DataSet {
-    dir: PathBuf,
+/// The dataset a benchmark's cells use: its directory, its manifest's hash and, for real data,
+/// what it is.
+pub(crate) struct DataSet {
+    pub(crate) dir: PathBuf,
+    /// FNV-1a of the manifest (empty when the data is neither on disk nor recorded).
+    pub(crate) hash: String,
     real: Option<RealData>,
 }
 
-struct Context_ {
+/// What a synthetic benchmark's generated data was, recorded beside the cells
+/// (`data-<benchmark>.json`, committed) so that a report on a fresh clone knows which cells
+/// belong to the current twins without generating them.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct DataIdentity {
+    benchmark: String,
+    size: String,
+    manifest_hash: String,
+    /// The splits' count distributions, as the manifest records them.
+    count_stats: serde_json::Value,
+}
+
+pub(crate) struct Context_ {
     root: PathBuf,
-    profile: Profile,
+    pub(crate) profile: Profile,
     /// The `sslcounter` binary; `None` in a report-only run given no `--binary`, which then
     /// fails with a clear message wherever the binary would be needed (missing synthetic data).
     binary: Option<PathBuf>,
@@ -421,9 +459,20 @@ struct Context_ {
 }
 
 impl Context_ {
+    /// A context that trains on synthetic data with `binary`.
+    pub(crate) fn new(root: &Path, profile: Profile, binary: Option<PathBuf>) -> Self {
+        Context_ {
+            root: root.to_path_buf(),
+            profile,
+            binary,
+            report_only: false,
+            real_roots: BTreeMap::new(),
+        }
+    }
+
     /// `results/<profile>/`, or `results/<profile>-real/` when any benchmark is real data (so a
     /// reproduction on real datasets never mixes with the committed synthetic one).
-    fn dir(&self) -> PathBuf {
+    pub(crate) fn dir(&self) -> PathBuf {
         let name = if self.real_roots.is_empty() {
             self.profile.name.to_string()
         } else {
@@ -439,12 +488,15 @@ impl Context_ {
         };
         self.dir().join("data").join(name)
     }
-    /// `<benchmark>` or, on real data, `<benchmark>-real-<manifest hash>`.
+    /// `<benchmark>-<manifest hash>` or, on real data, `<benchmark>-real-<manifest hash>`.
     fn data_key(benchmark: &str, data: &DataSet) -> String {
         match &data.real {
             Some(real) => format!("{benchmark}-{}", real.tag()),
-            None => benchmark.to_string(),
+            None => format!("{benchmark}-{}", &data.hash[..data.hash.len().min(8)]),
         }
+    }
+    fn identity_path(&self, benchmark: &str) -> PathBuf {
+        self.dir().join(format!("data-{benchmark}.json"))
     }
     fn run_dir(&self, benchmark: &str, data: &DataSet, config: &TrainConfig) -> PathBuf {
         self.dir().join("runs").join(format!("{}-{}", Self::data_key(benchmark, data), config.hash()))
@@ -484,16 +536,24 @@ impl Context_ {
     /// The benchmark's dataset without generating a synthetic preset (a real one is imported
     /// now: its identity is the imported manifest's hash).
     fn dataset(&self, benchmark: &str) -> Result<DataSet> {
-        if self.real_roots.contains_key(benchmark) {
-            self.ensure_data(benchmark)
-        } else {
-            Ok(DataSet { dir: self.data(benchmark), real: None })
+        let dir = self.data(benchmark);
+        if self.real_roots.contains_key(benchmark) || !self.report_only || dir.join("manifest.json").exists()
+        {
+            return self.ensure_data(benchmark);
         }
+        // A report on a fresh clone: the recorded identity of the twins the cells were made on.
+        let identity = self.identity_path(benchmark);
+        let hash = if identity.exists() {
+            read_json::<DataIdentity>(&identity)?.manifest_hash
+        } else {
+            String::new()
+        };
+        Ok(DataSet { dir, hash, real: None })
     }
 
     /// The benchmark's dataset, generated (synthetic preset) or imported (`--data-root`) on
     /// first use.
-    fn ensure_data(&self, benchmark: &str) -> Result<DataSet> {
+    pub(crate) fn ensure_data(&self, benchmark: &str) -> Result<DataSet> {
         let dir = self.data(benchmark);
         let manifest = dir.join("manifest.json");
         let real_root = self.real_roots.get(benchmark);
@@ -533,13 +593,22 @@ impl Context_ {
                 }
             }
         }
+        let bytes = std::fs::read(&manifest).with_context(|| format!("reading {}", manifest.display()))?;
+        let hash = fnv1a(&bytes);
+        let value: serde_json::Value =
+            serde_json::from_slice(&bytes).with_context(|| format!("parsing {}", manifest.display()))?;
         let real = match real_root {
-            None => None,
+            None => {
+                let identity = DataIdentity {
+                    benchmark: benchmark.into(),
+                    size: self.profile.size.into(),
+                    manifest_hash: hash.clone(),
+                    count_stats: value["count_stats"].clone(),
+                };
+                write_file(&self.identity_path(benchmark), &serde_json::to_string_pretty(&identity)?)?;
+                None
+            }
             Some(root) => {
-                let bytes =
-                    std::fs::read(&manifest).with_context(|| format!("reading {}", manifest.display()))?;
-                let value: serde_json::Value = serde_json::from_slice(&bytes)
-                    .with_context(|| format!("parsing {}", manifest.display()))?;
                 check_import_source(&value, root, &dir)?;
                 let count = |split: &str| value["splits"][split].as_array().map_or(0, Vec::len);
                 if count("train") == 0 {
@@ -552,10 +621,10 @@ impl Context_ {
                         dir.display()
                     );
                 }
-                Some(RealData { root: root.clone(), manifest_hash: fnv1a(&bytes) })
+                Some(RealData { root: root.clone(), manifest_hash: hash.clone() })
             }
         };
-        Ok(DataSet { dir, real })
+        Ok(DataSet { dir, hash, real })
     }
 
     /// The cell's result on disk, when there is one for this config and data.
@@ -574,7 +643,8 @@ impl Context_ {
         let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
         let cell: CellResult =
             serde_json::from_str(&text).with_context(|| format!("{}: not a cell result", path.display()))?;
-        Ok((cell.config_hash == config.hash() && cell.data == data.real).then_some(cell))
+        let same_data = cell.data == data.real && cell.data_hash.as_deref() == Some(data.hash.as_str());
+        Ok((cell.config_hash == config.hash() && same_data).then_some(cell))
     }
 
     /// Runs (or reads back) one cell.
@@ -588,18 +658,13 @@ impl Context_ {
         let start = Instant::now();
         let run = self.train(benchmark, data, variant, seed)?;
         let train_seconds = start.elapsed().as_secs_f64();
-        let (d, r) = (path_str(&data.dir)?, path_str(&run)?);
         let start = Instant::now();
-        let mut args =
-            vec!["eval", "--data", d, "--run", r, "--split", "test", "--backend", self.profile.backend];
-        if !variant.any_ssl() {
-            args.push("--late-fusion");
-        }
-        self.sslcounter(&args)?;
+        let eval = self.eval(data, &run, "test", !variant.any_ssl())?;
         let eval_seconds = start.elapsed().as_secs_f64();
-        let eval: Evaluation = read_json(&run.join("eval-test.json"))?;
         let late_fusion =
             if variant.any_ssl() { None } else { Some(read_json(&run.join("eval-test-late-fusion.json"))?) };
+        // Written by the run's first invocation (absent in runs begun by an earlier version).
+        let plan = read_json::<sslcounter_train::StepPlan>(&run.join("schedule.json")).ok();
         let cell = CellResult {
             profile: self.profile.name.into(),
             benchmark: benchmark.into(),
@@ -613,14 +678,47 @@ impl Context_ {
             eval_seconds,
             backend: self.profile.backend.into(),
             data: data.real.clone(),
+            data_hash: Some(data.hash.clone()),
+            steps: plan.map(|p| StepCounts { total: p.total_steps, supervised: p.supervised_samples }),
         };
         write_file(&path, &serde_json::to_string_pretty(&cell)?)?;
         Ok(cell)
     }
 
+    /// Evaluates a run's latest checkpoint on `split` (and the late-fusion baseline on it) and
+    /// returns the model's evaluation.
+    pub(crate) fn eval(
+        &self,
+        data: &DataSet,
+        run: &Path,
+        split: &str,
+        late_fusion: bool,
+    ) -> Result<Evaluation> {
+        let (d, r) = (path_str(&data.dir)?, path_str(run)?);
+        let mut args =
+            vec!["eval", "--data", d, "--run", r, "--split", split, "--backend", self.profile.backend];
+        if late_fusion {
+            args.push("--late-fusion");
+        }
+        self.sslcounter(&args)?;
+        read_json(&run.join(format!("eval-{split}.json")))
+    }
+
     /// Trains (or, with `--resume`, finishes; a finished run is left as it is) the cell's run and
     /// returns its directory.
     fn train(&self, benchmark: &str, data: &DataSet, variant: &Variant, seed: u64) -> Result<PathBuf> {
+        self.train_until(benchmark, data, variant, seed, None)
+    }
+
+    /// [`Context_::train`], stopping once `stop_after` steps are done when given.
+    pub(crate) fn train_until(
+        &self,
+        benchmark: &str,
+        data: &DataSet,
+        variant: &Variant,
+        seed: u64,
+        stop_after: Option<usize>,
+    ) -> Result<PathBuf> {
         let config = variant.config(&self.profile.base, seed);
         // Generates the synthetic preset on first use (real data was imported, and its manifest
         // read, by `dataset`, so it is not read again for every cell).
@@ -633,7 +731,8 @@ impl Context_ {
         let config_file = self.dir().join("runs").join(format!("{key}-{}.config.json", config.hash()));
         std::fs::write(&config_file, serde_json::to_string_pretty(&config)?)?;
         let (d, r, c) = (path_str(&data.dir)?, path_str(&run)?, path_str(&config_file)?);
-        self.sslcounter(&[
+        let stop = stop_after.map(|s| s.to_string());
+        let mut args = vec![
             "train",
             "--data",
             d,
@@ -644,7 +743,11 @@ impl Context_ {
             "--resume",
             "--backend",
             self.profile.backend,
-        ])?;
+        ];
+        if let Some(stop) = &stop {
+            args.extend(["--stop-after", stop.as_str()]);
+        }
+        self.sslcounter(&args)?;
         Ok(run)
     }
 
@@ -657,11 +760,16 @@ impl Context_ {
         if self.report_only && !generated && path.exists() {
             return read_json(&path);
         }
-        let data = self.ensure_data(benchmark)?;
-        let dataset = sslcounter_data::read_dataset(&data.dir)?;
-        let eval = sslcounter_train::constant_baseline(&dataset, 1.0, 0, sslcounter_data::Split::Test)?;
+        let eval = self.constant_on(benchmark, sslcounter_data::Split::Test)?;
         write_file(&path, &serde_json::to_string_pretty(&eval)?)?;
         Ok(eval)
+    }
+
+    /// The constant baseline (mean training count, all labels) evaluated on `split`.
+    pub(crate) fn constant_on(&self, benchmark: &str, split: sslcounter_data::Split) -> Result<Evaluation> {
+        let data = self.ensure_data(benchmark)?;
+        let dataset = sslcounter_data::read_dataset(&data.dir)?;
+        Ok(sslcounter_train::constant_baseline(&dataset, 1.0, 0, split)?)
     }
 }
 
@@ -676,7 +784,7 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
 
 /// Writes through a temporary file and a rename, so that an interrupted run never leaves a
 /// half-written cell that a later run would trust.
-fn write_file(path: &Path, text: &str) -> Result<()> {
+pub(crate) fn write_file(path: &Path, text: &str) -> Result<()> {
     if let Some(parent) = path.parent() {
         std::fs::create_dir_all(parent)?;
     }
@@ -700,29 +808,99 @@ struct Aggregate {
     seeds: usize,
     scene_mae: (f64, f64),
     scene_nae: (f64, f64),
+    /// Mean signed error of the scene count (mean, sd over seeds).
+    scene_bias: (f64, f64),
+    /// Pearson r of predicted and true scene counts (mean, sd over the seeds where defined).
+    scene_r: Option<(f64, f64)>,
     /// Per view: (MAE mean, sd), (NAE mean, sd).
     per_view: Vec<((f64, f64), (f64, f64))>,
-    scene_mae_values: Vec<f64>,
+    /// Scene MAE of each seed, for the paired comparisons of the claims.
+    scene_mae_by_seed: BTreeMap<u64, f64>,
 }
 
-fn aggregate(evals: &[&Evaluation]) -> Aggregate {
-    let pick = |f: &dyn Fn(&Evaluation) -> f64| evals.iter().map(|e| f(e)).collect::<Vec<_>>();
-    let views = evals.iter().map(|e| e.per_view.len()).min().unwrap_or(0);
+fn aggregate(evals: &[(u64, &Evaluation)]) -> Aggregate {
+    let pick = |f: &dyn Fn(&Evaluation) -> f64| evals.iter().map(|(_, e)| f(e)).collect::<Vec<_>>();
+    let views = evals.iter().map(|(_, e)| e.per_view.len()).min().unwrap_or(0);
     let per_view = (0..views)
         .map(|v| {
-            let mae: Vec<f64> = evals.iter().map(|e| e.per_view[v].mae).collect();
-            let nae: Vec<f64> = evals.iter().map(|e| e.per_view[v].nae).collect();
+            let mae: Vec<f64> = evals.iter().map(|(_, e)| e.per_view[v].mae).collect();
+            let nae: Vec<f64> = evals.iter().map(|(_, e)| e.per_view[v].nae).collect();
             (mean_sd(&mae), mean_sd(&nae))
         })
         .collect();
-    let scene_mae_values = pick(&|e| e.scene.mae);
+    let rs: Vec<f64> = evals.iter().filter_map(|(_, e)| e.scene.r).collect();
     Aggregate {
         seeds: evals.len(),
-        scene_mae: mean_sd(&scene_mae_values),
+        scene_mae: mean_sd(&pick(&|e| e.scene.mae)),
         scene_nae: mean_sd(&pick(&|e| e.scene.nae)),
+        scene_bias: mean_sd(&pick(&|e| e.scene.bias)),
+        scene_r: (!rs.is_empty()).then(|| mean_sd(&rs)),
         per_view,
-        scene_mae_values,
+        scene_mae_by_seed: evals.iter().map(|(s, e)| (*s, e.scene.mae)).collect(),
     }
+}
+
+/// A paired comparison of two rows over the seeds both have: per seed, `worse - better` scene
+/// MAE (positive: the claim's direction).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Paired {
+    /// Seeds in both rows.
+    n: usize,
+    /// Mean of the paired differences.
+    mean: f64,
+    /// Its standard error, `sd / sqrt(n)` (NaN below two seeds).
+    se: f64,
+    /// Student-t 95 % interval of the mean (t with `n - 1` degrees of freedom).
+    interval: (f64, f64),
+}
+
+impl Paired {
+    fn of(better: &Aggregate, worse: &Aggregate) -> Self {
+        let diffs: Vec<f64> = better
+            .scene_mae_by_seed
+            .iter()
+            .filter_map(|(seed, b)| worse.scene_mae_by_seed.get(seed).map(|w| w - b))
+            .collect();
+        let n = diffs.len();
+        let (mean, sd) = mean_sd(&diffs);
+        if n < 2 {
+            return Paired { n, mean, se: f64::NAN, interval: (f64::NAN, f64::NAN) };
+        }
+        let se = sd / (n as f64).sqrt();
+        let half = t_quantile_975(n - 1) * se;
+        Paired { n, mean, se, interval: (mean - half, mean + half) }
+    }
+
+    /// "supported" when the interval excludes zero in the claim's direction, "contradicted" when
+    /// it excludes zero the other way, else "cannot tell".
+    fn verdict(&self) -> &'static str {
+        if self.n < 2 {
+            "cannot tell (fewer than two paired seeds)"
+        } else if self.interval.0 > 0.0 {
+            "supported"
+        } else if self.interval.1 < 0.0 {
+            "contradicted"
+        } else {
+            "cannot tell"
+        }
+    }
+
+    /// The smallest number of seeds at which the observed mean and spread would give an
+    /// interval excluding zero (`t_{n-1} sd / sqrt(n) < |mean|`); `None` when the mean is 0 or
+    /// more than 1000 would be needed.
+    fn seeds_to_decide(&self) -> Option<usize> {
+        if self.n < 2 || self.mean == 0.0 || !self.mean.is_finite() {
+            return None;
+        }
+        let sd = self.se * (self.n as f64).sqrt();
+        (2..=1000).find(|&n| t_quantile_975(n - 1) * sd / (n as f64).sqrt() < self.mean.abs())
+    }
+}
+
+/// The 0.975 quantile of Student's t with `df` degrees of freedom.
+fn t_quantile_975(df: usize) -> f64 {
+    use statrs::distribution::{ContinuousCDF, StudentsT};
+    StudentsT::new(0.0, 1.0, df as f64).map_or(f64::NAN, |t| t.inverse_cdf(0.975))
 }
 
 fn fmt_pm((m, s): (f64, f64), digits: usize, seeds: usize) -> String {
@@ -889,27 +1067,6 @@ fn update_readme(readme: &Path, md: &str, prefix: &str) -> Result<()> {
     write_file(readme, &updated)
 }
 
-/// Whether a difference `a - b` of means (positive: `b` is better) is supported at about two
-/// standard errors.
-fn verdict(better: &Aggregate, worse: &Aggregate) -> (f64, f64, &'static str) {
-    let diff = worse.scene_mae.0 - better.scene_mae.0;
-    let n = better.seeds.min(worse.seeds);
-    if n < 2 {
-        return (diff, f64::NAN, "cannot tell (one seed)");
-    }
-    let se = (better.scene_mae.1.powi(2) / better.seeds as f64
-        + worse.scene_mae.1.powi(2) / worse.seeds as f64)
-        .sqrt();
-    let v = if diff > 2.0 * se {
-        "supported"
-    } else if diff < -2.0 * se {
-        "not supported (the opposite holds)"
-    } else {
-        "cannot tell at this number of seeds"
-    };
-    (diff, se, v)
-}
-
 fn write_report(
     ctx: &Context_,
     tables: &[Table],
@@ -922,15 +1079,15 @@ fn write_report(
     let p = &ctx.profile;
     let lookup = |benchmark: &str, source: &Source| -> Option<Aggregate> {
         match source {
-            Source::Constant => constants.get(benchmark).map(|e| aggregate(&[e])),
+            Source::Constant => constants.get(benchmark).map(|e| aggregate(&[(0, e)])),
             Source::Run(v) | Source::LateFusion(v) => {
-                let evals: Vec<&Evaluation> = p
+                let evals: Vec<(u64, &Evaluation)> = p
                     .seeds
                     .iter()
                     .filter_map(|s| cells.get(&(benchmark.to_string(), v.label(), *s)))
                     .filter_map(|c| match source {
-                        Source::LateFusion(_) => c.late_fusion.as_ref(),
-                        _ => Some(&c.eval),
+                        Source::LateFusion(_) => c.late_fusion.as_ref().map(|e| (c.seed, e)),
+                        _ => Some((c.seed, &c.eval)),
                     })
                     .collect();
                 (!evals.is_empty()).then(|| aggregate(&evals))
@@ -963,7 +1120,10 @@ fn write_report(
     md.push_str(&format!(
         "# Reproduction: profile `{}`\n\n{data_text}, model `{}`, {} steps per run, seeds {:?}, \
          backend `{}`. Every number is the test split's, as mean ± standard deviation over the seeds \
-         (no ± with one seed). Paper columns are the numbers the paper reports **on the real datasets**; \
+         (no ± with one seed). Self-supervised runs make the supervised-only run's {} supervised \
+         updates (same labeled frames, order and rays per seed) and their unlabeled steps besides. \
+         Bias is the mean signed error of the scene count (predicted - true), r Pearson's \
+         correlation of predicted and true scene counts over the test frames. Paper columns are the numbers the paper reports **on the real datasets**; \
          {paper_text}.\n\n\
          Written {}. This invocation trained {ran} new cells and took {seconds:.0} s; the {} cells \
          used took {train_total:.0} s of training and evaluation in all. Machine: {}.\n\n",
@@ -972,6 +1132,7 @@ fn write_report(
         p.base.steps,
         p.seeds,
         p.backend,
+        p.base.steps,
         utc_now(),
         cells.len(),
         machine()
@@ -991,13 +1152,13 @@ fn write_report(
         } else {
             0
         };
-        let mut header = "| method | scene MAE | scene NAE |".to_string();
+        let mut header = "| method | scene MAE | scene NAE | bias | r |".to_string();
         for v in 0..views {
             header.push_str(&format!(" C{} MAE/NAE |", v + 1));
         }
         header.push_str(" paper (real data) MAE/NAE |\n");
         md.push_str(&header);
-        md.push_str(&format!("|---|---:|---:|{}---:|\n", "---:|".repeat(views)));
+        md.push_str(&format!("|---|---:|---:|---:|---:|{}---:|\n", "---:|".repeat(views)));
         let mut json_rows = Vec::new();
         for r in &t.rows {
             let agg = lookup(t.benchmark, &r.source);
@@ -1008,11 +1169,13 @@ fn write_report(
             };
             match &agg {
                 Some(a) => {
+                    let r_text = a.scene_r.map_or("-".into(), |r| fmt_pm(r, 2, a.seeds));
                     let mut line = format!(
-                        "| {} | {} | {} |",
+                        "| {} | {} | {} | {} | {r_text} |",
                         r.name,
                         fmt_pm(a.scene_mae, 2, a.seeds),
-                        fmt_pm(a.scene_nae, 3, a.seeds)
+                        fmt_pm(a.scene_nae, 3, a.seeds),
+                        fmt_pm(a.scene_bias, 2, a.seeds),
                     );
                     for v in 0..views {
                         match a.per_view.get(v) {
@@ -1023,7 +1186,9 @@ fn write_report(
                     line.push_str(&format!(" {paper} |\n"));
                     md.push_str(&line);
                 }
-                None => md.push_str(&format!("| {} | not run | |{} {paper} |\n", r.name, " |".repeat(views))),
+                None => {
+                    md.push_str(&format!("| {} | not run | | | |{} {paper} |\n", r.name, " |".repeat(views)))
+                }
             }
             json_rows.push(serde_json::json!({ "method": r.name, "ours": agg, "paper_real_data": r.paper }));
         }
@@ -1070,8 +1235,15 @@ fn claims(lookup: &dyn Fn(&str, &Source) -> Option<Aggregate>) -> String {
     let t = Variant::terms;
     let mut list: Vec<(String, &str, Source, Source)> = Vec::new();
     for b in ["citystreet", "cvcs"] {
-        list.push((format!("SSL beats no SSL at 70 % labels ({b})"), b, Run(ssl(0.7, false)), Run(v(0.7))));
-        list.push((format!("SSL beats no SSL at 100 % labels ({b})"), b, Run(ssl(1.0, false)), Run(v(1.0))));
+        for f in LABEL_FRACTIONS {
+            let pct = (f * 100.0).round();
+            list.push((
+                format!("SSL beats no SSL at {pct} % labels ({b})"),
+                b,
+                Run(ssl(f, false)),
+                Run(v(f)),
+            ));
+        }
         list.push((
             format!("SSL on validation too beats SSL on training only, 100 % ({b})"),
             b,
@@ -1106,19 +1278,40 @@ fn claims(lookup: &dyn Fn(&str, &Source) -> Option<Aggregate>) -> String {
         ));
     }
     let mut md = String::from(
-        "## Claims\n\nFor each claim of the paper: the scene-MAE difference in the claim's direction \
-         (positive means the claim's better method is better here), its standard error over seeds, \
-         and whether this run supports it (difference beyond two standard errors).\n\n\
-         | claim | difference | std. error | verdict |\n|---|---:|---:|---|\n",
+        "## Claims\n\nFor each claim of the paper, paired by seed (the two runs of a seed share the \
+         labeled frames, initial weights and supervised rays): the mean over seeds of the scene-MAE \
+         difference in the claim's direction (positive: the claim's better method is better here), \
+         its standard error, the Student-t 95 % interval (n - 1 degrees of freedom) and the verdict: \
+         supported when the interval excludes zero in the claim's direction, contradicted when it \
+         excludes zero the other way, else cannot tell. The last column is the number of seeds at \
+         which the observed mean and spread would decide it.\n\n\
+         | claim | seeds | difference | std. error | 95 % interval | verdict | seeds to decide |\n\
+         |---|---:|---:|---:|---|---|---:|\n",
     );
+    let num = |x: f64, digits: usize| if x.is_finite() { format!("{x:.digits$}") } else { "-".into() };
     for (name, b, better, worse) in list {
         match (lookup(b, &better), lookup(b, &worse)) {
             (Some(x), Some(y)) => {
-                let (diff, se, verdict) = verdict(&x, &y);
-                let se = if se.is_finite() { format!("{se:.2}") } else { "-".into() };
-                md.push_str(&format!("| {name} | {diff:+.2} | {se} | {verdict} |\n"));
+                let p = Paired::of(&x, &y);
+                let interval = if p.interval.0.is_finite() {
+                    format!("[{:+.2}, {:+.2}]", p.interval.0, p.interval.1)
+                } else {
+                    "-".into()
+                };
+                let decide = match (p.verdict(), p.seeds_to_decide()) {
+                    ("supported" | "contradicted", _) => "decided".into(),
+                    (_, Some(n)) => n.to_string(),
+                    (_, None) => "-".into(),
+                };
+                md.push_str(&format!(
+                    "| {name} | {} | {:+.2} | {} | {interval} | {} | {decide} |\n",
+                    p.n,
+                    p.mean,
+                    num(p.se, 2),
+                    p.verdict()
+                ));
             }
-            _ => md.push_str(&format!("| {name} | | | not run (select its tables) |\n")),
+            _ => md.push_str(&format!("| {name} | | | | | not run (select its tables) | |\n")),
         }
     }
     md.push('\n');
@@ -1126,7 +1319,7 @@ fn claims(lookup: &dyn Fn(&str, &Source) -> Option<Aggregate>) -> String {
 }
 
 /// The CPU model and core count, from `/proc/cpuinfo` where there is one.
-fn machine() -> String {
+pub(crate) fn machine() -> String {
     let cpus = std::thread::available_parallelism().map_or(0, |n| n.get());
     format!("{}, {cpus} threads", cpu_model())
 }
@@ -1177,74 +1370,166 @@ mod tests {
         assert!(check_import_source(&synthetic, Path::new("/data/CityStreet"), dir).is_err());
     }
 
+    /// A finished cell of `variant` on `benchmark` with `seed`, on data of `data_hash`, whose
+    /// test predictions are `truth + offset` (so its scene MAE is `|offset|`).
+    fn fake_cell(benchmark: &str, variant: &Variant, seed: u64, data_hash: &str, offset: f64) -> CellResult {
+        let profile = Profile::named("cpu").unwrap();
+        let config = variant.config(&profile.base, seed);
+        let pairs: Vec<(f64, f64)> =
+            (0..6).map(|i| (20.0 + 3.0 * i as f64 + offset, 20.0 + 3.0 * i as f64)).collect();
+        let eval = Evaluation::new(pairs.clone(), &[pairs]);
+        CellResult {
+            profile: "cpu".into(),
+            benchmark: benchmark.into(),
+            variant: *variant,
+            seed,
+            config_hash: config.hash(),
+            config,
+            late_fusion: (!variant.any_ssl()).then(|| eval.clone()),
+            eval,
+            train_seconds: 1.0,
+            eval_seconds: 1.0,
+            backend: "ndarray".into(),
+            data: None,
+            data_hash: Some(data_hash.into()),
+            steps: Some(StepCounts { total: 10, supervised: 10 }),
+        }
+    }
+
     #[test]
     fn real_data_cells_are_named_and_matched_apart_from_synthetic_ones() {
-        let synthetic = DataSet { dir: PathBuf::from("d"), real: None };
+        let hash = fnv1a(b"synthetic manifest");
+        let synthetic = DataSet { dir: PathBuf::from("d"), hash: hash.clone(), real: None };
         let real = RealData { root: PathBuf::from("/data/CityStreet"), manifest_hash: fnv1a(b"manifest") };
-        let imported = DataSet { dir: PathBuf::from("d"), real: Some(real.clone()) };
-        assert_eq!(Context_::data_key("citystreet", &synthetic), "citystreet");
+        let imported =
+            DataSet { dir: PathBuf::from("d"), hash: fnv1a(b"manifest"), real: Some(real.clone()) };
+        assert_eq!(Context_::data_key("citystreet", &synthetic), format!("citystreet-{}", &hash[..8]));
         assert_eq!(Context_::data_key("citystreet", &imported), format!("citystreet-{}", real.tag()));
         assert_eq!(real.tag(), format!("real-{}", &fnv1a(b"manifest")[..8]));
         assert_ne!(fnv1a(b"manifest"), fnv1a(b"manifesu"));
 
-        // Cells written before real data existed carry no `data` and stay synthetic cells.
-        let committed = Path::new(env!("CARGO_MANIFEST_DIR")).join("../results/cpu/cells");
-        let any = std::fs::read_dir(&committed).unwrap().next().unwrap().unwrap().path();
-        let cell: CellResult = serde_json::from_str(&std::fs::read_to_string(&any).unwrap()).unwrap();
-        assert_eq!(cell.data, synthetic.real);
-        let text = serde_json::to_string(&CellResult { data: Some(real.clone()), ..cell }).unwrap();
+        let cell = fake_cell("citystreet", &Variant::no_ssl(1.0), 0, &hash, 1.0);
+        let text = serde_json::to_string(&CellResult { data: Some(real.clone()), ..cell.clone() }).unwrap();
         let back: CellResult = serde_json::from_str(&text).unwrap();
         assert_eq!(back.data, Some(real));
+        // A cell of an earlier version (no data hash) reads, and is never taken for current data.
+        let mut old: serde_json::Value = serde_json::to_value(&cell).unwrap();
+        old.as_object_mut().unwrap().remove("data_hash");
+        old.as_object_mut().unwrap().remove("steps");
+        let old: CellResult = serde_json::from_value(old).unwrap();
+        assert_eq!(old.data_hash, None);
+    }
+
+    #[test]
+    fn paired_intervals_and_verdicts() {
+        let mk = |values: &[(u64, f64)]| Aggregate {
+            seeds: values.len(),
+            scene_mae: (0.0, 0.0),
+            scene_nae: (0.0, 0.0),
+            scene_bias: (0.0, 0.0),
+            scene_r: None,
+            per_view: vec![],
+            scene_mae_by_seed: values.iter().copied().collect(),
+        };
+        // Differences 1.0, 1.2, 1.4 (seed 9 is in one row only and is not paired): mean 1.2,
+        // sd 0.2, se 0.2 / sqrt(3); t(0.975, 2) = 4.303, so the interval is [0.70, 1.70].
+        let better = mk(&[(0, 1.0), (1, 1.0), (2, 1.0), (9, 5.0)]);
+        let worse = mk(&[(0, 2.0), (1, 2.2), (2, 2.4)]);
+        let p = Paired::of(&better, &worse);
+        assert_eq!(p.n, 3);
+        assert!((p.mean - 1.2).abs() < 1e-12);
+        assert!((p.se - 0.2 / 3f64.sqrt()).abs() < 1e-12);
+        assert!((t_quantile_975(2) - 4.302_652_7).abs() < 1e-5);
+        assert!((p.interval.0 - (1.2 - 4.302_652_7 * 0.2 / 3f64.sqrt())).abs() < 1e-5);
+        assert_eq!(p.verdict(), "supported");
+        // Differences 1, 2, 3: the same sign, but at n = 3 the interval [-0.48, 4.48] holds zero
+        // (two standard errors would have called it).
+        let wide = Paired::of(&better, &mk(&[(0, 2.0), (1, 3.0), (2, 4.0)]));
+        assert_eq!(wide.verdict(), "cannot tell");
+        assert!(wide.mean > 2.0 * wide.se);
+        assert_eq!(Paired::of(&worse, &better).verdict(), "contradicted");
+        // Same means, larger spread: cannot tell, and the seeds it would take.
+        let noisy = mk(&[(0, 0.0), (1, 5.0), (2, 1.0)]);
+        let q = Paired::of(&better, &noisy);
+        assert_eq!(q.verdict(), "cannot tell");
+        let n = q.seeds_to_decide().unwrap();
+        let sd = q.se * 3f64.sqrt();
+        assert!(t_quantile_975(n - 1) * sd / (n as f64).sqrt() < q.mean.abs());
+        assert!(t_quantile_975(n - 2) * sd / ((n - 1) as f64).sqrt() >= q.mean.abs());
+        assert_eq!(
+            Paired::of(&mk(&[(0, 1.0)]), &mk(&[(0, 2.0)])).verdict(),
+            "cannot tell (fewer than two paired seeds)"
+        );
+        // The normal limit.
+        assert!((t_quantile_975(100_000) - 1.959_964).abs() < 1e-4);
     }
 
     #[test]
     fn report_only_needs_no_binary_and_trains_nothing() {
-        let committed = Path::new(env!("CARGO_MANIFEST_DIR")).join("../results/cpu");
         let tmp = tempfile::tempdir().unwrap();
         let dir = tmp.path().join("results/cpu");
-        std::fs::create_dir_all(dir.join("cells")).unwrap();
-        let mut stale = None;
-        for entry in std::fs::read_dir(committed.join("cells")).unwrap() {
-            let path = entry.unwrap().path();
-            let name = path.file_name().unwrap().to_str().unwrap().to_string();
-            let mut text = std::fs::read_to_string(&path).unwrap();
-            // One pets cell goes stale: a report-only run must not retrain it.
-            if stale.is_none() && name.starts_with("pets-") {
-                let mut cell: serde_json::Value = serde_json::from_str(&text).unwrap();
-                cell["config_hash"] = "stale".into();
-                text = cell.to_string();
-                stale = Some(name.clone());
+        let hash = fnv1a(b"pets twins");
+        let ctx = Context_ {
+            root: tmp.path().to_path_buf(),
+            profile: Profile::named("cpu").unwrap(),
+            binary: None,
+            report_only: true,
+            real_roots: BTreeMap::new(),
+        };
+        let data = DataSet { dir: ctx.data("pets"), hash: hash.clone(), real: None };
+        let (base, ssl) = (Variant::no_ssl(1.0), Variant::ssl(1.0, false));
+        let mut written = 0;
+        for seed in ctx.profile.seeds.clone() {
+            for (variant, offset) in [(base, 2.0 + seed as f64 * 0.1), (ssl, 1.0)] {
+                let cell = fake_cell("pets", &variant, seed, &hash, offset);
+                let path = ctx.cell_path("pets", &data, &variant, seed, &cell.config);
+                write_file(&path, &serde_json::to_string(&cell).unwrap()).unwrap();
+                written += 1;
             }
-            std::fs::write(dir.join("cells").join(name), text).unwrap();
         }
-        assert!(stale.is_some(), "no committed pets cells");
-        // Without the pets constant and without data, the binary would be needed: a clear error.
+        // A cell of other twins (another data hash) is not used, and not retrained.
+        let other = DataSet { dir: ctx.data("pets"), hash: fnv1a(b"old twins"), real: None };
+        let stale = fake_cell("pets", &base, 0, &other.hash, 9.0);
+        write_file(
+            &ctx.cell_path("pets", &other, &base, 0, &stale.config),
+            &serde_json::to_string(&stale).unwrap(),
+        )
+        .unwrap();
+        // Without the constant, the data or its recorded identity, the binary would be needed.
         let table1 = ["table1".to_string()];
         let err = reproduce(tmp.path(), "cpu", &table1, None, true, BTreeMap::new()).unwrap_err();
         assert!(err.to_string().contains("--report-only was given no --binary"), "{err:#}");
         assert!(!dir.join("tables.md").exists());
 
-        for benchmark in ["pets", "citystreet", "cvcs"] {
-            let name = format!("constant-{benchmark}.json");
-            std::fs::copy(committed.join(&name), dir.join(&name)).unwrap();
-        }
+        let constant = fake_cell("pets", &base, 0, &hash, 5.0).eval;
+        write_file(&dir.join("constant-pets.json"), &serde_json::to_string(&constant).unwrap()).unwrap();
+        let identity = DataIdentity {
+            benchmark: "pets".into(),
+            size: "small".into(),
+            manifest_hash: hash,
+            count_stats: serde_json::Value::Null,
+        };
+        write_file(&ctx.identity_path("pets"), &serde_json::to_string(&identity).unwrap()).unwrap();
         let figure = dir.join("figures/pets/birds-eye.png");
         std::fs::create_dir_all(figure.parent().unwrap()).unwrap();
         std::fs::write(&figure, b"png").unwrap();
-        reproduce(tmp.path(), "cpu", &[], None, true, BTreeMap::new()).unwrap();
+        reproduce(tmp.path(), "cpu", &table1, None, true, BTreeMap::new()).unwrap();
         let tables = std::fs::read_to_string(dir.join("tables.md")).unwrap();
-        assert!(tables.contains("Table 1: PETS2009") && tables.contains("Table 6"), "{tables}");
+        assert!(tables.contains("Table 1: PETS2009"), "{tables}");
         assert!(tables.contains("trained 0 new cells"), "{tables}");
-        assert!(tables.contains("(figures/pets/birds-eye.png)"), "{tables}");
         assert!(!dir.join("runs").exists() && !dir.join("data").exists());
+        // The supervised-only row: MAE 2.2 on average over the 5 seeds; bias as signed; r = 1.
+        assert!(
+            tables.contains("| no SSL (supervised only, CountFormer-style) | 2.20 ± 0.16 | "),
+            "{tables}"
+        );
+        // The claim is paired over 5 seeds: differences 1.0 .. 1.4, supported.
+        let claim =
+            tables.lines().find(|l| l.contains("SSLCounter beats the supervised-only model (pets")).unwrap();
+        assert!(claim.contains("| 5 | +1.20 |") && claim.contains("| supported |"), "{claim}");
         let json: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(dir.join("tables.json")).unwrap()).unwrap();
-        let used = json["cells"].as_array().unwrap().len();
-        assert_eq!(
-            used + 1,
-            std::fs::read_dir(dir.join("cells")).unwrap().count(),
-            "the stale cell is left out"
-        );
+        assert_eq!(json["cells"].as_array().unwrap().len(), written, "the other twins' cell is left out");
     }
 
     #[test]
