@@ -20,8 +20,10 @@
 //!   3.2e-6 for the step's losses. flex and wgpu differ from ndarray there by the same amount,
 //!   output by output, which points at ndarray's side (likely its SIMD kernels; not confirmed).
 //!
-//! The tolerances leave room for other CPUs and GPUs, though the AVX2 numbers are within a
-//! factor of two of them.
+//! With colour and density composited at interval midpoints (and rays sampled past the floor),
+//! the compositing SDF gradient on that AMD EPYC differs by 1.07e-3, for flex and wgpu alike (so
+//! again ndarray's side); the gradient tolerance is 2e-3 since. The tolerances leave room for
+//! other CPUs and GPUs, though the AVX2 numbers are within a factor of two of them.
 //!
 //! The wgpu part needs a Vulkan (or Metal / DirectX) adapter. CI installs Mesa's software
 //! Vulkan driver (lavapipe) and sets `SSLCOUNTER_REQUIRE_WGPU=1`, which turns a missing adapter
@@ -35,7 +37,7 @@ use sslcounter_train::parity::{compare, run_passes, ParityCase, PassOutput};
 /// Relative tolerance of forward values.
 const FORWARD_TOLERANCE: f64 = 5e-4;
 /// Relative tolerance of gradients.
-const GRADIENT_TOLERANCE: f64 = 1e-3;
+const GRADIENT_TOLERANCE: f64 = 2e-3;
 /// Relative tolerance of the loss terms of the training step.
 const STEP_TOLERANCE: f64 = 1e-4;
 
