@@ -1271,20 +1271,27 @@ mod tests {
         assert_eq!(read_dataset(dir2.path()).unwrap().depth_prior, DepthPriorKind::MetricDepth);
     }
 
-    #[test]
-    fn an_active_prior_set_replaces_the_inline_priors() {
+    /// Writes the geometric priors of `d` as a metric-depth prior set in `set_dir`; returns what
+    /// [`crate::prior::PriorSetWriter::finish`] returns.
+    fn geometric_prior_set(d: &Dataset, set_dir: &Path) -> PriorSet {
         use crate::prior::{PriorSetManifest, PriorSetWriter};
-        let (dir, d) = written();
-        let set_dir = dir.path().join("priors/geometric");
-        let w = PriorSetWriter::create(&set_dir, PriorSetManifest::npy(DepthPriorKind::MetricDepth, "t"))
-            .unwrap();
-        let geo = crate::prior::with_geometric_priors(&d).unwrap();
+        let w =
+            PriorSetWriter::create(set_dir, PriorSetManifest::npy(DepthPriorKind::MetricDepth, "t")).unwrap();
+        let geo = crate::prior::with_geometric_priors(d).unwrap();
         for s in &geo.samples {
             for (i, v) in s.frame().views.iter().enumerate() {
                 w.write(&s.frame().id, i, &v.camera_id, v.depth_prior.as_ref().unwrap()).unwrap();
             }
         }
-        w.finish().unwrap();
+        w.finish().unwrap()
+    }
+
+    #[test]
+    fn an_active_prior_set_replaces_the_inline_priors() {
+        let (dir, d) = written();
+        let set_dir = dir.path().join("priors/geometric");
+        geometric_prior_set(&d, &set_dir);
+        let geo = crate::prior::with_geometric_priors(&d).unwrap();
         // A missing set is refused by name.
         let err = activate_prior_set(dir.path(), "priors/nothing").unwrap_err();
         assert!(matches!(err, DataError::MissingFile { .. }), "{err}");
@@ -1390,18 +1397,9 @@ mod tests {
     #[cfg(unix)]
     #[test]
     fn prior_set_files_must_stay_inside_their_set() {
-        use crate::prior::{PriorSetManifest, PriorSetWriter};
         let (dir, d) = written();
         let set_dir = dir.path().join("priors/p");
-        let w = PriorSetWriter::create(&set_dir, PriorSetManifest::npy(DepthPriorKind::MetricDepth, "t"))
-            .unwrap();
-        let geo = crate::prior::with_geometric_priors(&d).unwrap();
-        for s in &geo.samples {
-            for (i, v) in s.frame().views.iter().enumerate() {
-                w.write(&s.frame().id, i, &v.camera_id, v.depth_prior.as_ref().unwrap()).unwrap();
-            }
-        }
-        let set = w.finish().unwrap();
+        let set = geometric_prior_set(&d, &set_dir);
         let f = d.samples[0].frame();
         let file = set.path_of(&f.id, 0, &f.views[0].camera_id);
         let outside = tempfile::tempdir().unwrap();

@@ -79,18 +79,20 @@ pub fn ssi_mse<B: Backend>(x: Tensor<B, 1>, y: Tensor<B, 1>, m: Tensor<B, 1>) ->
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use burn::backend::{Autodiff, NdArray};
     use burn::tensor::TensorData;
 
     type B = NdArray<f32>;
 
-    fn t(values: &[f32]) -> Tensor<B, 1> {
+    /// A 1-D tensor of `values` (shared with the step's tests).
+    pub(crate) fn t(values: &[f32]) -> Tensor<B, 1> {
         Tensor::from_data(TensorData::new(values.to_vec(), [values.len()]), &Default::default())
     }
 
-    fn scalar(x: Tensor<B, 1>) -> f32 {
+    /// The first value of `x`.
+    pub(crate) fn scalar(x: Tensor<B, 1>) -> f32 {
         x.into_data().convert::<f32>().to_vec::<f32>().unwrap()[0]
     }
 

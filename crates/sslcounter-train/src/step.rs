@@ -232,18 +232,7 @@ fn density_consistency<B: Backend>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use burn::backend::NdArray;
-    use burn::tensor::TensorData;
-
-    type B = NdArray<f32>;
-
-    fn t(values: &[f32]) -> Tensor<B, 1> {
-        Tensor::from_data(TensorData::new(values.to_vec(), [values.len()]), &Default::default())
-    }
-
-    fn scalar(x: Tensor<B, 1>) -> f32 {
-        x.into_data().convert::<f32>().to_vec::<f32>().unwrap()[0]
-    }
+    use crate::losses::tests::{scalar, t};
 
     /// One view whose rays stop at known depths with different opacities, against an exact
     /// affine disparity prior: the disparity term vanishes once the depth is normalised by the
