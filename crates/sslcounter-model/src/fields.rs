@@ -29,8 +29,9 @@
 //! softplus of `init_density`.
 //!
 //! A ray composite `D_r = sum_i w_i d_i` of this field is therefore in people per voxel too;
-//! comparing it with the encoder's image density (people per stride-4 cell) needs a scale chosen
-//! by the trainer (for example the ratio of a cell's footprint to a voxel's).
+//! the trainer compares the field with the encoder's image density (people per map cell) by
+//! integrating it along each ray over the cone of the ray's map cell
+//! (`sslcounter_train::losses::density_per_cell`).
 
 use burn::config::Config;
 use burn::module::{Initializer, Module, Param};

@@ -44,6 +44,28 @@ impl DepthLoss {
     }
 }
 
+/// How the self-supervised density consistency compares the rendered density with the
+/// encoder's image density (`crate::losses`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DensityConsistency {
+    /// Both in people per map cell: the point density integrated along each ray over the cone of
+    /// its map cell (`losses::density_per_cell`), on the rays whose pixel can only show people
+    /// inside the box (`batch::shows_only_the_box`). The default.
+    #[default]
+    PerCell,
+    /// The composited `sum_i w_i d_i` (people per voxel at the first surface) aligned to the
+    /// encoder's cells by one least-squares scale per view, on every ray that hits the box (the
+    /// form before `PerCell`; `losses::scaled_density_consistency`).
+    ScaledComposite,
+}
+
+impl DensityConsistency {
+    fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
+}
+
 /// Weights of every loss term (0 turns a term off).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -55,8 +77,10 @@ pub struct LossWeights {
     /// Supervised dense volume term at every voxel centre (what the scene count is read from).
     pub volume_density: f64,
     /// Self-supervised density consistency `D_r` vs the encoder's image density. The default,
-    /// 0.01, was chosen on the validation split of the `small` citystreet demo set (scene MAE
-    /// 15.4 at 0.1, 0.97 at 0.01, 1.00 at 0); see the README.
+    /// 0.01, was chosen for the earlier form of the term ([`DensityConsistency::ScaledComposite`])
+    /// on the validation split of the `small` citystreet demo set of the earlier twins (scene MAE
+    /// 15.4 at 0.1, 0.97 at 0.01, 1.00 at 0; docs/reproduction.md); docs/experiments.md measures
+    /// the present form.
     pub ssl_density: f64,
     /// Self-supervised depth `Z_r` vs the depth prior.
     pub ssl_depth: f64,
@@ -120,6 +144,10 @@ pub struct TrainConfig {
     /// and must fit the kind ([`TrainConfig::depth_loss_for`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub depth_loss: Option<DepthLoss>,
+    /// How the density consistency compares the two densities. Left out of the JSON (and so of
+    /// [`TrainConfig::hash`]) at its default, [`DensityConsistency::PerCell`].
+    #[serde(default, skip_serializing_if = "DensityConsistency::is_default")]
+    pub density_consistency: DensityConsistency,
     /// Ground-truth density maps and volumes are multiplied by this for training; predictions
     /// are divided by it before counting.
     pub density_scale: f64,
@@ -153,6 +181,7 @@ impl TrainConfig {
             equal_supervised_updates: false,
             weights: LossWeights::default(),
             depth_loss: None,
+            density_consistency: DensityConsistency::PerCell,
             density_scale: 100.0,
             rays_per_view: 64,
             samples_per_ray: 16,

@@ -6,7 +6,7 @@ use sslcounter_data::{Dataset, Split};
 
 use crate::batch::frame_inputs;
 use crate::error::TrainError;
-use crate::metrics::Evaluation;
+use crate::metrics::{Evaluation, LayerMass};
 use crate::trainer::frame_grid;
 
 /// Per-frame counts of one prediction.
@@ -16,6 +16,9 @@ pub struct FrameCounts {
     pub scene: f64,
     /// Predicted per-view counts: sums of the image density maps.
     pub views: Vec<f64>,
+    /// Predicted people per z layer of the scene volume, floor first (`[Z]`, clamped at 0 like
+    /// `scene`).
+    pub layers: Vec<f64>,
 }
 
 /// Predicts the counts of one frame. `density_scale` is the training scale of density targets.
@@ -28,6 +31,17 @@ pub fn predict_counts<B: Backend>(
 ) -> Result<FrameCounts, TrainError> {
     let inputs = frame_inputs::<B>(frame, device)?;
     let out = system.network.forward(inputs.images, &inputs.cameras, grid).map_err(TrainError::model)?;
+    let [_, _, nz, _, _] = out.scene_density.dims();
+    let layers: Vec<f32> = out
+        .scene_density
+        .clone()
+        .clamp_min(0.0)
+        .reshape([nz as i32, -1])
+        .sum_dim(1)
+        .into_data()
+        .convert::<f32>()
+        .to_vec()
+        .map_err(|e| TrainError::model(format!("{e:?}")))?;
     let scene: f32 = out.scene_density.clone().clamp_min(0.0).sum().into_scalar().elem();
     let sums: Vec<f32> = out
         .view_counts()
@@ -38,6 +52,7 @@ pub fn predict_counts<B: Backend>(
     Ok(FrameCounts {
         scene: f64::from(scene) / density_scale,
         views: sums.into_iter().map(|s| f64::from(s.max(0.0)) / density_scale).collect(),
+        layers: layers.into_iter().map(|s| f64::from(s) / density_scale).collect(),
     })
 }
 
@@ -53,12 +68,18 @@ pub fn evaluate<B: Backend>(
 ) -> Result<Evaluation, TrainError> {
     let mut scene = Vec::new();
     let mut views: Vec<Vec<(f64, f64)>> = Vec::new();
+    let mut layers = Vec::new();
     for sample in dataset.split(split) {
         let frame = sample.frame();
         let labels = sample.labels();
         let grid = frame_grid(dataset, frame)?;
         let counts = predict_counts(system, frame, &grid, density_scale, device)?;
         scene.push((counts.scene, labels.scene_count as f64));
+        let vol = &labels.volume_density;
+        let per_layer = vol.nx * vol.ny;
+        let truth: Vec<f64> =
+            vol.data.chunks(per_layer.max(1)).map(|l| l.iter().map(|v| f64::from(*v)).sum()).collect();
+        layers.push((counts.layers.clone(), truth));
         if views.len() < counts.views.len() {
             views.resize(counts.views.len(), Vec::new());
         }
@@ -69,7 +90,9 @@ pub fn evaluate<B: Backend>(
     if scene.is_empty() {
         return Err(TrainError::config("split", format!("the {split:?} split has no frames")));
     }
-    Ok(Evaluation::new(scene, &views))
+    // The true volume is on the dataset's grid, which is the model's (`frame_grid`); a model
+    // with another layer count gives no comparison (`None`).
+    Ok(Evaluation { layer_mass: LayerMass::mean(&layers), ..Evaluation::new(scene, &views) })
 }
 
 /// The constant baseline: always predicts the mean scene count of the training frames whose

@@ -35,12 +35,12 @@ pub mod step;
 pub mod system;
 pub mod trainer;
 
-pub use config::{DepthLoss, LossWeights, TrainConfig};
+pub use config::{DensityConsistency, DepthLoss, LossWeights, TrainConfig};
 pub use error::TrainError;
 pub use eval::{constant_baseline, evaluate, predict_counts, FrameCounts};
 pub use fusion::{evaluate_late_fusion, fuse_density_maps, DEFAULT_PLANE_HEIGHT};
 pub use inspect::{predicted_birds_eye, render_view, true_birds_eye, BirdsEye, RenderSettings, ViewRender};
-pub use metrics::{CountErrors, Evaluation};
+pub use metrics::{CountErrors, Evaluation, LayerMass};
 pub use parallel::{train_parallel, ParallelConfig, RunAccess};
 pub use run_dir::RunDir;
 pub use system::System;

@@ -78,6 +78,83 @@ pub fn ssi_mse<B: Backend>(x: Tensor<B, 1>, y: Tensor<B, 1>, m: Tensor<B, 1>) ->
     masked_mse(aligned, y, m)
 }
 
+/// Rendered density in the encoder's unit, people per map cell, along each ray:
+/// `D_r = Omega_r / V_voxel * sum_i d_i t_i^2 delta_i`, the people in the cone of solid angle
+/// `Omega_r` (the ray's map cell, `RayTargets::footprint`) that the ray's samples cross.
+///
+/// `density` `[K, M]` is the fields' point density in people per voxel (times the training
+/// scale, like the encoder's map), `t` and `deltas` `[K, M]` the samples' distances and intervals
+/// in metres (`sslcounter_render::RaySamples`), `inside` `[K, M]` 1 for samples inside the box
+/// (the lookup repeats the floor layer below it), `footprint` `[K]` in steradians and
+/// `voxel_volume` in cubic metres. An image density map counts every head that projects into a
+/// cell, seen or hidden, so this is a plain integral along the ray, without the transmittance
+/// that weighs the paper's composited `sum_i w_i d_i`: that one is people per voxel at the
+/// first surface, a unit no per-view scale converts to people per cell (the cell's footprint
+/// grows with depth squared). Returns `[K]`.
+pub fn density_per_cell<B: Backend>(
+    density: Tensor<B, 2>,
+    t: Tensor<B, 2>,
+    deltas: Tensor<B, 2>,
+    inside: Tensor<B, 2>,
+    footprint: Tensor<B, 1>,
+    voxel_volume: f64,
+) -> Tensor<B, 1> {
+    let k = density.dims()[0];
+    let path = t.clone() * t * deltas * inside; // [K, M] cubic metres per unit solid angle
+    (density * path).sum_dim(1).reshape([k]) * footprint / voxel_volume
+}
+
+/// The paper's density consistency `MSE(D_r, D_bar_r)` in one unit: `rendered` `[K]` from
+/// [`density_per_cell`], `target` `[K]` the encoder's image density at each ray's cell
+/// (detached by the caller), `mask` `[K]` 1 on the rays whose pixel can only show people inside
+/// the box (`RayTargets::box_only`: the encoder's map also counts people outside it, whom the
+/// volume cannot hold). Returns `[1]`, 0 when no ray is in the mask.
+pub fn density_consistency<B: Backend>(
+    rendered: Tensor<B, 1>,
+    target: Tensor<B, 1>,
+    mask: Tensor<B, 1>,
+) -> Tensor<B, 1> {
+    masked_mse(rendered, target, mask)
+}
+
+/// The earlier form of the density consistency, kept for comparison
+/// (`DensityConsistency::ScaledComposite`): the composited `sum_i w_i d_i` `[K]` aligned to the
+/// target `[K]` by one closed-form least-squares scale per view (detached, no shift), then the
+/// masked MSE, averaged over views; `per_view` rays per view in view order, `mask` `[K]`.
+pub fn scaled_density_consistency<B: Backend>(
+    rendered: Tensor<B, 1>,
+    target: Tensor<B, 1>,
+    mask: Tensor<B, 1>,
+    per_view: usize,
+) -> Tensor<B, 1> {
+    let zero = rendered.clone().sum() * 0.0;
+    mean_over_views(rendered.dims()[0], per_view, zero, |rays| {
+        let r = rendered.clone().slice([rays.clone()]);
+        let t = target.clone().slice([rays.clone()]);
+        let m = mask.clone().slice([rays]);
+        let rd = r.clone().detach();
+        let scale =
+            (rd.clone() * t.clone() * m.clone()).sum() / (rd.clone() * rd * m.clone()).sum().clamp_min(1e-6);
+        masked_mse(r * scale.clamp_min(0.0), t, m)
+    })
+}
+
+/// The mean over views of a per-view term: `term(rays)` for the ray range of each of the
+/// `k / per_view` views (rays in view order, `per_view` per view), or `empty` (a `[1]` zero
+/// with a live graph) when there is no whole view.
+pub(crate) fn mean_over_views<B: Backend>(
+    k: usize,
+    per_view: usize,
+    empty: Tensor<B, 1>,
+    mut term: impl FnMut(std::ops::Range<usize>) -> Tensor<B, 1>,
+) -> Tensor<B, 1> {
+    let views = k / per_view.max(1);
+    (0..views)
+        .map(|v| term(v * per_view..(v + 1) * per_view))
+        .reduce(|a, b| a + b)
+        .map_or(empty, |total| total / views as f64)
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
@@ -125,6 +202,14 @@ pub(crate) mod tests {
         assert!((scalar(masked_mse(a.clone(), b.clone(), t(&[1.0, 1.0, 0.0]))) - 2.0).abs() < 1e-6);
         assert_eq!(scalar(masked_mse(a.clone(), b.clone(), t(&[0.0, 0.0, 0.0]))), 0.0);
         assert!((scalar(mse(a, b)) - 13.0 / 3.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn per_view_terms_are_averaged_over_whole_views() {
+        let x = t(&[1.0, 1.0, 3.0, 3.0, 9.0]);
+        let mean = mean_over_views(5, 2, t(&[0.0]), |rays| x.clone().slice([rays]).mean());
+        assert!((scalar(mean) - 2.0).abs() < 1e-6, "the fifth ray is no whole view");
+        assert_eq!(scalar(mean_over_views(1, 2, t(&[0.0]), |rays| x.clone().slice([rays]).mean())), 0.0);
     }
 
     #[test]

@@ -79,6 +79,40 @@ pub struct Evaluation {
     pub view_mean: CountErrors,
     /// `(predicted, ground truth)` scene counts per evaluated frame.
     pub scene_counts: Vec<(f64, f64)>,
+    /// Where the scene count sits in height: the mean over frames of each z layer's sum of the
+    /// predicted and of the true density volume (absent for baselines without a volume, and in
+    /// evaluations written before it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub layer_mass: Option<LayerMass>,
+}
+
+/// Mean people per z layer of the scene volume, floor first (`[Z]` each), predicted and true.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct LayerMass {
+    /// Predicted people per layer, mean over the evaluated frames.
+    pub predicted: Vec<f64>,
+    /// True people per layer, mean over the evaluated frames.
+    pub truth: Vec<f64>,
+}
+
+impl LayerMass {
+    /// The mean of per-frame `(predicted, truth)` layer sums (`[Z]` each, every frame the same
+    /// `Z`); `None` without frames or when the lengths differ.
+    pub fn mean(frames: &[(Vec<f64>, Vec<f64>)]) -> Option<Self> {
+        let z = frames.first()?.0.len();
+        if frames.iter().any(|(p, t)| p.len() != z || t.len() != z) {
+            return None;
+        }
+        let n = frames.len() as f64;
+        let (mut predicted, mut truth) = (vec![0.0; z], vec![0.0; z]);
+        for (p, t) in frames {
+            for i in 0..z {
+                predicted[i] += p[i] / n;
+                truth[i] += t[i] / n;
+            }
+        }
+        Some(Self { predicted, truth })
+    }
 }
 
 impl Evaluation {
@@ -99,7 +133,13 @@ impl Evaluation {
                 r: (!rs.is_empty()).then(|| rs.iter().sum::<f64>() / rs.len() as f64),
             }
         };
-        Self { scene: CountErrors::from_pairs(&scene_counts), per_view, view_mean, scene_counts }
+        Self {
+            scene: CountErrors::from_pairs(&scene_counts),
+            per_view,
+            view_mean,
+            scene_counts,
+            layer_mass: None,
+        }
     }
 }
 
@@ -117,6 +157,16 @@ mod tests {
         assert_eq!(e.frames, 3);
         // (-2 + 5 + 0) / 3
         assert!((e.bias - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn layer_mass_is_the_mean_over_frames_per_layer() {
+        let frames = vec![(vec![1.0, 3.0], vec![0.0, 4.0]), (vec![3.0, 1.0], vec![0.0, 2.0])];
+        let m = LayerMass::mean(&frames).unwrap();
+        assert_eq!(m.predicted, vec![2.0, 2.0]);
+        assert_eq!(m.truth, vec![0.0, 3.0]);
+        assert_eq!(LayerMass::mean(&[]), None);
+        assert_eq!(LayerMass::mean(&[(vec![1.0], vec![1.0, 2.0])]), None);
     }
 
     #[test]

@@ -8,9 +8,13 @@ use sslcounter_geometry::VoxelGrid;
 use sslcounter_render::{composite, trilinear, trilinear::normalise_points_in_box, TrilinearMethod};
 
 use crate::batch::{frame_inputs, frame_targets, sample_rays, RaySpec};
+use crate::config::DensityConsistency;
 use crate::config::{DepthLoss, TrainConfig};
 use crate::error::TrainError;
-use crate::losses::{expected_depth, masked_mse, mse, ssi_mse};
+use crate::losses::{
+    density_consistency, density_per_cell, expected_depth, masked_mse, mean_over_views, mse,
+    scaled_density_consistency, ssi_mse,
+};
 
 /// Every loss term [`frame_losses`] can compute, in the order it computes them (the order the
 /// metrics log lists them in).
@@ -109,16 +113,16 @@ pub fn frame_losses<B: Backend>(
     let dirs = rays.samples.expanded_directions().reshape([k * m, 3]);
     let fields = model.query_fields(out.volume.clone(), points.clone(), dirs).map_err(TrainError::model)?;
     let density = fields.density.reshape([k, m]);
+    // Samples inside the box: the rays that leave through the floor are sampled past it
+    // (sslcounter_render::rays::FLOOR_MARGIN), where the ground-truth volume has no value of its
+    // own (the lookup would repeat the floor layer).
+    let inside = points.clone().abs().max_dim(1).lower_equal_elem(1.0 + 1e-6).float().reshape([k, m]);
     if let Some(t) = &targets {
         if w.point_density > 0.0 {
-            // Only samples inside the box: the rays that leave through the floor are sampled past
-            // it (sslcounter_render::rays::FLOOR_MARGIN), where the ground-truth volume has no
-            // value of its own (the lookup would repeat the floor layer).
-            let inside = points.clone().abs().max_dim(1).lower_equal_elem(1.0 + 1e-6).float().reshape([k, m]);
             let gt = trilinear(t.volume.clone(), points.unsqueeze_dim::<3>(0), TrilinearMethod::Gather)
                 .map_err(TrainError::render)?
                 .reshape([k, m]);
-            let mask = rays.valid.clone().unsqueeze_dim::<2>(1).expand([k, m]) * inside;
+            let mask = rays.valid.clone().unsqueeze_dim::<2>(1).expand([k, m]) * inside.clone();
             terms.push(("point_density", masked_mse(density.clone(), gt, mask) * w.point_density));
         }
     }
@@ -127,7 +131,7 @@ pub fn frame_losses<B: Backend>(
             &rays.samples,
             fields.sdf.reshape([k, m]),
             fields.rgb.reshape([k, m, 3]),
-            density,
+            density.clone(),
             system.sharpness.beta(),
         )
         .map_err(TrainError::render)?;
@@ -157,10 +161,23 @@ pub fn frame_losses<B: Backend>(
             let [v, _, _, _] = out.image_density.dims();
             let flat = out.image_density.clone().detach().reshape([v * mh * mw]);
             let target = flat.select(0, rays.density_cell.clone());
-            terms.push((
-                "ssl_density",
-                density_consistency(comp.density, target, &rays, config.rays_per_view) * w.ssl_density,
-            ));
+            let term = match config.density_consistency {
+                DensityConsistency::PerCell => {
+                    let rendered = density_per_cell(
+                        density,
+                        rays.samples.t.clone(),
+                        rays.samples.deltas.clone(),
+                        inside,
+                        rays.footprint.clone(),
+                        grid.voxel_volume(),
+                    );
+                    density_consistency(rendered, target, rays.box_only.clone())
+                }
+                DensityConsistency::ScaledComposite => {
+                    scaled_density_consistency(comp.density, target, rays.valid.clone(), config.rays_per_view)
+                }
+            };
+            terms.push(("ssl_density", term * w.ssl_density));
         }
     }
     Ok(LossTerms { terms })
@@ -179,54 +196,17 @@ fn per_view_depth_loss<B: Backend>(
     prior_mask: Tensor<B, 1>,
     per_view: usize,
 ) -> Tensor<B, 1> {
-    let k = depth.dims()[0];
-    let views = k / per_view;
-    let mut total: Option<Tensor<B, 1>> = None;
-    for v in 0..views {
-        let d = depth.clone().narrow(0, v * per_view, per_view);
-        let y = prior.clone().narrow(0, v * per_view, per_view);
-        let m = prior_mask.clone().narrow(0, v * per_view, per_view);
-        let term = match kind {
+    let zero = depth.clone().sum() * 0.0;
+    mean_over_views(depth.dims()[0], per_view, zero, |rays| {
+        let d = depth.clone().slice([rays.clone()]);
+        let y = prior.clone().slice([rays.clone()]);
+        let m = prior_mask.clone().slice([rays]);
+        match kind {
             DepthLoss::SsiDisparity => ssi_mse(d.clamp_min(1e-3).recip(), y, m),
             DepthLoss::SsiDepth => ssi_mse(d, y, m),
             DepthLoss::MetricMse => masked_mse(d, y, m),
-        };
-        total = Some(match total {
-            Some(t) => t + term,
-            None => term,
-        });
-    }
-    total.map(|t| t / views.max(1) as f64).unwrap_or_else(|| depth.sum() * 0.0)
-}
-
-/// Density consistency, per view: composited point density (people per voxel at the surface a
-/// ray meets) and image density (people per map cell) are different units related by a
-/// depth-dependent footprint, so the rendered side is aligned to the target by a closed-form
-/// least-squares scale per view (no shift: zero density must stay zero) before the MSE. The
-/// term then asks for the same spatial pattern, which is what the paper's regulariser is for.
-fn density_consistency<B: Backend>(
-    rendered: Tensor<B, 1>,
-    target: Tensor<B, 1>,
-    rays: &crate::batch::RayTargets<B>,
-    per_view: usize,
-) -> Tensor<B, 1> {
-    let k = rendered.dims()[0];
-    let views = k / per_view;
-    let mut total: Option<Tensor<B, 1>> = None;
-    for v in 0..views {
-        let r = rendered.clone().narrow(0, v * per_view, per_view);
-        let t = target.clone().narrow(0, v * per_view, per_view);
-        let m = rays.valid.clone().narrow(0, v * per_view, per_view);
-        let rd = r.clone().detach();
-        let scale =
-            (rd.clone() * t.clone() * m.clone()).sum() / (rd.clone() * rd * m.clone()).sum().clamp_min(1e-6);
-        let term = masked_mse(r * scale.clamp_min(0.0), t, m);
-        total = Some(match total {
-            Some(x) => x + term,
-            None => term,
-        });
-    }
-    total.map(|t| t / views.max(1) as f64).unwrap_or_else(|| rendered.sum() * 0.0)
+        }
+    })
 }
 
 #[cfg(test)]
