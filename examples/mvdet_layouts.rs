@@ -5,9 +5,10 @@
 //! cargo run --example mvdet_layouts -- OUT
 //! sslcounter import --layout multiviewx --root OUT/multiviewx --out data/mx --size tiny
 //! ```
-//! The directories are what a user with their own calibrated cameras produces (see the README,
-//! "Counting on your own cameras"): `Image_subsets/C<k>/`, `annotations_positions/`, and OpenCV
-//! FileStorage calibrations under `calibrations/`. Images are grey; five people per frame.
+//! The directories are what a user with their own calibrated cameras produces (see
+//! docs/datasets.md, "Counting on your own cameras"): `Image_subsets/C<k>/`,
+//! `annotations_positions/`, and OpenCV FileStorage calibrations under `calibrations/`. Images are
+//! grey; five people per frame.
 
 use std::path::PathBuf;
 

@@ -6,7 +6,8 @@
 //!   `bench/results.json`, and `bench/results.md`, the tables of the numbers.
 //!
 //! - `reproduce-tables`: the paper's six tables and two figures from the project's own code
-//!   (see [`tables`]), under `results/<profile>/`.
+//!   (see [`tables`]), under `results/<profile>/`; the `cpu` profile's report also goes into the
+//!   generated region of `docs/reproduction.md`, which `--report-only --check` verifies.
 //!
 //! - `learning-curve`: validation error against training steps of a supervised-only run (see
 //!   [`curve`]), to choose a profile's budget.
@@ -55,8 +56,8 @@ enum Task {
     /// Regenerate the paper's tables and figures under results/<profile>/ (cached per cell,
     /// resumable).
     ReproduceTables {
-        /// smoke (tiny, one seed, a few steps: CI), cpu (small presets, 3 seeds, about six
-        /// hours on 2 cores, resumable) or gpu (full presets, paper-sized model, wgpu).
+        /// smoke (tiny, one seed, a few steps: CI), cpu (small presets, 5 seeds, release build;
+        /// long, resumable) or gpu (full presets, paper-sized model, wgpu).
         #[arg(long, default_value = "smoke")]
         profile: String,
         /// Only these parts, comma-separated: table1 .. table6, figures.
@@ -66,6 +67,11 @@ enum Task {
         /// nothing either, unless data must be generated, which then needs --binary).
         #[arg(long)]
         report_only: bool,
+        /// With --report-only and the full cpu profile: write nothing, and fail, naming
+        /// docs/reproduction.md, when its generated region differs from the report the cells on
+        /// disk give (for CI; run without --check to update it).
+        #[arg(long)]
+        check: bool,
         /// Use this already-built `sslcounter` binary instead of building one, so that builds in
         /// the same target directory cannot swap the binary under a long reproduction. It must be
         /// built with the profile's settings (release for cpu and gpu; `--features wgpu` for gpu).
@@ -108,7 +114,10 @@ fn main() -> Result<()> {
         Task::Bench { quick, flex, wgpu, report_only, backends } => {
             bench(&BenchPlan { quick, flex, wgpu, report_only, backends })
         }
-        Task::ReproduceTables { profile, only, report_only, binary, data_roots } => {
+        Task::ReproduceTables { profile, only, report_only, check, binary, data_roots } => {
+            if check && !report_only {
+                bail!("--check needs --report-only (a check trains nothing and writes nothing)");
+            }
             let real_roots = tables::parse_data_roots(&data_roots)?;
             // A report-only run trains nothing, so it builds nothing unless given a binary.
             let binary = match binary {
@@ -117,7 +126,7 @@ fn main() -> Result<()> {
                 None if report_only => None,
                 None => Some(build_cli(&tables::Profile::named(&profile)?)?),
             };
-            tables::reproduce(&root(), &profile, &only, binary, report_only, real_roots)
+            tables::reproduce(&root(), &profile, &only, binary, report_only, check, real_roots)
         }
         Task::LearningCurve { profile, benchmark, steps, every, seed, binary } => {
             let binary = match binary {

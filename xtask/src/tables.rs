@@ -9,7 +9,10 @@
 //! `results/<profile>/runs/` (not committed) and resume from their last checkpoint.
 //!
 //! Output: `results/<profile>/tables.md` (tables, the paper's numbers beside ours, a claims
-//! section) and `tables.json`, `constant-<benchmark>.json`, and `figures/*.png`.
+//! section) and `tables.json`, `constant-<benchmark>.json`, and `figures/*.png`. The full report
+//! of the synthetic `cpu` profile is also spliced into the generated region of
+//! `docs/reproduction.md`; `--report-only --check` compares that region with the report the
+//! cells on disk give, and writes nothing.
 //!
 //! Data: each benchmark's synthetic preset at the profile's size, or, with `--data-root
 //! BENCHMARK=DIR`, the real dataset in its released layout, imported once with `sslcounter
@@ -454,6 +457,9 @@ pub(crate) struct Context_ {
     binary: Option<PathBuf>,
     /// Train nothing: cells that are not on disk (or are stale) stay "not run".
     report_only: bool,
+    /// With `report_only`: write nothing (no report, no constant baseline, no data identity, no
+    /// data), and compare the generated region of [`REGION_DOC`] with the report instead.
+    check: bool,
     /// Real datasets by benchmark (`--data-root`); the others use the synthetic presets.
     real_roots: BTreeMap<String, PathBuf>,
 }
@@ -466,8 +472,15 @@ impl Context_ {
             profile,
             binary,
             report_only: false,
+            check: false,
             real_roots: BTreeMap::new(),
         }
+    }
+
+    /// Whether a report of `selected` tables is the one [`REGION_DOC`] shows: the full report of
+    /// the synthetic `cpu` profile (a partial `--only` or a real-data report leaves it alone).
+    fn report_in_docs(&self, selected: usize) -> bool {
+        self.profile.name == "cpu" && self.real_roots.is_empty() && selected == tables().len()
     }
 
     /// `results/<profile>/`, or `results/<profile>-real/` when any benchmark is real data (so a
@@ -558,6 +571,13 @@ impl Context_ {
         let manifest = dir.join("manifest.json");
         let real_root = self.real_roots.get(benchmark);
         if !manifest.exists() {
+            if self.check {
+                bail!(
+                    "{}: no dataset, and --check generates none (it writes nothing): run the report \
+                     once without --check",
+                    dir.display()
+                );
+            }
             if dir.exists() {
                 std::fs::remove_dir_all(&dir).with_context(|| format!("clearing {}", dir.display()))?;
             }
@@ -605,7 +625,9 @@ impl Context_ {
                     manifest_hash: hash.clone(),
                     count_stats: value["count_stats"].clone(),
                 };
-                write_file(&self.identity_path(benchmark), &serde_json::to_string_pretty(&identity)?)?;
+                if !self.check {
+                    write_file(&self.identity_path(benchmark), &serde_json::to_string_pretty(&identity)?)?;
+                }
                 None
             }
             Some(root) => {
@@ -761,7 +783,9 @@ impl Context_ {
             return read_json(&path);
         }
         let eval = self.constant_on(benchmark, sslcounter_data::Split::Test)?;
-        write_file(&path, &serde_json::to_string_pretty(&eval)?)?;
+        if !self.check {
+            write_file(&path, &serde_json::to_string_pretty(&eval)?)?;
+        }
         Ok(eval)
     }
 
@@ -915,22 +939,34 @@ fn fmt_pm((m, s): (f64, f64), digits: usize, seeds: usize) -> String {
 ///
 /// With `report_only`, nothing is trained: the report is written from the cells already on disk
 /// (missing ones show as "not run"), and no figures are drawn (the report links those on disk).
+/// With `check` as well, nothing is written: the report is compared with the generated region of
+/// `docs/reproduction.md`, and an out-of-date region is an error naming the file.
 pub fn reproduce(
     root: &Path,
     profile: &str,
     only: &[String],
     binary: Option<PathBuf>,
     report_only: bool,
+    check: bool,
     real_roots: BTreeMap<String, PathBuf>,
 ) -> Result<()> {
     let started = Instant::now();
     let profile = Profile::named(profile)?;
-    let ctx = Context_ { root: root.to_path_buf(), profile, binary, report_only, real_roots };
+    if check && !report_only {
+        bail!("--check needs --report-only (a check trains nothing and writes nothing)");
+    }
+    let ctx = Context_ { root: root.to_path_buf(), profile, binary, report_only, check, real_roots };
     let mut datasets: BTreeMap<String, DataSet> = BTreeMap::new();
     let wanted = |id: &str| only.is_empty() || only.iter().any(|o| id.starts_with(o.as_str()));
     let selected: Vec<Table> = tables().into_iter().filter(|t| wanted(t.id)).collect();
     if selected.is_empty() && !wanted("figures") {
         bail!("--only {only:?} selects nothing (table1 .. table6, figures)");
+    }
+    if check && !ctx.report_in_docs(selected.len()) {
+        bail!(
+            "--check compares the generated region of {REGION_DOC}, which only the full report of \
+             the synthetic `cpu` profile writes (--profile cpu, no --only, no --data-root)"
+        );
     }
     let mut cells: BTreeMap<(String, String, u64), CellResult> = BTreeMap::new();
     let mut constants: BTreeMap<String, Evaluation> = BTreeMap::new();
@@ -1036,23 +1072,28 @@ fn make_figures(ctx: &Context_) -> Result<Vec<PathBuf>> {
     existing_figures(&out)
 }
 
-/// The README's generated region, between these two lines.
-const README_BEGIN: &str = "<!-- reproduce-tables cpu: begin (written by `cargo xtask reproduce-tables`) -->";
-const README_END: &str = "<!-- reproduce-tables cpu: end -->";
+/// The generated region of a markdown file, between these two lines.
+const REGION_BEGIN: &str = "<!-- reproduce-tables cpu: begin (written by `cargo xtask reproduce-tables`) -->";
+const REGION_END: &str = "<!-- reproduce-tables cpu: end -->";
 
-/// Replaces the region between [`README_BEGIN`] and [`README_END`] of `readme` with the report
-/// `md` (its title dropped, headings two levels down, links made relative to the README by
-/// `prefix`). A README without the markers is left as it is.
-fn update_readme(readme: &Path, md: &str, prefix: &str) -> Result<()> {
-    let Ok(text) = std::fs::read_to_string(readme) else {
-        return Ok(());
-    };
-    let (Some(begin), Some(end)) = (text.find(README_BEGIN), text.find(README_END)) else {
-        eprintln!("{}: no generated region, not updated", readme.display());
-        return Ok(());
+/// The markdown file, relative to the repository root, whose generated region shows the full
+/// report of the synthetic `cpu` profile.
+const REGION_DOC: &str = "docs/reproduction.md";
+
+/// What makes the report's links (relative to `results/cpu/`) relative to [`REGION_DOC`].
+const REGION_LINK_PREFIX: &str = "../results/cpu/";
+
+/// `text` (the contents of the markdown file `doc`, named in errors) with the region between
+/// [`REGION_BEGIN`] and [`REGION_END`] replaced by the report `md`: its title dropped, headings
+/// two levels down, and its links to `figures/` prefixed with `prefix`, which makes them
+/// relative to `doc` (`"../results/cpu/"` for a file in `docs/`). `None` when `text` has no
+/// markers.
+fn with_generated_region(doc: &Path, text: &str, md: &str, prefix: &str) -> Result<Option<String>> {
+    let (Some(begin), Some(end)) = (text.find(REGION_BEGIN), text.find(REGION_END)) else {
+        return Ok(None);
     };
     if end < begin {
-        bail!("{}: `{README_END}` comes before `{README_BEGIN}`", readme.display());
+        bail!("{}: `{REGION_END}` comes before `{REGION_BEGIN}`", doc.display());
     }
     let mut region = String::new();
     for line in md.lines().skip_while(|l| l.starts_with("# ") || l.is_empty()) {
@@ -1063,8 +1104,40 @@ fn update_readme(readme: &Path, md: &str, prefix: &str) -> Result<()> {
         region.push_str(&line);
         region.push('\n');
     }
-    let updated = format!("{}{README_BEGIN}\n\n{region}\n{}", &text[..begin], &text[end..]);
-    write_file(readme, &updated)
+    Ok(Some(format!("{}{REGION_BEGIN}\n\n{region}\n{}", &text[..begin], &text[end..])))
+}
+
+/// Replaces the generated region of the markdown file `doc` with the report `md` (see
+/// [`with_generated_region`]). A file that is missing or has no markers is left as it is.
+fn update_generated_region(doc: &Path, md: &str, prefix: &str) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(doc) else {
+        return Ok(());
+    };
+    match with_generated_region(doc, &text, md, prefix)? {
+        Some(updated) => write_file(doc, &updated),
+        None => {
+            eprintln!("{}: no generated region, not updated", doc.display());
+            Ok(())
+        }
+    }
+}
+
+/// Checks, writing nothing, that the generated region of `doc` holds what
+/// [`update_generated_region`] would write for the report `md`; an error naming the file when
+/// it does not, or when the file or its markers are missing.
+fn check_generated_region(doc: &Path, md: &str, prefix: &str) -> Result<()> {
+    let text = std::fs::read_to_string(doc).with_context(|| format!("reading {}", doc.display()))?;
+    let Some(expected) = with_generated_region(doc, &text, md, prefix)? else {
+        bail!("{}: no generated region (`{REGION_BEGIN}` ... `{REGION_END}`)", doc.display());
+    };
+    if expected != text {
+        bail!(
+            "{}: the generated region differs from the report of the cells on disk; run `cargo \
+             xtask reproduce-tables --profile cpu --report-only` and commit the result",
+            doc.display()
+        );
+    }
+    Ok(())
 }
 
 fn write_report(
@@ -1124,19 +1197,24 @@ fn write_report(
          updates (same labeled frames, order and rays per seed) and their unlabeled steps besides. \
          Bias is the mean signed error of the scene count (predicted - true), r Pearson's \
          correlation of predicted and true scene counts over the test frames. Paper columns are the numbers the paper reports **on the real datasets**; \
-         {paper_text}.\n\n\
-         Written {}. This invocation trained {ran} new cells and took {seconds:.0} s; the {} cells \
-         used took {train_total:.0} s of training and evaluation in all. Machine: {}.\n\n",
+         {paper_text}.\n\n",
         p.name,
         p.base.model,
         p.base.steps,
         p.seeds,
         p.backend,
         p.base.steps,
+    ));
+    // When, how long and on which machine: in tables.md only, so that the generated region of
+    // the docs is the same for the same cells (what `--check` compares).
+    let stamp_at = md.len();
+    let stamp = format!(
+        "Written {}. This invocation trained {ran} new cells and took {seconds:.0} s; the {} cells \
+         used took {train_total:.0} s of training and evaluation in all. Machine: {}.\n\n",
         utc_now(),
         cells.len(),
         machine()
-    ));
+    );
     let mut json_tables = Vec::new();
     for t in tables {
         let source =
@@ -1205,13 +1283,20 @@ fn write_report(
             md.push_str(&format!("![{}]({})\n\n", rel.display(), rel.display()));
         }
     }
+    let doc = ctx.root.join(REGION_DOC);
+    if ctx.check {
+        // `reproduce` refused a check of any other report.
+        check_generated_region(&doc, &md, REGION_LINK_PREFIX)?;
+        println!("{}: the generated region is up to date", doc.display());
+        return Ok(());
+    }
+    let mut report = md.clone();
+    report.insert_str(stamp_at, &stamp);
     let dir = ctx.dir();
     std::fs::create_dir_all(&dir)?;
-    write_file(&dir.join("tables.md"), &md)?;
-    // The README shows the committed synthetic `cpu` run; a partial (`--only`) or real-data
-    // report leaves it alone.
-    if p.name == "cpu" && ctx.real_roots.is_empty() && tables.len() == self::tables().len() {
-        update_readme(&ctx.root.join("README.md"), &md, "results/cpu/")?;
+    write_file(&dir.join("tables.md"), &report)?;
+    if ctx.report_in_docs(tables.len()) {
+        update_generated_region(&doc, &md, REGION_LINK_PREFIX)?;
     }
     let cells_json: Vec<&CellResult> = cells.values().collect();
     write_file(
@@ -1474,6 +1559,7 @@ mod tests {
             profile: Profile::named("cpu").unwrap(),
             binary: None,
             report_only: true,
+            check: false,
             real_roots: BTreeMap::new(),
         };
         let data = DataSet { dir: ctx.data("pets"), hash: hash.clone(), real: None };
@@ -1497,7 +1583,7 @@ mod tests {
         .unwrap();
         // Without the constant, the data or its recorded identity, the binary would be needed.
         let table1 = ["table1".to_string()];
-        let err = reproduce(tmp.path(), "cpu", &table1, None, true, BTreeMap::new()).unwrap_err();
+        let err = reproduce(tmp.path(), "cpu", &table1, None, true, false, BTreeMap::new()).unwrap_err();
         assert!(err.to_string().contains("--report-only was given no --binary"), "{err:#}");
         assert!(!dir.join("tables.md").exists());
 
@@ -1513,7 +1599,11 @@ mod tests {
         let figure = dir.join("figures/pets/birds-eye.png");
         std::fs::create_dir_all(figure.parent().unwrap()).unwrap();
         std::fs::write(&figure, b"png").unwrap();
-        reproduce(tmp.path(), "cpu", &table1, None, true, BTreeMap::new()).unwrap();
+        // A check compares the docs' region, which only the full report fills: refused, unwritten.
+        let err = reproduce(tmp.path(), "cpu", &table1, None, true, true, BTreeMap::new()).unwrap_err();
+        assert!(err.to_string().contains("--check compares the generated region"), "{err:#}");
+        assert!(!dir.join("tables.md").exists());
+        reproduce(tmp.path(), "cpu", &table1, None, true, false, BTreeMap::new()).unwrap();
         let tables = std::fs::read_to_string(dir.join("tables.md")).unwrap();
         assert!(tables.contains("Table 1: PETS2009"), "{tables}");
         assert!(tables.contains("trained 0 new cells"), "{tables}");
@@ -1533,25 +1623,54 @@ mod tests {
     }
 
     #[test]
-    fn the_readme_region_is_replaced_and_the_rest_kept() {
+    fn the_generated_region_is_replaced_and_the_rest_kept() {
         let tmp = tempfile::tempdir().unwrap();
-        let readme = tmp.path().join("README.md");
-        std::fs::write(&readme, format!("intro\n{README_BEGIN}\nold tables\n{README_END}\nafter\n")).unwrap();
+        let doc = tmp.path().join("reproduction.md");
+        std::fs::write(&doc, format!("intro\n{REGION_BEGIN}\nold tables\n{REGION_END}\nafter\n")).unwrap();
         let md = "# Reproduction: profile `cpu`\n\nMeasured.\n\n## Table 1\n\n![figures/pets/a.png](figures/pets/a.png)\n";
-        update_readme(&readme, md, "results/cpu/").unwrap();
-        let text = std::fs::read_to_string(&readme).unwrap();
+        update_generated_region(&doc, md, "../results/cpu/").unwrap();
+        let text = std::fs::read_to_string(&doc).unwrap();
         assert_eq!(
             text,
             format!(
-                "intro\n{README_BEGIN}\n\nMeasured.\n\n#### Table 1\n\n\
-                 ![figures/pets/a.png](results/cpu/figures/pets/a.png)\n\n{README_END}\nafter\n"
+                "intro\n{REGION_BEGIN}\n\nMeasured.\n\n#### Table 1\n\n\
+                 ![figures/pets/a.png](../results/cpu/figures/pets/a.png)\n\n{REGION_END}\nafter\n"
             )
         );
-        // Idempotent, and a README without markers is left alone.
-        update_readme(&readme, md, "results/cpu/").unwrap();
-        assert_eq!(std::fs::read_to_string(&readme).unwrap(), text);
-        std::fs::write(&readme, "no markers\n").unwrap();
-        update_readme(&readme, md, "results/cpu/").unwrap();
-        assert_eq!(std::fs::read_to_string(&readme).unwrap(), "no markers\n");
+        // Idempotent, and a file without markers is left alone.
+        update_generated_region(&doc, md, "../results/cpu/").unwrap();
+        assert_eq!(std::fs::read_to_string(&doc).unwrap(), text);
+        std::fs::write(&doc, "no markers\n").unwrap();
+        update_generated_region(&doc, md, "../results/cpu/").unwrap();
+        assert_eq!(std::fs::read_to_string(&doc).unwrap(), "no markers\n");
+    }
+
+    #[test]
+    fn the_check_passes_on_an_up_to_date_region_and_names_the_file_otherwise() {
+        let tmp = tempfile::tempdir().unwrap();
+        let doc = tmp.path().join("reproduction.md");
+        let name = doc.display().to_string();
+        let md = "# Reproduction: profile `cpu`\n\nMeasured.\n\n## Table 1\n\n![figures/pets/a.png](figures/pets/a.png)\n";
+        let stale = format!("intro\n{REGION_BEGIN}\nold tables\n{REGION_END}\nafter\n");
+        std::fs::write(&doc, &stale).unwrap();
+        // Different: an error naming the file, and the file is not touched.
+        let err = check_generated_region(&doc, md, "../results/cpu/").unwrap_err().to_string();
+        assert!(err.contains(&name) && err.contains("differs"), "{err}");
+        assert_eq!(std::fs::read_to_string(&doc).unwrap(), stale);
+        // Equal: what the update writes passes the check.
+        update_generated_region(&doc, md, "../results/cpu/").unwrap();
+        check_generated_region(&doc, md, "../results/cpu/").unwrap();
+        // Another report, or links relative to another place, differ again.
+        let more = format!("{md}\nOne more line.\n");
+        let err = check_generated_region(&doc, &more, "../results/cpu/").unwrap_err().to_string();
+        assert!(err.contains(&name), "{err}");
+        assert!(check_generated_region(&doc, md, "results/cpu/").is_err());
+        // A file without the markers, or no file, fails too, named.
+        std::fs::write(&doc, "no markers\n").unwrap();
+        let err = check_generated_region(&doc, md, "../results/cpu/").unwrap_err().to_string();
+        assert!(err.contains(&name) && err.contains("no generated region"), "{err}");
+        let missing = tmp.path().join("missing.md");
+        let err = format!("{:#}", check_generated_region(&missing, md, "../results/cpu/").unwrap_err());
+        assert!(err.contains("missing.md"), "{err}");
     }
 }

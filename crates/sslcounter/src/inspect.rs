@@ -56,7 +56,7 @@ pub struct PredictArgs {
     #[arg(long)]
     pub run: PathBuf,
     /// Rig file: the cameras and scene box, as a scene record `{"scene_box", "cameras"}` or a
-    /// dataset manifest (see the README's dataset format).
+    /// dataset manifest (see docs/datasets.md, "Rig files").
     #[arg(long)]
     pub rig: PathBuf,
     /// Scene of a manifest given as --rig (default: its only scene).

@@ -127,10 +127,10 @@ impl Layout {
 #[derive(Args)]
 struct ImportArgs {
     /// Which released layout --root holds: pets, citystreet, cvcs, or the MVDet layout's
-    /// wildtrack or multiviewx (also the layout for your own cameras, see the README).
+    /// wildtrack or multiviewx (also the layout for your own cameras, see docs/datasets.md).
     #[arg(long)]
     layout: Layout,
-    /// The dataset's root directory, in its released layout (see the README).
+    /// The dataset's root directory, in its released layout (see docs/datasets.md).
     #[arg(long)]
     root: PathBuf,
     /// Output directory (created; must not hold another dataset).
@@ -149,7 +149,7 @@ struct ImportArgs {
     /// Resize factor for the stored images (instead of a width).
     #[arg(long)]
     scale: Option<f64>,
-    /// Directory of precomputed depth priors, in the loader's layout (see the README).
+    /// Directory of precomputed depth priors, in the loader's layout (see docs/datasets.md).
     #[arg(long)]
     prior_dir: Option<PathBuf>,
     /// What those priors mean: relative_disparity (Depth Anything; the default),
@@ -252,7 +252,7 @@ fn import(a: &ImportArgs) -> Result<()> {
 
 #[derive(Args, Clone)]
 struct DataSource {
-    /// A dataset directory in the on-disk format (see the README). Without it, a synthetic
+    /// A dataset directory in the on-disk format (see docs/datasets.md). Without it, a synthetic
     /// dataset is generated in memory from --preset and --size.
     #[arg(long)]
     data: Option<PathBuf>,
@@ -391,7 +391,7 @@ struct DemoArgs {
     /// Output directory for the demo's dataset, runs and results.
     #[arg(long, default_value = "demo-output")]
     out: PathBuf,
-    /// Synthetic size: small (the README's numbers) or tiny (a quick look).
+    /// Synthetic size: small (the numbers in docs/reproduction.md) or tiny (a quick look).
     #[arg(long, default_value = "small")]
     size: Size,
     /// Optimiser steps per model (default: the size's config).

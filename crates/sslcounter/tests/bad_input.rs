@@ -1,6 +1,6 @@
-//! The bad-input table (README, "Bad input"), end to end through the command line: each row
-//! corrupts a tiny synthetic dataset, config, checkpoint or run directory, and checks that the
-//! command fails with exit code 1 (an error, not a panic), that the message names the file and
+//! The bad-input table (docs/reliability.md, "Bad input"), end to end through the command line:
+//! each row corrupts a tiny synthetic dataset, config, checkpoint or run directory, and checks that
+//! the command fails with exit code 1 (an error, not a panic), that the message names the file and
 //! the field, and that nothing is written to the run directory that could pass for a result.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test helpers may panic
 
