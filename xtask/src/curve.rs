@@ -15,16 +15,16 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Result};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use sslcounter_train::Evaluation;
 
 use crate::tables::{self, Context_, Variant};
 
 /// One evaluated checkpoint.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 struct Point {
     step: usize,
-    /// Seconds of training up to this checkpoint (this invocation's chunks only).
+    /// Seconds of training up to this checkpoint (summed over the invocations that trained it).
     train_seconds: f64,
     eval: Evaluation,
 }
@@ -49,13 +49,40 @@ pub fn learning_curve(
     let data = ctx.ensure_data(benchmark)?;
     let variant = Variant::no_ssl(1.0);
     let constant = ctx.constant_on(benchmark, sslcounter_data::Split::Val)?;
+    let config = variant.config(&ctx.profile.base, seed);
+    let file = ctx.dir().join(format!("learning-curve-{benchmark}.json"));
+    let earlier = earlier_points(&file, &config, &data.hash)?;
     let mut points = Vec::new();
     let mut train_seconds = 0.0;
+    if !earlier.is_empty() {
+        // The report of the kept points, before the next chunk (hours, perhaps) is trained.
+        let kept: Vec<Point> =
+            earlier.iter().filter(|p| p.step % every == 0 && p.step <= steps).cloned().collect();
+        write_curve(&ctx, benchmark, steps, every, seed, &data, &constant, &kept)?;
+    }
     for k in (every..=steps).step_by(every) {
+        // A resumed curve keeps the points it measured: the run is past them, and `sslcounter
+        // eval` evaluates the latest checkpoint only.
+        if let Some(p) = earlier.iter().find(|p| p.step == k) {
+            eprintln!("learning curve {benchmark}: steps {k} of {steps} measured earlier");
+            train_seconds = p.train_seconds;
+            points.push(p.clone());
+            continue;
+        }
         eprintln!("learning curve {benchmark}: steps {k} of {steps}");
         let start = Instant::now();
         let run = ctx.train_until(benchmark, &data, &variant, seed, Some(k))?;
         train_seconds += start.elapsed().as_secs_f64();
+        if let Some(done) = latest_checkpoint(&run)? {
+            if done > k {
+                bail!(
+                    "{}: the run is at step {done}, past the curve's point {k}, which {} does not \
+                     hold; delete the run directory to measure the curve again",
+                    run.display(),
+                    file.display()
+                );
+            }
+        }
         let eval = ctx.eval(&data, &run, "val", false)?;
         eprintln!(
             "  val scene MAE {:.2} (bias {:+.2}, r {}), constant {:.2}",
@@ -71,6 +98,43 @@ pub fn learning_curve(
     }
     println!("wrote {}", ctx.dir().join(format!("learning-curve-{benchmark}.md")).display());
     Ok(())
+}
+
+/// The points of an earlier invocation's `file` for the same config and data (none when the
+/// file is absent or belongs to another curve).
+fn earlier_points(
+    file: &std::path::Path,
+    config: &sslcounter_train::TrainConfig,
+    data_hash: &str,
+) -> Result<Vec<Point>> {
+    #[derive(Deserialize)]
+    struct Earlier {
+        config: sslcounter_train::TrainConfig,
+        data_hash: String,
+        points: Vec<Point>,
+    }
+    if !file.exists() {
+        return Ok(Vec::new());
+    }
+    let text = std::fs::read_to_string(file)?;
+    let earlier: Earlier = serde_json::from_str(&text)
+        .map_err(|e| anyhow::anyhow!("{}: not a learning curve: {e}", file.display()))?;
+    Ok(if earlier.config == *config && earlier.data_hash == data_hash { earlier.points } else { Vec::new() })
+}
+
+/// The step of the latest checkpoint in `run` (`checkpoints/step-NNNNNN`), if any.
+fn latest_checkpoint(run: &std::path::Path) -> Result<Option<usize>> {
+    let dir = run.join("checkpoints");
+    if !dir.exists() {
+        return Ok(None);
+    }
+    let mut latest = None;
+    for entry in std::fs::read_dir(&dir)? {
+        let name = entry?.file_name();
+        let step = name.to_str().and_then(|n| n.strip_prefix("step-")).and_then(|n| n.parse::<usize>().ok());
+        latest = latest.max(step);
+    }
+    Ok(latest)
 }
 
 /// Writes `learning-curve-<benchmark>.{json,md}` from the points so far.
@@ -132,4 +196,39 @@ fn write_curve(
         ));
     }
     tables::write_file(&dir.join(format!("{name}.md")), &md)
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_resumed_curve_keeps_its_points_and_knows_where_the_run_is() {
+        let tmp = tempfile::tempdir().unwrap();
+        let file = tmp.path().join("learning-curve-pets.json");
+        let config = sslcounter_train::TrainConfig::tiny();
+        let eval = Evaluation::new(vec![(3.0, 4.0), (5.0, 5.0)], &[vec![(1.0, 2.0), (2.0, 2.0)]]);
+        let point = Point { step: 250, train_seconds: 12.5, eval };
+        let json = serde_json::json!({ "config": config, "data_hash": "abc", "points": [point] });
+        std::fs::write(&file, json.to_string()).unwrap();
+        let kept = earlier_points(&file, &config, "abc").unwrap();
+        assert_eq!(kept.len(), 1);
+        assert_eq!((kept[0].step, kept[0].train_seconds), (250, 12.5));
+        // Another config or other data: a curve of its own.
+        let other = sslcounter_train::TrainConfig { steps: 21, ..config.clone() };
+        assert!(earlier_points(&file, &other, "abc").unwrap().is_empty());
+        assert!(earlier_points(&file, &config, "abd").unwrap().is_empty());
+        assert!(earlier_points(&tmp.path().join("absent.json"), &config, "abc").unwrap().is_empty());
+        std::fs::write(&file, "{}").unwrap();
+        let err = earlier_points(&file, &config, "abc").unwrap_err().to_string();
+        assert!(err.contains("learning-curve-pets.json"), "{err}");
+
+        let run = tmp.path().join("run");
+        assert_eq!(latest_checkpoint(&run).unwrap(), None);
+        for step in ["step-000250", "step-000500", "other"] {
+            std::fs::create_dir_all(run.join("checkpoints").join(step)).unwrap();
+        }
+        assert_eq!(latest_checkpoint(&run).unwrap(), Some(500));
+    }
 }
