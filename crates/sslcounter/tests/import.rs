@@ -5,9 +5,19 @@
 
 mod common;
 
+use std::path::Path;
+use std::process::Output;
+
 use common::{path, snapshot, sslcounter, stderr, tiny_dataset, train};
 use sslcounter_data::loaders::citystreet::write_example_layout;
 use sslcounter_data::{read_dataset, Preset, Size, SynthConfig};
+
+/// `sslcounter import --layout LAYOUT --root ROOT --out OUT EXTRA...`.
+fn import(layout: &str, root: &Path, out: &Path, extra: &[&str]) -> Output {
+    let mut args = vec!["import", "--layout", layout, "--root", path(root), "--out", path(out)];
+    args.extend_from_slice(extra);
+    sslcounter(&args)
+}
 
 #[test]
 fn a_citystreet_layout_imports_at_a_synthetic_size_and_trains() {
@@ -16,17 +26,7 @@ fn a_citystreet_layout_imports_at_a_synthetic_size_and_trains() {
     // Two training frames and one test frame (test frames start after 1234).
     let truth = write_example_layout(&root, &[636, 638, 1236], 676).unwrap();
     let data = dir.path().join("imported");
-    let o = sslcounter(&[
-        "import",
-        "--layout",
-        "citystreet",
-        "--root",
-        path(&root),
-        "--out",
-        path(&data),
-        "--size",
-        "tiny",
-    ]);
+    let o = import("citystreet", &root, &data, &["--size", "tiny"]);
     assert!(o.status.success(), "import: {}", stderr(&o));
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(stdout.contains("imported 3 frames (2 train, 0 val, 1 test) of 3 views"), "{stdout}");
@@ -50,7 +50,7 @@ fn bad_roots_and_occupied_outputs_are_refused_and_nothing_is_changed() {
     let dir = tempfile::tempdir().unwrap();
     let missing = dir.path().join("no-such-root");
     let out = dir.path().join("out");
-    let o = sslcounter(&["import", "--layout", "citystreet", "--root", path(&missing), "--out", path(&out)]);
+    let o = import("citystreet", &missing, &out, &[]);
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     let e = stderr(&o);
     assert!(!e.contains("panicked") && e.contains("no-such-root") && e.contains("image directory"), "{e}");
@@ -61,7 +61,7 @@ fn bad_roots_and_occupied_outputs_are_refused_and_nothing_is_changed() {
     let before = snapshot(&data);
     let root = dir.path().join("CityStreet");
     write_example_layout(&root, &[636], 169).unwrap();
-    let o = sslcounter(&["import", "--layout", "citystreet", "--root", path(&root), "--out", path(&data)]);
+    let o = import("citystreet", &root, &data, &[]);
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     assert!(stderr(&o).contains("already holds a dataset"), "{}", stderr(&o));
     let o = sslcounter(&["synth", "--preset", "pets", "--size", "tiny", "--out", path(&data)]);
@@ -82,19 +82,7 @@ fn mvdet_layouts_import_with_a_calibration_check_and_train() {
         let root = dir.path().join(dataset.name());
         write_example_layout(&root, dataset, 3, 10, 320).unwrap();
         let data = dir.path().join(format!("{}-imported", dataset.name()));
-        let o = sslcounter(&[
-            "import",
-            "--layout",
-            dataset.name(),
-            "--root",
-            path(&root),
-            "--out",
-            path(&data),
-            "--size",
-            "tiny",
-            "--val-count",
-            "1",
-        ]);
+        let o = import(dataset.name(), &root, &data, &["--size", "tiny", "--val-count", "1"]);
         assert!(o.status.success(), "import: {}", stderr(&o));
         let stdout = String::from_utf8_lossy(&o.stdout);
         assert!(stdout.contains("imported 10 frames (8 train, 1 val, 1 test) of 3 views"), "{stdout}");
@@ -155,7 +143,7 @@ fn a_calibration_that_misses_the_boxes_is_warned_about() {
     let text = std::fs::read_to_string(&intr).unwrap();
     std::fs::write(&intr, text.replacen("1.1e3", "1.5e3", 2)).unwrap();
     let data = dir.path().join("out");
-    let o = sslcounter(&["import", "--layout", "multiviewx", "--root", path(&root), "--out", path(&data)]);
+    let o = import("multiviewx", &root, &data, &[]);
     assert!(o.status.success(), "{}", stderr(&o));
     let e = stderr(&o);
     assert!(e.contains("camera C2: labelled feet project") && e.contains("check the calibration"), "{e}");
