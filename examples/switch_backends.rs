@@ -1,5 +1,6 @@
-//! The library is generic over burn backends: write a function once for any `B: Backend` and
-//! pick the backend at the call site. This example runs the tiny network's forward pass on the
+//! The library is generic over burn backends: write a function once for any backend with the
+//! renderer's operations (`B: RenderOps`, implemented for ndarray, flex and wgpu by
+//! `sslcounter-render`'s features of those names) and pick the backend at the call site. This example runs the tiny network's forward pass on the
 //! ndarray backend; the `sslcounter` binary shows the same with `--backend flex|wgpu` when built
 //! with `--features flex` or `--features wgpu`.
 //!
@@ -7,14 +8,14 @@
 //! cargo run --release --example switch_backends
 //! ```
 
-use burn::tensor::backend::Backend;
 use burn::tensor::{Tensor, TensorData};
 use sslcounter_data::{generate, Preset, Size, SynthConfig};
 use sslcounter_model::SslCounterConfig;
+use sslcounter_render::RenderOps;
 use sslcounter_train::trainer::frame_grid;
 
 /// Predicted scene count of one frame on any backend.
-fn scene_count<B: Backend>(device: &B::Device) -> anyhow::Result<f32> {
+fn scene_count<B: RenderOps>(device: &B::Device) -> anyhow::Result<f32> {
     let dataset = generate(&SynthConfig::preset(Preset::Pets, Size::Tiny, 0))?;
     let frame = dataset.samples[0].frame();
     let mut config = SslCounterConfig::tiny();

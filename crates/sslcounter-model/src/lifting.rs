@@ -27,7 +27,7 @@ use nalgebra::Point2;
 use sslcounter_geometry::{Camera, Rejection, VoxelGrid};
 
 use serde::{Deserialize, Serialize};
-use sslcounter_render::{trilinear, TrilinearMethod};
+use sslcounter_render::{trilinear, RenderOps, TrilinearMethod};
 
 use crate::encoder::{pixel_to_feature, pyramid_sizes, LEVELS, STRIDES};
 use crate::error::{invalid, ModelError, ModelResult};
@@ -37,10 +37,11 @@ use crate::error::{invalid, ModelError, ModelResult};
 /// of its border, where `Trilinear` repeats the edge value and `GridSample` fades to zero.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub enum FeatureSampler {
-    /// The render crate's [`trilinear()`] lookup (gather form) on the map viewed as a one-cell-high
-    /// volume `[V, F, 1, H, W]`: four row selects, whose backward is a row add. About 1.4x
-    /// faster than `GridSample` forward + backward on burn-ndarray at the lifting benchmark's
-    /// shape (`bench/pipeline.json`: 1410 against 1997 ms).
+    /// The render crate's [`trilinear()`] lookup (its default method: the backend's fused kernel
+    /// where it has one, else four row selects) on the map viewed as a one-cell-high volume
+    /// `[V, F, 1, H, W]`. In its row-select form about 1.4x faster than `GridSample` forward +
+    /// backward on burn-ndarray at the lifting benchmark's shape (`bench/pipeline.json`: 1410
+    /// against 1997 ms).
     #[default]
     Trilinear,
     /// burn's `grid_sample_2d` (zeros padding). Native on GPU backends in the forward pass;
@@ -242,7 +243,7 @@ impl LiftingConfig {
 }
 
 /// Features `[V, F, H, W]` sampled at the points of `level`: `[V, N, F]`.
-pub fn sample_level<B: Backend>(
+pub fn sample_level<B: RenderOps>(
     features: Tensor<B, 4>,
     level: &LevelPlan<B>,
     sampler: FeatureSampler,
@@ -253,7 +254,7 @@ pub fn sample_level<B: Backend>(
         FeatureSampler::Trilinear => Ok(trilinear(
             features.reshape([v, f, 1, h, w]),
             level.sample_points.clone(),
-            TrilinearMethod::Gather,
+            TrilinearMethod::default(),
         )?), // [V, N, F]
         FeatureSampler::GridSample => {
             let grid = level.sample_points.clone().narrow(2, 0, 2).reshape([v, 1, n, 2]); // [V, 1, N, 2]
@@ -286,7 +287,7 @@ fn fuse_views<B: Backend>(samples: Tensor<B, 3>, mask: Tensor<B, 3>) -> (Tensor<
     (Tensor::cat(vec![mean, var], 2), seen)
 }
 
-impl<B: Backend> Lifting<B> {
+impl<B: RenderOps> Lifting<B> {
     /// Pyramid features `[V, F, H_l, W_l]` (finest first) and a plan for the same views to fused
     /// voxel features `[1, 2 F L, N]`, `N = Z Y X` in `[Z, Y, X]` row-major order.
     pub fn forward(

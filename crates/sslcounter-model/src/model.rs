@@ -6,7 +6,7 @@ use burn::module::Module;
 use burn::tensor::backend::Backend;
 use burn::tensor::Tensor;
 use sslcounter_geometry::{Camera, VoxelGrid};
-use sslcounter_render::{trilinear, TrilinearMethod};
+use sslcounter_render::{trilinear, RenderOps, TrilinearMethod};
 
 use crate::blocks::ConvKernel;
 use crate::encoder::{
@@ -38,7 +38,7 @@ pub struct SslCounterConfig {
     /// The SDF, colour and density fields.
     pub fields: FieldsConfig,
     /// Trilinear lookup implementation used to read V at query points.
-    #[config(default = "TrilinearMethod::Gather")]
+    #[config(default = "TrilinearMethod::Fused")]
     pub trilinear: TrilinearMethod,
     /// Nominal input image size `[H, W]`.
     pub image_size: [usize; 2],
@@ -285,7 +285,7 @@ impl<B: Backend> SslCounterOutput<B> {
     }
 }
 
-impl<B: Backend> SslCounter<B> {
+impl<B: RenderOps> SslCounter<B> {
     /// Projection plan for `cameras` and `grid` with `[H, W]` images (see [`LiftingPlan::new`]).
     pub fn plan(
         &self,

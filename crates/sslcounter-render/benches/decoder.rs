@@ -87,7 +87,7 @@ struct Plan {
     chunk_rays: &'static [usize],
 }
 
-fn run<B: AutodiffBackend>(
+fn run<B: sslcounter_render::RenderAutodiff>(
     backend: &'static str,
     shape: DecoderShape,
     plan: &Plan,

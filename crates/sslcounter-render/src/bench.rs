@@ -31,6 +31,7 @@
 //!     `samples_per_s`) and `loglog_slope`, the least-squares slope of `ln ms` against
 //!     `ln (K M)` ([`loglog_slope`]; 1 means cost linear in the number of samples).
 
+use crate::ops::{RenderAutodiff, RenderOps};
 use std::time::Instant;
 
 use burn::{
@@ -164,7 +165,7 @@ pub struct BenchDecoder<B: Backend> {
     direction_frequencies: usize,
 }
 
-impl<B: Backend> BenchDecoder<B> {
+impl<B: RenderOps> BenchDecoder<B> {
     /// Heads sized for `shape` (SDF and density read point encoding and feature; colour also
     /// the direction encoding).
     pub fn new(shape: &DecoderShape, device: &B::Device) -> Self {
@@ -303,7 +304,7 @@ fn mse<B: Backend, const D: usize>(a: Tensor<B, D>, b: Tensor<B, D>) -> Tensor<B
 /// One decoder step, forward and backward; returns the loss. The volume is tracked (its
 /// gradient is computed, as the encoder's would be), and the step ends by reading one gradient
 /// value so that lazy backends finish their work inside the step.
-pub fn decoder_step<B: AutodiffBackend>(
+pub fn decoder_step<B: RenderAutodiff>(
     decoder: &BenchDecoder<B>,
     inputs: &BenchInputs<B>,
     samples_per_ray: usize,
@@ -317,7 +318,7 @@ pub fn decoder_step<B: AutodiffBackend>(
 /// each chunk's loss scaled by its share of the rays so that the chunk gradients sum to the
 /// full-batch gradient (a trainer adds them up; this benchmark drops them like
 /// [`decoder_step`] does). Returns the summed loss.
-pub fn decoder_step_chunked<B: AutodiffBackend>(
+pub fn decoder_step_chunked<B: RenderAutodiff>(
     decoder: &BenchDecoder<B>,
     inputs: &BenchInputs<B>,
     samples_per_ray: usize,
@@ -339,7 +340,7 @@ pub fn decoder_step_chunked<B: AutodiffBackend>(
     Ok(total)
 }
 
-fn scaled_step<B: AutodiffBackend>(
+fn scaled_step<B: RenderAutodiff>(
     decoder: &BenchDecoder<B>,
     inputs: &BenchInputs<B>,
     samples_per_ray: usize,
@@ -362,7 +363,7 @@ fn scaled_step<B: AutodiffBackend>(
 
 /// One trilinear lookup of `points` `[1, N, 3]` in `volume` `[1, C, Z, Y, X]`, forward and
 /// backward (gradient in the volume); returns the sum of the output.
-pub fn lookup_step<B: AutodiffBackend>(
+pub fn lookup_step<B: RenderAutodiff>(
     volume: &Tensor<B, 5>,
     points: &Tensor<B, 3>,
     method: TrilinearMethod,

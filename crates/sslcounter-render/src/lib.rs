@@ -15,14 +15,16 @@
 //!    into a [`composite::Composited`] with the NeuS opacity of [`neus`] and a learnable
 //!    [`neus::Sharpness`].
 //!
-//! Everything is generic over `B: Backend`. Randomness (pixels, sample offsets) comes from
-//! seeded host streams uploaded with `from_data`, so a seed means the same samples on every
-//! backend. [`mod@bench`] holds the fixed-shape decoder benchmark used by `benches/decoder.rs`.
+//! Everything is generic over `B: Backend`, except what reads the volume, which is generic over
+//! [`ops::RenderOps`], the crate's backend extension (fused kernels where a backend has them).
+//! Randomness (pixels, sample offsets) comes from seeded host streams uploaded with `from_data`,
+//! so a seed means the same samples on every backend. [`mod@bench`] holds the fixed-shape decoder benchmark used by `benches/decoder.rs`.
 
 pub mod bench;
 pub mod composite;
 pub mod error;
 pub mod neus;
+pub mod ops;
 pub mod pixels;
 pub mod rays;
 pub mod sampling;
@@ -31,6 +33,7 @@ pub mod trilinear;
 pub use composite::{composite, Composited};
 pub use error::{RenderError, Result};
 pub use neus::{neus_alpha, Sharpness, SharpnessConfig};
+pub use ops::{RenderAutodiff, RenderOps};
 pub use pixels::{sample_pixels, PixelSample, PixelSampling, ViewSize, WeightMap};
 pub use rays::{HostRay, HostRays, RayBatch};
 pub use sampling::{stratified_samples, RaySamples, StratifiedConfig};

@@ -22,16 +22,20 @@ use serde::{Deserialize, Serialize};
 use sslcounter_geometry::Aabb;
 
 use crate::error::{check_shape, RenderError, Result};
+use crate::ops::RenderOps;
 
-/// Which implementation [`trilinear`] uses.
+/// Which implementation [`trilinear`] uses. All three compute the same lookup (to rounding).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub enum TrilinearMethod {
-    /// [`trilinear_gather`]: row selects of the 8 corners (4 on a one-cell-high volume) from the
-    /// flattened volume
-    /// (the default: it reads `8 C` values per point where the slice method reads `4 C Z`, and
-    /// at the benchmark shape its forward plus backward is over 20 times faster on ndarray; see
-    /// [`mod@crate::bench`]).
+    /// The backend's [`RenderOps::trilinear_lookup`] (the default): the fused CPU kernel on
+    /// burn-ndarray (f32) and burn-flex, one autodiff node with a hand-written backward under
+    /// `Autodiff`, and [`trilinear_gather`] on the other backends.
     #[default]
+    Fused,
+    /// [`trilinear_gather`]: row selects of the 8 corners (4 on a one-cell-high volume) from the
+    /// flattened volume (it reads `8 C` values per point where the slice method reads `4 C Z`,
+    /// and at the benchmark shape its forward plus backward is over 20 times faster on ndarray;
+    /// see [`mod@crate::bench`]).
     Gather,
     /// [`trilinear_slices`]: burn's `grid_sample_2d` over all height slices, then linear
     /// interpolation along height.
@@ -43,12 +47,13 @@ pub enum TrilinearMethod {
 /// - `volume`: `[B, C, Z, Y, X]`.
 /// - `points`: `[B, N, 3]`, normalised `(x, y, z)`.
 /// - returns `[B, N, C]`.
-pub fn trilinear<B: Backend>(
+pub fn trilinear<B: RenderOps>(
     volume: Tensor<B, 5>,
     points: Tensor<B, 3>,
     method: TrilinearMethod,
 ) -> Result<Tensor<B, 3>> {
     match method {
+        TrilinearMethod::Fused => B::trilinear_lookup(volume, points),
         TrilinearMethod::Gather => trilinear_gather(volume, points),
         TrilinearMethod::GridSampleSlices => trilinear_slices(volume, points),
     }
@@ -115,7 +120,7 @@ fn axis_corners<B: Backend>(
     (lo, hi, frac)
 }
 
-fn check_lookup_shapes<B: Backend>(volume: &Tensor<B, 5>, points: &Tensor<B, 3>) -> Result<()> {
+pub(crate) fn check_lookup_shapes<B: Backend>(volume: &Tensor<B, 5>, points: &Tensor<B, 3>) -> Result<()> {
     let [b, _c, z, y, x] = volume.dims();
     if z == 0 || y == 0 || x == 0 {
         return Err(RenderError::Shape {
@@ -260,7 +265,8 @@ mod tests {
 
     type TestBackend = burn::backend::NdArray;
 
-    const METHODS: [TrilinearMethod; 2] = [TrilinearMethod::Gather, TrilinearMethod::GridSampleSlices];
+    const METHODS: [TrilinearMethod; 3] =
+        [TrilinearMethod::Fused, TrilinearMethod::Gather, TrilinearMethod::GridSampleSlices];
 
     /// Voxel-centre coordinate of index `i` on an axis of `n` cells.
     fn centre(i: usize, n: usize) -> f32 {

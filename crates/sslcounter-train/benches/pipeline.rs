@@ -28,6 +28,7 @@ use sslcounter_geometry::{Camera, VoxelGrid};
 use sslcounter_model::encoder::pyramid_sizes;
 use sslcounter_model::{FeatureSampler, LiftingConfig, LiftingPlan};
 use sslcounter_render::bench::{bench_args, loglog_slope, time_runs, utc_now, Timing};
+use sslcounter_render::RenderAutodiff;
 use sslcounter_train::batch::frame_inputs;
 use sslcounter_train::step::{frame_losses, StepKind};
 use sslcounter_train::trainer::{frame_grid, init_system, model_config};
@@ -175,7 +176,7 @@ fn rig(views: usize) -> Result<(Vec<Camera>, sslcounter_geometry::Aabb), Error> 
     Ok((cameras, frame.scene_box))
 }
 
-fn lifting_step<B: AutodiffBackend>(
+fn lifting_step<B: RenderAutodiff>(
     sampler: FeatureSampler,
     views: usize,
     grid_dims: [usize; 3],
@@ -209,7 +210,7 @@ struct StepSetup<B: AutodiffBackend> {
     system: System<B>,
 }
 
-fn small_setup<B: AutodiffBackend>(scale: f64, device: &B::Device) -> Result<StepSetup<B>, Error> {
+fn small_setup<B: RenderAutodiff>(scale: f64, device: &B::Device) -> Result<StepSetup<B>, Error> {
     let mut cfg = SynthConfig::preset(Preset::CityStreet, Size::Small, 0);
     cfg.frames = [2, 0, 0];
     cfg.width = ((f64::from(cfg.width) * scale) as u32).max(16);
@@ -227,7 +228,7 @@ fn first_frame(dataset: &Dataset) -> Result<(&Frame, &Labels), Error> {
 }
 
 /// Median time of one full training step (supervised and SSL terms, backward, AdamW).
-fn train_steps<B: AutodiffBackend>(
+fn train_steps<B: RenderAutodiff>(
     setup: StepSetup<B>,
     warmup: usize,
     repetitions: usize,
@@ -256,7 +257,7 @@ fn train_steps<B: AutodiffBackend>(
     Ok((timing, StepSetup { dataset, config, system }))
 }
 
-fn run<B: AutodiffBackend>(
+fn run<B: RenderAutodiff>(
     key: &'static str,
     backend: &str,
     plan: &Plan,

@@ -1,8 +1,8 @@
 //! Evaluation: scene-level and camera-view MAE / NAE (conventions in [`crate::metrics`]).
 
 use crate::system::System;
-use burn::tensor::backend::Backend;
 use sslcounter_data::{Dataset, Split};
+use sslcounter_render::RenderOps;
 
 use crate::batch::frame_inputs;
 use crate::error::TrainError;
@@ -22,7 +22,7 @@ pub struct FrameCounts {
 }
 
 /// Predicts the counts of one frame. `density_scale` is the training scale of density targets.
-pub fn predict_counts<B: Backend>(
+pub fn predict_counts<B: RenderOps>(
     system: &System<B>,
     frame: &sslcounter_data::Frame,
     grid: &sslcounter_geometry::VoxelGrid,
@@ -59,7 +59,7 @@ pub fn predict_counts<B: Backend>(
 use burn::tensor::ElementConversion;
 
 /// Evaluates `model` on a split of `dataset`.
-pub fn evaluate<B: Backend>(
+pub fn evaluate<B: RenderOps>(
     system: &System<B>,
     dataset: &Dataset,
     split: Split,

@@ -17,10 +17,10 @@
 //! covering views see (occlusion), which is the weakness learned fusion and SSLCounter's 3D
 //! reasoning address.
 
-use burn::tensor::backend::Backend;
 use nalgebra::{Point2, Point3};
 use sslcounter_data::{Dataset, Frame, Split};
 use sslcounter_geometry::{Camera, GroundGrid};
+use sslcounter_render::RenderOps;
 
 use crate::batch::frame_inputs;
 use crate::error::TrainError;
@@ -97,7 +97,7 @@ pub fn fuse_density_maps(
 
 /// The late-fusion bird's-eye map of one frame from `system`'s image density maps (divided by
 /// `density_scale`), on a ground grid of `cell_m` over the frame's scene box.
-pub fn late_fusion_birds_eye<B: Backend>(
+pub fn late_fusion_birds_eye<B: RenderOps>(
     system: &System<B>,
     frame: &Frame,
     grid: &sslcounter_geometry::VoxelGrid,
@@ -125,7 +125,7 @@ pub fn late_fusion_birds_eye<B: Backend>(
 
 /// Evaluates the late-fusion baseline built on `system`'s encoder on a split: scene counts from
 /// the fused ground map, per-view counts from the image density maps (as for the model itself).
-pub fn evaluate_late_fusion<B: Backend>(
+pub fn evaluate_late_fusion<B: RenderOps>(
     system: &System<B>,
     dataset: &Dataset,
     split: Split,

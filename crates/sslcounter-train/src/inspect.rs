@@ -7,6 +7,7 @@ use burn::tensor::Tensor;
 use sslcounter_data::{Frame, Labels};
 use sslcounter_geometry::VoxelGrid;
 use sslcounter_render::trilinear::normalise_points_in_box;
+use sslcounter_render::RenderOps;
 use sslcounter_render::{composite, stratified_samples, HostRays, PixelSample, StratifiedConfig};
 
 use crate::batch::frame_inputs;
@@ -58,7 +59,7 @@ fn download<B: Backend, const D: usize>(t: Tensor<B, D>) -> Result<Vec<f32>, Tra
 /// Renders view `view` of `frame` through `system`'s decoder: the frame's feature volume is
 /// built once, then rays through every `stride`-th pixel (pixel centres) are sampled, their
 /// fields queried and composited in chunks of `chunk_rays`.
-pub fn render_view<B: Backend>(
+pub fn render_view<B: RenderOps>(
     system: &System<B>,
     frame: &Frame,
     view: usize,
@@ -152,7 +153,7 @@ impl BirdsEye {
 
 /// The predicted bird's-eye density: the scene density volume `[1, 1, Z, Y, X]` clamped at 0,
 /// summed over height and divided by `density_scale`.
-pub fn predicted_birds_eye<B: Backend>(
+pub fn predicted_birds_eye<B: RenderOps>(
     system: &System<B>,
     frame: &Frame,
     grid: &VoxelGrid,

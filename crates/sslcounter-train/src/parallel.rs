@@ -29,6 +29,7 @@ use burn::optim::GradientsParams;
 use burn::tensor::backend::{AutodiffBackend, Backend};
 use burn::tensor::{ElementConversion, Tensor, TensorPrimitive};
 use sslcounter_data::Dataset;
+use sslcounter_render::RenderAutodiff;
 
 use crate::config::TrainConfig;
 use crate::error::TrainError;
@@ -172,7 +173,7 @@ static SESSION: std::sync::Mutex<()> = std::sync::Mutex::new(());
 /// Runs in one process take turns (burn-collective has one session per backend type and
 /// process); each starts by resetting the collective, so a run that stopped on a timeout does
 /// not leave its successor blocked.
-pub fn train_parallel<B: AutodiffBackend>(
+pub fn train_parallel<B: RenderAutodiff>(
     config: &TrainConfig,
     dataset: &Dataset,
     run: RunAccess<'_>,

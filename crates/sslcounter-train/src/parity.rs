@@ -25,13 +25,13 @@
 use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsParams, Optimizer};
 use burn::record::{BinBytesRecorder, FullPrecisionSettings, Recorder};
-use burn::tensor::backend::{AutodiffBackend, Backend};
+use burn::tensor::backend::Backend;
 use burn::tensor::{Tensor, TensorData};
 use sslcounter_data::{generate, Dataset, Frame, Labels, Preset, Size, Split, SynthConfig};
 use sslcounter_geometry::VoxelGrid;
 use sslcounter_model::encoder::pyramid_sizes;
 use sslcounter_model::LiftingPlan;
-use sslcounter_render::{composite, trilinear, RaySamples, TrilinearMethod};
+use sslcounter_render::{composite, trilinear, RaySamples, RenderAutodiff, RenderOps, TrilinearMethod};
 
 use crate::batch::frame_inputs;
 use crate::step::{frame_losses, StepKind};
@@ -81,7 +81,7 @@ impl ParityCase {
     }
 
     /// The tiny system on `B` with the case's weights.
-    pub fn system<B: Backend>(&self, device: &B::Device) -> Result<System<B>, TrainError> {
+    pub fn system<B: RenderOps>(&self, device: &B::Device) -> Result<System<B>, TrainError> {
         let network = model_config(&self.config, &self.dataset)?;
         let system = System::<B>::new(&network, device)?;
         let record = BinBytesRecorder::<FullPrecisionSettings>::default()
@@ -149,7 +149,7 @@ fn missing_grad(name: &str) -> TrainError {
 }
 
 /// Runs every pass on `B` and returns their outputs in a fixed order.
-pub fn run_passes<B: AutodiffBackend>(
+pub fn run_passes<B: RenderAutodiff>(
     case: &ParityCase,
     device: &B::Device,
 ) -> Result<Vec<PassOutput>, TrainError> {
@@ -162,7 +162,7 @@ pub fn run_passes<B: AutodiffBackend>(
     Ok(out)
 }
 
-fn encoder_pass<B: AutodiffBackend>(
+fn encoder_pass<B: RenderAutodiff>(
     case: &ParityCase,
     device: &B::Device,
 ) -> Result<Vec<PassOutput>, TrainError> {
@@ -181,7 +181,7 @@ fn encoder_pass<B: AutodiffBackend>(
     ])
 }
 
-fn lifting_pass<B: AutodiffBackend>(
+fn lifting_pass<B: RenderAutodiff>(
     case: &ParityCase,
     device: &B::Device,
 ) -> Result<Vec<PassOutput>, TrainError> {
@@ -210,11 +210,15 @@ fn lifting_pass<B: AutodiffBackend>(
     Ok(out)
 }
 
-fn trilinear_pass<B: AutodiffBackend>(device: &B::Device) -> Result<Vec<PassOutput>, TrainError> {
+fn trilinear_pass<B: RenderAutodiff>(device: &B::Device) -> Result<Vec<PassOutput>, TrainError> {
     let [c, z, y, x] = VOLUME;
     let mut out = Vec::new();
-    for (name, method) in [("gather", TrilinearMethod::Gather), ("slices", TrilinearMethod::GridSampleSlices)]
-    {
+    let methods = [
+        ("fused", TrilinearMethod::Fused),
+        ("gather", TrilinearMethod::Gather),
+        ("slices", TrilinearMethod::GridSampleSlices),
+    ];
+    for (name, method) in methods {
         let volume = tensor::<B, 5>(pattern(c * z * y * x, 20), [1, c, z, y, x], device).require_grad();
         // Inside the box, away from its faces, where the lookup is differentiable in the points.
         let points =
@@ -231,7 +235,7 @@ fn trilinear_pass<B: AutodiffBackend>(device: &B::Device) -> Result<Vec<PassOutp
     Ok(out)
 }
 
-fn composite_pass<B: AutodiffBackend>(device: &B::Device) -> Result<Vec<PassOutput>, TrainError> {
+fn composite_pass<B: RenderAutodiff>(device: &B::Device) -> Result<Vec<PassOutput>, TrainError> {
     let (k, m) = (RAYS, SAMPLES);
     // Evenly spaced samples in [1, 3] with a per-ray jitter; the SDF crosses zero mid-ray.
     let jitter = pattern(k, 30);
@@ -285,7 +289,7 @@ fn composite_pass<B: AutodiffBackend>(device: &B::Device) -> Result<Vec<PassOutp
     ])
 }
 
-fn step_pass<B: AutodiffBackend>(
+fn step_pass<B: RenderAutodiff>(
     case: &ParityCase,
     device: &B::Device,
 ) -> Result<Vec<PassOutput>, TrainError> {

@@ -5,7 +5,9 @@ use burn::tensor::backend::Backend;
 use burn::tensor::Tensor;
 use sslcounter_data::{Frame, Labels};
 use sslcounter_geometry::VoxelGrid;
-use sslcounter_render::{composite, trilinear, trilinear::normalise_points_in_box, TrilinearMethod};
+use sslcounter_render::{
+    composite, trilinear, trilinear::normalise_points_in_box, RenderOps, TrilinearMethod,
+};
 
 use crate::batch::{frame_inputs, frame_targets, sample_rays, RaySpec};
 use crate::config::DensityConsistency;
@@ -50,7 +52,7 @@ pub struct StepKind {
 /// given when `kind.supervised` is set; unlabeled frames never pass their labels here. The depth
 /// term needs `config.depth_loss` resolved against the dataset's prior kind
 /// ([`TrainConfig::resolved_for`]); it is an error otherwise.
-pub fn frame_losses<B: Backend>(
+pub fn frame_losses<B: RenderOps>(
     system: &System<B>,
     config: &TrainConfig,
     frame: &Frame,
@@ -119,7 +121,7 @@ pub fn frame_losses<B: Backend>(
     let inside = points.clone().abs().max_dim(1).lower_equal_elem(1.0 + 1e-6).float().reshape([k, m]);
     if let Some(t) = &targets {
         if w.point_density > 0.0 {
-            let gt = trilinear(t.volume.clone(), points.unsqueeze_dim::<3>(0), TrilinearMethod::Gather)
+            let gt = trilinear(t.volume.clone(), points.unsqueeze_dim::<3>(0), TrilinearMethod::default())
                 .map_err(TrainError::render)?
                 .reshape([k, m]);
             let mask = rays.valid.clone().unsqueeze_dim::<2>(1).expand([k, m]) * inside.clone();

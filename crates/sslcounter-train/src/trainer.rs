@@ -24,6 +24,7 @@ use serde::{Deserialize, Serialize};
 use sslcounter_data::{Dataset, Frame, Labels, TrainingSet, UnlabeledFrame};
 use sslcounter_geometry::VoxelGrid;
 use sslcounter_model::SslCounterConfig;
+use sslcounter_render::RenderAutodiff;
 
 use crate::system::System;
 
@@ -333,7 +334,7 @@ pub struct TrainOptions {
 
 /// Trains SSLCounter on `dataset` into `run`. `on_step` sees every step (progress bars).
 /// Returns the trained system. (Several devices or processes: [`crate::train_parallel`].)
-pub fn train<B: AutodiffBackend>(
+pub fn train<B: RenderAutodiff>(
     config: &TrainConfig,
     dataset: &Dataset,
     run: &RunDir,
@@ -372,7 +373,7 @@ fn entry_step<'a>(
 /// Step `s` of a run with `batch_size = G` uses the samples `s * G .. s * G + G` of the seeded
 /// schedule (sample `j`: pool entry `pool_index(j)`, rays seeded by `j`); peer `r` of `P` takes
 /// the `G / P` samples from `s * G + r * G / P`. With `G = 1` this is the single-frame schedule.
-pub(crate) fn run_peer<B: AutodiffBackend>(
+pub(crate) fn run_peer<B: RenderAutodiff>(
     config: &TrainConfig,
     dataset: &Dataset,
     run: RunAccess<'_>,

@@ -5,7 +5,8 @@
 //! was not compiled in, or `wgpu` without a usable adapter, is a clear error rather than a panic.
 
 use anyhow::Result;
-use burn::tensor::backend::{AutodiffBackend, Backend, Device, DeviceId};
+use burn::tensor::backend::{Backend, Device, DeviceId};
+use sslcounter_render::RenderAutodiff;
 
 /// The backends this command line knows about.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -50,7 +51,7 @@ pub trait BackendJob {
     /// What the job returns.
     type Output;
     /// Runs the job on backend `B` and its default device.
-    fn run<B: AutodiffBackend>(self, device: B::Device, backend_name: &str) -> Result<Self::Output>;
+    fn run<B: RenderAutodiff>(self, device: B::Device, backend_name: &str) -> Result<Self::Output>;
 }
 
 /// The devices of `n` data-parallel peers on backend `B`: the default device alone for one;

@@ -4,11 +4,12 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use burn::tensor::backend::{AutodiffBackend, Backend};
+use burn::tensor::backend::Backend;
 use clap::Args;
 use sslcounter_data::{Frame, Labels, Rig};
 use sslcounter_geometry::VoxelGrid;
 use sslcounter_model::SslCounterConfig;
+use sslcounter_render::{RenderAutodiff, RenderOps};
 use sslcounter_train::figures::{heatmap, panel_strip, rgb_image, save_png, Panel};
 use sslcounter_train::{
     latest_checkpoint, load_model, predict_counts, predicted_birds_eye, read_model_config, render_view,
@@ -79,7 +80,7 @@ pub struct PredictJob {
 
 impl BackendJob for PredictJob {
     type Output = ();
-    fn run<B: AutodiffBackend>(self, device: B::Device, _backend_name: &str) -> Result<()> {
+    fn run<B: RenderAutodiff>(self, device: B::Device, _backend_name: &str) -> Result<()> {
         let a = self.args;
         let rig = Rig::read(&a.rig, a.scene.as_deref())?;
         let frame = rig.frame("prediction", &a.images)?;
@@ -141,7 +142,7 @@ pub struct RenderJob {
 
 impl BackendJob for RenderJob {
     type Output = ();
-    fn run<B: AutodiffBackend>(self, device: B::Device, _backend_name: &str) -> Result<()> {
+    fn run<B: RenderAutodiff>(self, device: B::Device, _backend_name: &str) -> Result<()> {
         let a = self.args;
         let dataset = a.data.load()?;
         let split = a.split.into();
@@ -192,7 +193,7 @@ impl BackendJob for RenderJob {
 
 /// Writes `render-<frame>-view<k>.png` for each view in `views`: the reference image, and the
 /// rendered colour, depth and density (paper Figure 3). Returns the paths written.
-pub fn write_view_figures<B: Backend>(
+pub fn write_view_figures<B: RenderOps>(
     system: &System<B>,
     frame: &Frame,
     grid: &VoxelGrid,

@@ -12,13 +12,14 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use burn::module::AutodiffModule;
-use burn::tensor::backend::AutodiffBackend;
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
+use sslcounter_data::synth::SplitMode;
 use sslcounter_data::{
     generate, load_benchmark, load_mvdet, read_dataset, write_dataset, write_synthetic, Dataset,
     DepthPriorKind, LoadOptions, MvdetDataset, Preset, Size, Split, SynthConfig,
 };
+use sslcounter_render::RenderAutodiff;
 use sslcounter_train::{
     constant_baseline, evaluate, train, train_parallel, Evaluation, ParallelConfig, RunAccess, RunDir,
     TrainConfig, TrainOptions,
@@ -80,6 +81,39 @@ struct SynthArgs {
     /// Output directory (created; must not hold another dataset).
     #[arg(long)]
     out: PathBuf,
+    /// Frames per split instead of the preset's, as TRAIN,VAL,TEST (for cvcs: per scene).
+    #[arg(long, value_delimiter = ',', value_name = "TRAIN,VAL,TEST")]
+    frames: Option<Vec<usize>>,
+    /// Clips (separately simulated crowds) per split instead of the preset's, as TRAIN,VAL,TEST;
+    /// pets and citystreet only (cvcs splits by scene).
+    #[arg(long, value_delimiter = ',', value_name = "TRAIN,VAL,TEST")]
+    clips: Option<Vec<usize>>,
+}
+
+impl SynthArgs {
+    /// The preset's configuration with `--frames` and `--clips` applied.
+    fn config(&self) -> Result<SynthConfig> {
+        let mut config = SynthConfig::preset(self.preset, self.size, self.seed);
+        let triple = |flag: &str, v: &[usize]| -> Result<[usize; 3]> {
+            <[usize; 3]>::try_from(v)
+                .map_err(|_| anyhow::anyhow!("--{flag} takes three numbers TRAIN,VAL,TEST, got {v:?}"))
+        };
+        if let Some(frames) = &self.frames {
+            config.frames = triple("frames", frames)?;
+        }
+        if let Some(clips) = &self.clips {
+            let clips = triple("clips", clips)?;
+            match &mut config.split_mode {
+                SplitMode::Clips { clips: c } => *c = clips,
+                other => anyhow::bail!(
+                    "--clips applies to presets split into clips (pets, citystreet); {} splits as {other:?}",
+                    self.preset.name()
+                ),
+            }
+        }
+        config.validate()?;
+        Ok(config)
+    }
 }
 
 /// A released layout `import` reads: a benchmark's own (pets, citystreet, cvcs) or the MVDet
@@ -460,7 +494,7 @@ fn error_message(e: &anyhow::Error) -> String {
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Synth(a) => {
-            let config = SynthConfig::preset(a.preset, a.size, a.seed);
+            let config = a.config()?;
             let start = Instant::now();
             let manifest = write_synthetic(&config, &a.out)?;
             println!("wrote {} in {:.1} s", manifest.display(), start.elapsed().as_secs_f64());
@@ -564,7 +598,7 @@ fn progress_bar(steps: usize, label: &str) -> ProgressBar {
 }
 
 /// Trains into `out` and returns the trained model on the inner backend.
-fn train_run<B: AutodiffBackend>(
+fn train_run<B: RenderAutodiff>(
     config: &TrainConfig,
     dataset: &Dataset,
     out: &Path,
@@ -613,7 +647,7 @@ impl Meter {
 
 /// Data-parallel training: node 0 opens (and locks) the run directory and writes it; the other
 /// nodes only read it (to resume).
-fn parallel_run<B: AutodiffBackend>(
+fn parallel_run<B: RenderAutodiff>(
     config: &TrainConfig,
     dataset: &Dataset,
     args: &TrainArgs,
@@ -664,7 +698,7 @@ struct TrainJob {
 
 impl BackendJob for TrainJob {
     type Output = ();
-    fn run<B: AutodiffBackend>(self, device: B::Device, backend_name: &str) -> Result<()> {
+    fn run<B: RenderAutodiff>(self, device: B::Device, backend_name: &str) -> Result<()> {
         let config = train_config(&self.args)?;
         let parallel = self.args.parallel()?;
         let devices = backend::peer_devices::<B>(self.args.backend, &device, self.args.devices)?;
@@ -698,7 +732,7 @@ struct EvalJob {
 
 impl BackendJob for EvalJob {
     type Output = ();
-    fn run<B: AutodiffBackend>(self, device: B::Device, _backend_name: &str) -> Result<()> {
+    fn run<B: RenderAutodiff>(self, device: B::Device, _backend_name: &str) -> Result<()> {
         let loaded = inspect::load_run::<B::InnerBackend>(&self.args.run, &device)?;
         let (config, model, run) = (loaded.config, loaded.system, loaded.run);
         tracing::info!(step = loaded.step, "evaluating the last checkpoint");
@@ -740,7 +774,7 @@ struct DemoJob {
 
 impl BackendJob for DemoJob {
     type Output = ();
-    fn run<B: AutodiffBackend>(self, device: B::Device, backend_name: &str) -> Result<()> {
+    fn run<B: RenderAutodiff>(self, device: B::Device, backend_name: &str) -> Result<()> {
         let a = self.args;
         let start = Instant::now();
         let synth = SynthConfig::preset(Preset::CityStreet, a.size, 0);
@@ -832,7 +866,7 @@ impl BackendJob for DemoJob {
 
 /// The demo's figures for the first test frame: SSLCounter's renders of every view, and the
 /// bird's-eye maps of ground truth, SSLCounter, the supervised-only model and late fusion.
-fn demo_figures<B: burn::tensor::backend::Backend>(
+fn demo_figures<B: sslcounter_render::RenderOps>(
     dataset: &Dataset,
     ssl: &sslcounter_train::System<B>,
     base: &sslcounter_train::System<B>,

@@ -40,6 +40,30 @@ fn synth_train_eval_on_tiny() {
 }
 
 #[test]
+fn synth_takes_frames_and_clips_per_split() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let args = ["synth", "--preset", "pets", "--size", "tiny", "--frames", "4,2,1", "--clips", "2,1,1"];
+    let o = sslcounter(&[&args[..], &["--out", path(&data)]].concat());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(data.join("manifest.json")).unwrap()).unwrap();
+    let source = manifest["source"].as_str().unwrap();
+    assert!(source.contains("adjusted: frames (train, val, test) [4, 2, 1]"), "{source}");
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(text.contains("train") && text.contains('4'), "{text}");
+    // Three numbers or a clear refusal, and nothing written.
+    let bad = dir.path().join("bad");
+    let o =
+        sslcounter(&["synth", "--preset", "cvcs", "--size", "tiny", "--clips", "2,1,1", "--out", path(&bad)]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("--clips applies to presets split into clips"), "{}", stderr(&o));
+    assert!(!bad.exists(), "nothing written for a refused configuration");
+    let o = sslcounter(&["synth", "--size", "tiny", "--frames", "4,2", "--out", path(&bad)]);
+    assert!(!o.status.success() && !bad.exists(), "{}", stderr(&o));
+}
+
+#[test]
 fn refuses_bad_input_with_clear_errors() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");

@@ -898,14 +898,29 @@ impl Generator {
         LabeledFrame::new(frame, labels)
     }
 
-    /// A human-readable provenance string.
+    /// A human-readable provenance string. A configuration adjusted from its preset says so,
+    /// with the frames and split mode it uses (the knobs `sslcounter synth` exposes) and whether
+    /// any other field differs.
     pub fn source(&self) -> String {
-        format!(
+        let c = &self.config;
+        let mut text = format!(
             "sslcounter synthetic generator: preset {} size {} seed {}",
-            self.config.preset.name(),
-            self.config.size.name(),
-            self.config.seed
-        )
+            c.preset.name(),
+            c.size.name(),
+            c.seed
+        );
+        let preset = SynthConfig::preset(c.preset, c.size, c.seed);
+        if *c != preset {
+            text.push_str(&format!(
+                "; adjusted: frames (train, val, test) {:?}, split {:?}",
+                c.frames, c.split_mode
+            ));
+            let rest = SynthConfig { frames: preset.frames, split_mode: preset.split_mode, ..c.clone() };
+            if rest != preset {
+                text.push_str(", and other fields");
+            }
+        }
+        text
     }
 }
 
@@ -1018,6 +1033,27 @@ mod tests {
                 assert_eq!(views, rendered, "{preset:?} frame {i}");
             }
         }
+    }
+
+    #[test]
+    fn source_says_when_the_configuration_is_adjusted() {
+        let preset = SynthConfig::preset(Preset::Pets, Size::Tiny, 4);
+        let plain = Generator::new(&preset).unwrap().source();
+        assert_eq!(plain, "sslcounter synthetic generator: preset pets size tiny seed 4");
+        let wide = SynthConfig {
+            frames: [6, 2, 1],
+            split_mode: SplitMode::Clips { clips: [3, 1, 1] },
+            ..preset.clone()
+        };
+        let text = Generator::new(&wide).unwrap().source();
+        assert!(text.starts_with(&plain), "{text}");
+        assert!(
+            text.contains("frames (train, val, test) [6, 2, 1]") && text.contains("clips: [3, 1, 1]"),
+            "{text}"
+        );
+        assert!(!text.contains("other fields"), "{text}");
+        let noisy = SynthConfig { noise_sigma: 0.05, ..wide };
+        assert!(Generator::new(&noisy).unwrap().source().ends_with(", and other fields"));
     }
 
     #[test]
