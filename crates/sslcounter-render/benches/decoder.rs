@@ -6,7 +6,6 @@
 //! threads under `--features ndarray-threads`), and burn-flex too under `--features flex`.
 #![allow(missing_docs)]
 
-use burn::tensor::backend::AutodiffBackend;
 use serde::Serialize;
 use sslcounter_render::bench::{
     bench_args, bench_inputs, decoder_step, decoder_step_chunked, loglog_slope, lookup_step, random_points,
