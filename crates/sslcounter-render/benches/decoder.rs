@@ -74,7 +74,8 @@ struct Report {
     runs: Vec<BackendRun>,
 }
 
-const METHODS: [TrilinearMethod; 2] = [TrilinearMethod::Gather, TrilinearMethod::GridSampleSlices];
+const METHODS: [TrilinearMethod; 3] =
+    [TrilinearMethod::Fused, TrilinearMethod::Gather, TrilinearMethod::GridSampleSlices];
 
 struct Plan {
     warmup: usize,
