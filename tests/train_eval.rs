@@ -36,11 +36,14 @@ fn losses(dir: &std::path::Path) -> Vec<f64> {
 }
 
 /// Multi-threaded ndarray kernels (the default build) sum in a scheduling-dependent order, so
-/// repeated runs agree to float rounding rather than bit for bit.
+/// repeated runs agree to float rounding rather than bit for bit, and a few optimiser steps
+/// amplify the rounding: on a loaded machine two same-seed runs differed by 2.3e-6 (relative) in
+/// the fourth step's loss. A seed that is not honoured changes the losses by far more
+/// (`same_seed_gives_the_same_losses` checks that another seed moves them by over 1e-3).
 fn assert_close(a: &[f64], b: &[f64]) {
     assert_eq!(a.len(), b.len(), "{a:?} vs {b:?}");
     for (x, y) in a.iter().zip(b) {
-        assert!((x - y).abs() <= 1e-6 * x.abs().max(y.abs()).max(1e-3), "{a:?} vs {b:?}");
+        assert!((x - y).abs() <= 1e-5 * x.abs().max(y.abs()).max(1e-3), "{a:?} vs {b:?}");
     }
 }
 
@@ -95,6 +98,14 @@ fn same_seed_gives_the_same_losses() {
     run(&config, &data, b.path(), TrainOptions::default());
     assert_close(&losses(a.path()), &losses(b.path()));
     assert_eq!(losses(a.path()).len(), 4);
+    // The tolerance is far below what a seed changes.
+    let c = tempfile::tempdir().unwrap();
+    run(&TrainConfig { seed: config.seed + 1, ..config }, &data, c.path(), TrainOptions::default());
+    let moved = losses(a.path())
+        .iter()
+        .zip(losses(c.path()))
+        .any(|(x, y)| (x - y).abs() > 1e-3 * x.abs().max(y.abs()));
+    assert!(moved, "another seed gives the same losses: {:?} vs {:?}", losses(a.path()), losses(c.path()));
 }
 
 #[test]
