@@ -122,11 +122,22 @@ fn provider_4_an_onnx_network_writes_priors_that_training_consumes() {
         activate: true,
     };
     write_network_priors(dir.path(), &mut net, &spec, &mut || {}).unwrap();
-    trains_with(
-        &read_dataset(dir.path()).unwrap(),
-        DepthPriorKind::RelativeDisparity,
-        DepthLoss::SsiDisparity,
-    );
+    let with_net = read_dataset(dir.path()).unwrap();
+    // The synthetic set has inline priors of the same kind, so the kind alone cannot show that the
+    // network's set is the one read: every view's prior must differ from the inline one, read
+    // from a second copy of the set written without the network.
+    let plain_dir = tempfile::tempdir().unwrap();
+    write_synthetic(&synth(), plain_dir.path()).unwrap();
+    let plain = read_dataset(plain_dir.path()).unwrap();
+    assert_eq!(with_net.samples.len(), plain.samples.len());
+    for (a, b) in with_net.samples.iter().zip(&plain.samples) {
+        for (va, vb) in a.frame().views.iter().zip(&b.frame().views) {
+            let (pa, pb) =
+                (va.depth_prior.as_ref().expect("a prior"), vb.depth_prior.as_ref().expect("a prior"));
+            assert_ne!(pa.data, pb.data, "frame {}: the network's prior is not the one read", a.frame().id);
+        }
+    }
+    trains_with(&with_net, DepthPriorKind::RelativeDisparity, DepthLoss::SsiDisparity);
 }
 
 #[test]
