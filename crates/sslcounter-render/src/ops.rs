@@ -201,7 +201,7 @@ impl<B: RenderOps, C: CheckpointStrategy> RenderOps for Autodiff<B, C> {
         if !B::FUSED_TRILINEAR {
             return trilinear_gather(volume, points);
         }
-        check_lookup_shapes(&volume, &points)?;
+        // `HostLookup::read` checks the shapes before anything is copied.
         let volume = volume.into_primitive().tensor();
         let points = points.into_primitive().tensor();
         let host = HostLookup::<B>::read(
