@@ -180,8 +180,10 @@ fn matrix(rows: &str, cols: &str, data: &str, path: &Path, node: &str) -> Result
             .map_err(|_| err(format!("{what}: `{}` is not a whole number", raw.trim())))
     };
     let (r, c) = (dim(rows, "rows")?, dim(cols, "cols")?);
+    // Checked: the dimensions are the file's, and their product must not wrap.
+    let count = r.checked_mul(c).ok_or_else(|| err(format!("a {r}x{c} matrix is too large")))?;
     let data = numbers(data, path, &format!("{node}.data"))?;
-    if data.len() != r * c {
+    if data.len() != count {
         return Err(err(format!("data holds {} values for a {r}x{c} matrix", data.len())));
     }
     Ok(Node::Matrix { rows: r, cols: c, data })
@@ -412,6 +414,10 @@ mod tests {
             (XML.replace("opencv_storage", "storage"), "expected an OpenCV FileStorage file"),
             (XML.replace("</camera_matrix>", ""), "intr_Camera1.xml: xml"),
             (YAML.replace("   rows: 3\n", ""), "camera_matrix.rows: is missing"),
+            (
+                XML.replace("<rows>3</rows>", "<rows>7194459321930525348</rows>"),
+                "camera_matrix: a 7194459321930525348x3 matrix is too large",
+            ),
             (format!("{YAML}broken: [ 1, 2\n"), "broken: flow sequence `[` is never closed"),
             (YAML.replace("rvec: [ 1.5,", "rvec: [ inf,"), "rvec: must be finite, got inf"),
         ];
