@@ -1,8 +1,9 @@
 //! Backend parity: encoder, lifting, trilinear lookup, NeuS compositing and one training step
-//! (`sslcounter_train::parity`) on burn-flex and burn-wgpu against ndarray, output by output.
+//! (`sslcounter_suite::parity`, in `tests/support/parity.rs`) on burn-flex and burn-wgpu
+//! against ndarray, output by output.
 //!
 //! Tolerances are relative to the largest magnitude of each reference output
-//! (`max |a - b| / max |a|`, see [`sslcounter_train::parity::compare`]):
+//! (`max |a - b| / max |a|`, see [`sslcounter_suite::parity::compare`]):
 //!
 //! - [`FORWARD_TOLERANCE`] for values a pass computes,
 //! - [`GRADIENT_TOLERANCE`] for gradients, whose long chains of products and sums (and, on the
@@ -32,7 +33,7 @@
 
 use burn::backend::{Autodiff, Flex, NdArray, Wgpu};
 use burn::tensor::Tensor;
-use sslcounter_train::parity::{compare, run_passes, ParityCase, PassOutput};
+use sslcounter_suite::parity::{compare, run_passes, ParityCase, PassOutput};
 
 /// Relative tolerance of forward values.
 const FORWARD_TOLERANCE: f64 = 5e-4;

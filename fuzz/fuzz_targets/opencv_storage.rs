@@ -1,3 +1,8 @@
 #![no_main]
 
-libfuzzer_sys::fuzz_target!(|data: &[u8]| sslcounter_geometry::fuzzing::opencv_storage(data));
+// The harness bodies are shared with the crate's replay test (see `harness/geometry.rs`).
+#[allow(dead_code)]
+#[path = "../harness/geometry.rs"]
+mod harness;
+
+libfuzzer_sys::fuzz_target!(|data: &[u8]| harness::opencv_storage(data));

@@ -1,3 +1,8 @@
 #![no_main]
 
-libfuzzer_sys::fuzz_target!(|data: &[u8]| sslcounter_data::fuzzing::via(data));
+// The harness bodies are shared with the crate's replay test (see `harness/geometry.rs`).
+#[allow(dead_code)]
+#[path = "../harness/data.rs"]
+mod harness;
+
+libfuzzer_sys::fuzz_target!(|data: &[u8]| harness::via(data));

@@ -33,10 +33,10 @@ use sslcounter_model::encoder::pyramid_sizes;
 use sslcounter_model::LiftingPlan;
 use sslcounter_render::{composite, trilinear, RaySamples, RenderAutodiff, RenderOps, TrilinearMethod};
 
-use crate::batch::frame_inputs;
-use crate::step::{frame_losses, StepKind};
-use crate::trainer::{frame_grid, init_system, model_config};
-use crate::{System, TrainConfig, TrainError};
+use sslcounter_train::batch::frame_inputs;
+use sslcounter_train::step::{frame_losses, StepKind};
+use sslcounter_train::trainer::{frame_grid, init_system, model_config};
+use sslcounter_train::{System, TrainConfig, TrainError};
 
 /// Rays of the compositing pass.
 const RAYS: usize = 24;

@@ -157,7 +157,7 @@ fn write_curve(
         &serde_json::to_string_pretty(&serde_json::json!({
             "benchmark": benchmark, "profile": ctx.profile.name, "size": ctx.profile.size,
             "seed": seed, "config": config, "data_hash": data.hash, "machine": tables::machine(),
-            "written": sslcounter_render::bench::utc_now(),
+            "written": sslcounter_bench::utc_now(),
             "constant_val": constant, "points": points,
         }))?,
     )?;

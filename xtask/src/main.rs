@@ -224,21 +224,21 @@ fn bench(plan: &BenchPlan) -> Result<()> {
     let flex = plan.flex || plan.backends.iter().any(|b| b == "flex");
     let wgpu = plan.wgpu || plan.backends.iter().any(|b| b == "wgpu");
     if !plan.report_only {
-        // ndarray as the command line builds it (SIMD kernels, threaded matmul).
-        let mut features = vec!["ndarray-threads"];
+        // ndarray always, as the command line builds it (SIMD kernels, threaded matmul).
+        let mut features = vec![];
         if flex {
             features.push("flex");
         }
         let all = plan.backends.is_empty();
         if all {
-            cargo_bench("sslcounter-render", "decoder", &features, &decoder_json, plan.quick, &[])?;
+            cargo_bench("sslcounter-bench", "decoder", &features, &decoder_json, plan.quick, &[])?;
         }
         if wgpu {
             features.push("wgpu");
         }
         let only = if all { vec![] } else { vec![format!("--backends={}", plan.backends.join(","))] };
         cargo_bench(
-            "sslcounter-train",
+            "sslcounter-bench",
             "pipeline",
             &features,
             &dir.join("pipeline.json"),
@@ -246,7 +246,7 @@ fn bench(plan: &BenchPlan) -> Result<()> {
             &only,
         )?;
         if all {
-            cargo_bench("sslcounter-data", "generator", &[], &dir.join("generator.json"), plan.quick, &[])?;
+            cargo_bench("sslcounter-bench", "generator", &[], &dir.join("generator.json"), plan.quick, &[])?;
             // Recorded when the numbers are measured, so a later report names the right machine
             // (pipeline runs also carry their own date, as a partial re-run keeps older ones).
             std::fs::write(dir.join("machine.txt"), machine())?;
@@ -279,7 +279,7 @@ fn merged_results(dir: &Path) -> Result<Value> {
 /// The machine a report describes: CPU model, logical cores, date.
 fn machine() -> String {
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0);
-    format!("{}, {cores} logical cores, {}", tables::cpu_model(), sslcounter_render::bench::utc_now())
+    format!("{}, {cores} logical cores, {}", tables::cpu_model(), sslcounter_bench::utc_now())
 }
 
 fn report(decoder_json: &Path) -> Result<String> {

@@ -28,7 +28,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
-use sslcounter_render::bench::utc_now;
+use sslcounter_bench::utc_now;
 use sslcounter_train::{config::fnv1a_hex as fnv1a, Evaluation, TrainConfig};
 
 /// A reproduction profile: data size, model, steps, seeds and backend.

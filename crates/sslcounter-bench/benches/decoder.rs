@@ -1,16 +1,17 @@
-//! Decoder benchmark: `cargo bench -p sslcounter-render --bench decoder [-- OUT.json] [--quick]`.
+//! Decoder benchmark: `cargo bench -p sslcounter-bench --bench decoder [-- OUT.json] [--quick]`.
 //!
-//! Writes the JSON report described in `sslcounter_render::bench` to `OUT.json` (default
+//! Writes the JSON report described in `sslcounter_bench::decoder` to `OUT.json` (default
 //! `bench/decoder.json` at the workspace root) and prints it. `--quick` shrinks repetitions and
-//! the sweep for a smoke run. Backends: burn's ndarray (f32) under autodiff (with SIMD and
-//! threads under `--features ndarray-threads`), and burn-flex too under `--features flex`.
+//! the sweep for a smoke run. Backends: burn's ndarray (f32, SIMD and threads) under autodiff,
+//! and burn-flex too under `--features flex`.
 #![allow(missing_docs)]
 
 use serde::Serialize;
-use sslcounter_render::bench::{
-    bench_args, bench_inputs, decoder_step, decoder_step_chunked, loglog_slope, lookup_step, random_points,
-    random_volume, time_runs, BenchDecoder, DecoderShape, Timing,
+use sslcounter_bench::decoder::{
+    bench_inputs, decoder_step, decoder_step_chunked, lookup_step, random_points, random_volume,
+    BenchDecoder, DecoderShape,
 };
+use sslcounter_bench::{bench_args, loglog_slope, time_runs, Timing};
 use sslcounter_render::trilinear::TrilinearMethod;
 
 #[derive(Serialize)]
@@ -201,11 +202,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
     };
     let shape = DecoderShape::default();
-    let ndarray_name = if cfg!(feature = "ndarray-threads") {
-        "ndarray (simd, multi-threads): Autodiff<NdArray<f32>>"
-    } else {
-        "ndarray: Autodiff<NdArray<f32>>"
-    };
+    let ndarray_name = "ndarray (simd, multi-threads): Autodiff<NdArray<f32>>";
     let ndarray = run::<burn::backend::Autodiff<burn::backend::NdArray>>(ndarray_name, shape, &plan)?;
     #[cfg(not(feature = "flex"))]
     let runs = vec![ndarray];

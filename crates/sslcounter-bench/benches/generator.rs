@@ -1,4 +1,4 @@
-//! Generator speed: `cargo bench -p sslcounter-data --bench generator [-- OUT.json] [--quick]`.
+//! Generator speed: `cargo bench -p sslcounter-bench --bench generator [-- OUT.json] [--quick]`.
 //!
 //! Renders frames of every preset at the `tiny` and `small` sizes (and `full` without
 //! `--quick`) and writes frames per second (all views of a frame) as JSON to `OUT.json`
@@ -7,7 +7,7 @@
 
 use std::path::PathBuf;
 
-use sslcounter_data::synth::speed::measure_generator_speed;
+use sslcounter_bench::generator::measure_generator_speed;
 use sslcounter_data::{Preset, Size};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {

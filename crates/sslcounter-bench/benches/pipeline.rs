@@ -1,4 +1,4 @@
-//! Pipeline benchmark: `cargo bench -p sslcounter-train --bench pipeline [-- OUT.json] [--quick]`.
+//! Pipeline benchmark: `cargo bench -p sslcounter-bench --bench pipeline [-- OUT.json] [--quick]`.
 //!
 //! Measures, per backend (ndarray always; burn-flex under `--features flex`; burn-wgpu under
 //! `--features wgpu` when an adapter works):
@@ -23,11 +23,11 @@ use burn::optim::{AdamWConfig, GradientsParams, Optimizer};
 use burn::tensor::backend::AutodiffBackend;
 use burn::tensor::{Distribution, ElementConversion, Tensor};
 use serde::Serialize;
+use sslcounter_bench::{bench_args, loglog_slope, time_runs, utc_now, BenchError, Timing};
 use sslcounter_data::{generate, Dataset, Frame, Labels, Preset, Size, Split, SynthConfig};
 use sslcounter_geometry::{Camera, VoxelGrid};
 use sslcounter_model::encoder::pyramid_sizes;
 use sslcounter_model::{FeatureSampler, LiftingConfig, LiftingPlan};
-use sslcounter_render::bench::{bench_args, loglog_slope, time_runs, utc_now, Timing};
 use sslcounter_render::RenderAutodiff;
 use sslcounter_train::batch::frame_inputs;
 use sslcounter_train::step::{frame_losses, StepKind};
@@ -195,9 +195,9 @@ fn lifting_step<B: RenderAutodiff>(
     Ok(time_runs(plan.warmup, repetitions, |_| {
         let levels: Vec<Tensor<B, 4>> = features.iter().map(|f| f.clone().require_grad()).collect();
         let pyramid = [levels[0].clone(), levels[1].clone(), levels[2].clone()];
-        let fused = lifting.forward(&pyramid, &lift_plan).map_err(|e| {
-            sslcounter_render::RenderError::Invalid { name: "lifting", detail: e.to_string() }
-        })?;
+        let fused = lifting
+            .forward(&pyramid, &lift_plan)
+            .map_err(|e| BenchError::Invalid { name: "lifting", detail: e.to_string() })?;
         let grads = fused.sum().backward();
         let g = levels[0].grad(&grads).map(|g| g.sum().into_scalar().elem::<f64>()).unwrap_or(0.0);
         Ok(g)
@@ -243,7 +243,7 @@ fn train_steps<B: RenderAutodiff>(
         let Some(current) = model.take() else { return Ok(0.0) };
         let kind = StepKind { supervised: true, ssl: true, seed: i as u64 };
         let losses = frame_losses(&current, &config, frame, Some(labels), &grid, kind, device)
-            .map_err(|e| sslcounter_render::RenderError::Invalid { name: "step", detail: e.to_string() })?;
+            .map_err(|e| BenchError::Invalid { name: "step", detail: e.to_string() })?;
         let Some(total) = losses.total() else { return Ok(0.0) };
         let value = total.clone().into_scalar().elem::<f64>();
         let grads = GradientsParams::from_grads(total.backward(), &current);
@@ -333,9 +333,10 @@ fn run<B: RenderAutodiff>(
         let inputs = frame_inputs::<B::InnerBackend>(frame, &device)?;
         let grid = frame_grid(&setup.dataset, frame)?;
         let timing = time_runs(plan.warmup, plan.repetitions, |_| {
-            let out = model.network.forward(inputs.images.clone(), &inputs.cameras, &grid).map_err(|e| {
-                sslcounter_render::RenderError::Invalid { name: "forward", detail: e.to_string() }
-            })?;
+            let out = model
+                .network
+                .forward(inputs.images.clone(), &inputs.cameras, &grid)
+                .map_err(|e| BenchError::Invalid { name: "forward", detail: e.to_string() })?;
             Ok(out.scene_count().into_scalar().elem::<f64>())
         })?;
         let flops_per_frame = cost.frame_flops() as f64;
@@ -430,11 +431,7 @@ fn main() -> Result<(), Error> {
         }
     };
     let selected = selected_backends()?;
-    let ndarray_name = if cfg!(feature = "ndarray-threads") {
-        "ndarray (simd, multi-threads): Autodiff<NdArray<f32>>"
-    } else {
-        "ndarray: Autodiff<NdArray<f32>>"
-    };
+    let ndarray_name = "ndarray (simd, multi-threads): Autodiff<NdArray<f32>>";
     let mut measured: Vec<serde_json::Value> = Vec::new();
     if selected.contains(&"ndarray") {
         measured.push(run::<burn::backend::Autodiff<burn::backend::NdArray<f32>>>(

@@ -10,8 +10,8 @@
 //! the sharpness and the volume. The heads here are the benchmark's own (the model crate owns
 //! the real ones); their cost is what matters.
 //!
-//! `benches/decoder.rs` runs it on burn's ndarray backend and writes the JSON report; this
-//! module stays generic over the backend.
+//! `benches/decoder.rs` runs it on burn's ndarray backend (and flex with `--features flex`) and
+//! writes the JSON report; this module stays generic over the backend.
 //!
 //! # The JSON report (`schema: "sslcounter-render/decoder-bench/v3"`)
 //! - `optimised`: whether it was an optimised build; `available_parallelism`: the threads the
@@ -31,9 +31,6 @@
 //!     `samples_per_s`) and `loglog_slope`, the least-squares slope of `ln ms` against
 //!     `ln (K M)` ([`loglog_slope`]; 1 means cost linear in the number of samples).
 
-use crate::ops::{RenderAutodiff, RenderOps};
-use std::time::Instant;
-
 use burn::{
     module::Module,
     nn::{Linear, LinearConfig},
@@ -49,13 +46,13 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use sslcounter_geometry::{Aabb, Ray};
 
-use crate::composite::{composite, Composited};
-use crate::error::{RenderError, Result};
-use crate::neus::{Sharpness, SharpnessConfig};
-use crate::pixels::PixelSample;
-use crate::rays::{HostRay, HostRays, RayBatch};
-use crate::sampling::{stratified_samples, RaySamples, StratifiedConfig};
-use crate::trilinear::{normalise_points_in_box, trilinear, TrilinearMethod};
+use sslcounter_render::trilinear::normalise_points_in_box;
+use sslcounter_render::{
+    composite, stratified_samples, trilinear, Composited, HostRay, HostRays, PixelSample, RayBatch,
+    RaySamples, RenderAutodiff, RenderOps, Sharpness, SharpnessConfig, StratifiedConfig, TrilinearMethod,
+};
+
+use crate::error::{BenchError, Result};
 
 /// The benchmark shape (defaults: the fixed shape).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -205,7 +202,7 @@ impl<B: RenderOps> BenchDecoder<B> {
         let colour =
             sigmoid(self.colour.forward(Tensor::cat(vec![geo.clone(), pe_dir], 1))).reshape([k, m, 3]);
         let density = relu(self.density.forward(geo)).reshape([k, m]);
-        composite(samples, sdf, colour, density, self.sharpness.beta())
+        Ok(composite(samples, sdf, colour, density, self.sharpness.beta())?)
     }
 }
 
@@ -248,7 +245,7 @@ pub fn bench_inputs<B: Backend>(
     device: &B::Device,
 ) -> Result<BenchInputs<B>> {
     let aabb = Aabb::new(Point3::new(-8.0, -8.0, 0.0), Point3::new(8.0, 8.0, 2.0))
-        .map_err(|e| RenderError::Invalid { name: "bench box", detail: e.to_string() })?;
+        .map_err(|e| BenchError::Invalid { name: "bench box", detail: e.to_string() })?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut rays = Vec::with_capacity(shape.rays);
     while rays.len() < shape.rays {
@@ -327,7 +324,7 @@ pub fn decoder_step_chunked<B: RenderAutodiff>(
     chunk_rays: usize,
 ) -> Result<f64> {
     if chunk_rays == 0 {
-        return Err(RenderError::Invalid { name: "chunk_rays", detail: "must be at least 1".to_string() });
+        return Err(BenchError::Invalid { name: "chunk_rays", detail: "must be at least 1".to_string() });
     }
     let k = inputs.rays.num_rays();
     let mut total = 0.0;
@@ -382,83 +379,6 @@ pub fn random_points<B: Backend>(n: usize, seed: u64, device: &B::Device) -> Ten
     Tensor::from_data(TensorData::new(values, [1, n, 3]), device)
 }
 
-/// Wall-clock statistics of repeated runs, in milliseconds.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Timing {
-    /// Median over the timed repetitions.
-    pub median_ms: f64,
-    /// Fastest repetition.
-    pub min_ms: f64,
-    /// Slowest repetition.
-    pub max_ms: f64,
-    /// Untimed warm-up runs before the timed ones.
-    pub warmup: usize,
-    /// Timed repetitions.
-    pub repetitions: usize,
-}
-
-/// Runs `f` `warmup` times untimed, then `repetitions` (`>= 1`) times timed.
-pub fn time_runs(
-    warmup: usize,
-    repetitions: usize,
-    mut f: impl FnMut(usize) -> Result<f64>,
-) -> Result<Timing> {
-    if repetitions == 0 {
-        return Err(RenderError::Invalid { name: "repetitions", detail: "must be at least 1".to_string() });
-    }
-    for i in 0..warmup {
-        std::hint::black_box(f(i)?);
-    }
-    let mut ms = Vec::with_capacity(repetitions);
-    for i in 0..repetitions {
-        let start = Instant::now();
-        std::hint::black_box(f(warmup + i)?);
-        ms.push(start.elapsed().as_secs_f64() * 1e3);
-    }
-    ms.sort_by(f64::total_cmp);
-    let median_ms = if repetitions % 2 == 1 {
-        ms[repetitions / 2]
-    } else {
-        0.5 * (ms[repetitions / 2 - 1] + ms[repetitions / 2])
-    };
-    Ok(Timing { median_ms, min_ms: ms[0], max_ms: ms[repetitions - 1], warmup, repetitions })
-}
-
-/// The command line every benchmark binary takes: `[OUT.json] [--quick]`. Returns the output
-/// path (`default_out` when none is given) and whether `--quick` was passed.
-pub fn bench_args(default_out: &str) -> (std::path::PathBuf, bool) {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let quick = args.iter().any(|a| a == "--quick");
-    let out = args.iter().find(|a| !a.starts_with("--")).map_or_else(|| default_out.into(), Into::into);
-    (out, quick)
-}
-
-/// The current UTC time as `YYYY-MM-DD HH:MM UTC`, for stamping a report with when it was
-/// measured or written (from `date -u`; "unknown" where `date` is missing or fails).
-pub fn utc_now() -> String {
-    std::process::Command::new("date")
-        .args(["-u", "+%Y-%m-%d %H:%M UTC"])
-        .output()
-        .ok()
-        .filter(|o| o.status.success())
-        .map_or_else(|| "unknown".into(), |o| String::from_utf8_lossy(&o.stdout).trim().to_string())
-}
-
-/// Least-squares slope of `ln y` against `ln x` (1 for cost linear in `x`); `None` with fewer
-/// than two distinct positive `x` or any non-positive value.
-pub fn loglog_slope(points: &[(f64, f64)]) -> Option<f64> {
-    if points.iter().any(|(x, y)| !(*x > 0.0 && *y > 0.0)) {
-        return None;
-    }
-    let logs: Vec<(f64, f64)> = points.iter().map(|(x, y)| (x.ln(), y.ln())).collect();
-    let n = logs.len() as f64;
-    let mx = logs.iter().map(|p| p.0).sum::<f64>() / n;
-    let my = logs.iter().map(|p| p.1).sum::<f64>() / n;
-    let sxx: f64 = logs.iter().map(|p| (p.0 - mx).powi(2)).sum();
-    let sxy: f64 = logs.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
-    (sxx > 1e-12).then(|| sxy / sxx)
-}
-
 /// A random `[1, C, Z, Y, X]` volume for `shape` (backend RNG; timing only).
 pub fn random_volume<B: Backend>(shape: &DecoderShape, device: &B::Device) -> Tensor<B, 5> {
     Tensor::random([1, shape.channels, shape.z, shape.y, shape.x], Distribution::Uniform(-1.0, 1.0), device)
@@ -497,19 +417,5 @@ mod tests {
         }
         let pts = random_points::<TestBackend>(10, 2, &device);
         assert!(lookup_step(&inputs.volume, &pts, TrilinearMethod::Gather).unwrap().is_finite());
-    }
-
-    #[test]
-    fn timing_and_slope_helpers() {
-        let t = time_runs(1, 3, |i| Ok(i as f64)).unwrap();
-        assert_eq!((t.warmup, t.repetitions), (1, 3));
-        assert!(t.min_ms <= t.median_ms && t.median_ms <= t.max_ms);
-        assert!(time_runs(0, 0, |_| Ok(0.0)).is_err());
-        let lin = [(1.0, 2.0), (2.0, 4.0), (8.0, 16.0)];
-        assert!((loglog_slope(&lin).unwrap() - 1.0).abs() < 1e-12);
-        let quad = [(1.0, 1.0), (3.0, 9.0)];
-        assert!((loglog_slope(&quad).unwrap() - 2.0).abs() < 1e-12);
-        assert!(loglog_slope(&[(1.0, 1.0)]).is_none());
-        assert!(loglog_slope(&[(1.0, 0.0), (2.0, 1.0)]).is_none());
     }
 }

@@ -1,11 +1,12 @@
-//! Generator throughput: frames per second for a preset and size, for the benchmark harness.
+//! Generator throughput: frames per second of the synthetic generator for a preset and size.
 
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
-use crate::error::DataError;
-use crate::synth::{Generator, Preset, Size, SplitMode, SynthConfig};
+use sslcounter_data::synth::{Generator, Preset, Size, SplitMode, SynthConfig};
+
+use crate::error::Result;
 
 /// One throughput measurement.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -36,7 +37,7 @@ pub fn measure_generator_speed(
     size: Size,
     frames: usize,
     seed: u64,
-) -> Result<GeneratorSpeed, DataError> {
+) -> Result<GeneratorSpeed> {
     let mut config = SynthConfig::preset(preset, size, seed);
     // Only training frames of one scene are needed; keep the simulation short.
     let wanted = frames.max(1);

@@ -8,8 +8,7 @@
 //!   body and a head sphere walking in groups), a rayon-parallel analytic ray caster (RGB, metric
 //!   depth along the ray, instance mask), exact ground truth, a Depth Anything-like prior, and
 //!   the presets `pets`, `citystreet`, `cvcs` at sizes `tiny`, `small`, `full`
-//!   ([`SynthConfig::preset`], [`generate`], [`write_synthetic`]); [`synth::speed`] measures the
-//!   generator's frames per second.
+//!   ([`SynthConfig::preset`], [`generate`], [`write_synthetic`]).
 //! - [`sample`]: [`Frame`] (what a model may see: images, cameras, scene box, depth priors) and
 //!   [`Labels`] (ground truth) kept apart; [`LabeledFrame`] pairs them, [`UnlabeledFrame`] holds a
 //!   frame only, so code handed unlabeled frames cannot reach labels. [`Dataset`] has train / val
@@ -154,8 +153,6 @@ pub mod counts;
 pub mod density;
 pub mod error;
 pub mod format;
-#[doc(hidden)]
-pub mod fuzzing;
 pub mod loaders;
 pub mod npy;
 pub mod prior;

@@ -1,12 +1,16 @@
 //! Replays every saved fuzz input of the dataset readers (`fuzz/corpus/<target>/`, and any
 //! crash kept under `fuzz/artifacts/<target>/`) through the harness functions the cargo-fuzz
-//! targets call, so that they are held to "never panic" without a fuzzing toolchain.
+//! targets call (`fuzz/harness/`, included here), so that they are held to "never panic" without a fuzzing toolchain.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test helpers may panic
 
 use std::path::PathBuf;
 
-use sslcounter_data::fuzzing;
-use sslcounter_geometry::fuzzing::replay_saved_inputs;
+#[path = "../../../fuzz/harness/data.rs"]
+mod fuzzing;
+#[path = "../../../fuzz/harness/replay.rs"]
+mod replay;
+
+use replay::replay_saved_inputs;
 
 /// This crate's directory, read when the test runs (cargo sets `CARGO_MANIFEST_DIR` for it), so
 /// that a test binary reused from another checkout of the workspace looks in this one; the

@@ -81,16 +81,6 @@ impl Distortion {
         }
     }
 
-    /// Coefficients as `[k1, k2, p1, p2, k3, kappa]` (zeros for terms a model does not have);
-    /// the batched tensor projection uses this packed form.
-    pub fn packed(&self) -> [f64; 6] {
-        match *self {
-            Distortion::None => [0.0; 6],
-            Distortion::RadialTangential { k1, k2, p1, p2, k3 } => [k1, k2, p1, p2, k3, 0.0],
-            Distortion::Division { kappa } => [0.0, 0.0, 0.0, 0.0, 0.0, kappa],
-        }
-    }
-
     /// Undistorted normalised point -> distorted normalised point.
     ///
     /// For [`Distortion::Division`] this solves the cubic `r_d + kappa r_d^3 = r_u` by Newton's

@@ -1,8 +1,8 @@
-//! Host-side geometry for multi-view crowd counting, plus batched tensor helpers.
+//! Host-side geometry for multi-view crowd counting, in f64, with no tensor library.
 //!
 //! Everything here is in metres, in a right-handed world frame with z up; every name says its
-//! frame (`p_world`, `p_cam`, `world_to_camera`). Host types use f64 on [`nalgebra`]; [`tensor`]
-//! converts what a batch needs at the batch boundary, generic over the burn backend.
+//! frame (`p_world`, `p_cam`, `world_to_camera`). Everything is f64 on [`nalgebra`]; the model
+//! and renderer crates convert what a batch needs into tensors at the batch boundary.
 //!
 //! - [`Intrinsics`], [`Distortion`] (OpenCV radial-tangential and Tsai's single-kappa model),
 //!   [`Pose`] (world-to-camera: `p_cam = R_cw p_world + t_cw`, camera x right, y down, z forward)
@@ -13,8 +13,6 @@
 //!   validated on construction; [`filestorage`] reads OpenCV's XML and YAML FileStorage files.
 //! - [`Aabb`] with slab ray intersection; [`VoxelGrid`] over a box with the normalised-coordinate
 //!   convention that trilinear lookup uses (see [`voxel`]); [`GroundGrid`] for bird's-eye maps.
-//! - [`tensor`]: projection of N points into V cameras (`[V, N, 2]` pixels and a `[V, N]` mask)
-//!   and rays for a batch of pixels (`[K, 3]` origins and directions, `[K, 2]` near/far).
 //!
 //! Pixels follow OpenCV: integer coordinates are pixel centres, an image of width W covers
 //! `[-0.5, W - 0.5)`.
@@ -40,11 +38,8 @@ mod camera;
 mod distortion;
 mod error;
 pub mod filestorage;
-#[doc(hidden)]
-pub mod fuzzing;
 mod intrinsics;
 mod pose;
-pub mod tensor;
 pub mod voxel;
 
 pub use aabb::{Aabb, Ray};

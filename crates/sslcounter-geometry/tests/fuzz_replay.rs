@@ -1,11 +1,16 @@
 //! Replays every saved fuzz input of the calibration parsers (`fuzz/corpus/<target>/`, and any
 //! crash kept under `fuzz/artifacts/<target>/`) through the harness functions the cargo-fuzz
-//! targets call, so that they are held to "never panic" without a fuzzing toolchain.
+//! targets call (`fuzz/harness/`, included here), so that they are held to "never panic" without a fuzzing toolchain.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test helpers may panic
 
 use std::path::PathBuf;
 
-use sslcounter_geometry::fuzzing;
+#[path = "../../../fuzz/harness/geometry.rs"]
+mod fuzzing;
+#[path = "../../../fuzz/harness/replay.rs"]
+mod replay;
+
+use replay::replay_saved_inputs;
 
 /// This crate's directory, read when the test runs (cargo sets `CARGO_MANIFEST_DIR` for it), so
 /// that a test binary reused from another checkout of the workspace looks in this one; the
@@ -17,7 +22,7 @@ fn manifest_dir() -> PathBuf {
 
 fn replay(target: &str, harness: fn(&[u8])) {
     let fuzz = manifest_dir().join("../../fuzz");
-    let (count, panicked) = fuzzing::replay_saved_inputs(&fuzz, target, harness).unwrap();
+    let (count, panicked) = replay_saved_inputs(&fuzz, target, harness).unwrap();
     assert!(count > 0, "no saved inputs for fuzz target {target}");
     assert_eq!(panicked, None, "fuzz target {target} panics on this input");
 }
@@ -40,6 +45,6 @@ fn opencv_storage_corpus() {
 #[test]
 fn a_panicking_harness_is_reported() {
     let fuzz = manifest_dir().join("../../fuzz");
-    let (_, panicked) = fuzzing::replay_saved_inputs(&fuzz, "tsai_xml", |_| panic!("harness bug")).unwrap();
+    let (_, panicked) = replay_saved_inputs(&fuzz, "tsai_xml", |_| panic!("harness bug")).unwrap();
     assert!(panicked.is_some());
 }

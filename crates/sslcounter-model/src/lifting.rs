@@ -375,12 +375,12 @@ mod tests {
         assert!(LiftingPlan::<TestBackend>::new(&[], &grid, [48, 64], &d).is_err());
     }
 
-    /// The host plan against the geometry crate's batched tensor projection (the path the plan
-    /// used before): same coordinates on visible centres, same visibility away from the borders,
-    /// over lenses with both distortion models and a grid that reaches behind a camera.
+    /// The plan against the camera's point-by-point projection ([`Camera::project`], where the
+    /// plan uses the batched [`Camera::project_all`]) and the grid formula written out here: same
+    /// coordinates on visible centres at every level, same visibility away from the borders, over
+    /// lenses with both distortion models and a grid that reaches behind a camera.
     #[test]
-    fn plan_agrees_with_the_batched_tensor_projection() {
-        use sslcounter_geometry::tensor::{project_points, CameraTensors};
+    fn plan_agrees_with_point_by_point_projection() {
         let d = Default::default();
         let aabb = Aabb::new(Point3::new(-9.0, -9.0, 0.0), Point3::new(9.0, 9.0, 2.0)).unwrap();
         let grid = VoxelGrid::new(aabb, [12, 12, 3]).unwrap();
@@ -399,27 +399,31 @@ mod tests {
         ];
         let plan = LiftingPlan::<TestBackend>::new(&cams, &grid, [240, 320], &d).unwrap();
         let centres = grid.centres();
-        let flat: Vec<f32> = centres.iter().flat_map(|p| [p.x as f32, p.y as f32, p.z as f32]).collect();
-        let points = Tensor::<TestBackend, 2>::from_data(TensorData::new(flat, [centres.len(), 3]), &d);
+        // Entry `v * N + n` of a level is view v's centre n. The cameras are at the image size:
+        // one projection serves every level. Points that do not project are skipped below.
+        let reference: Vec<(f64, f64, bool)> = cams
+            .iter()
+            .flat_map(|cam| centres.iter().map(move |c| cam.project(c)))
+            .map(|p| match p {
+                Ok(px) => (px.x, px.y, true),
+                Err(Rejection::OutsideImage { pixel }) => (pixel.x, pixel.y, false),
+                Err(_) => (f64::NAN, f64::NAN, false),
+            })
+            .collect();
         let (mut compared, mut hidden) = (0, 0);
-        // The cameras are at the image size: one projection serves every level.
-        let packed = CameraTensors::<TestBackend>::new(&cams, &d).unwrap();
-        let reference = project_points(&packed, points.clone());
-        let px = values(reference.pixels);
-        let valid: Vec<bool> = reference.valid.into_data().to_vec().unwrap();
         let (width, height) = (320.0, 240.0);
         for ((lp, [h, w]), s) in plan.levels.iter().zip(pyramid_sizes([240, 320])).zip(STRIDES) {
             let coords = values(lp.sample_points.clone());
             let mask = values(lp.mask.clone());
-            for j in 0..valid.len() {
-                let (u, v) = (f64::from(px[2 * j]), f64::from(px[2 * j + 1]));
+            assert_eq!(mask.len(), reference.len());
+            for (j, &(u, v, visible)) in reference.iter().enumerate() {
                 let near_border =
                     [u + 0.5, v + 0.5, width - 0.5 - u, height - 0.5 - v].iter().any(|m| m.abs() < 1e-3);
                 if near_border {
                     continue;
                 }
-                assert_eq!(mask[j] == 1.0, valid[j], "visibility of entry {j} at level {w}x{h}");
-                if valid[j] {
+                assert_eq!(mask[j] == 1.0, visible, "visibility of entry {j} at level {w}x{h}");
+                if visible {
                     let s = s as f64;
                     let gx = (u / s + 0.5) * 2.0 / w as f64 - 1.0;
                     let gy = (v / s + 0.5) * 2.0 / h as f64 - 1.0;

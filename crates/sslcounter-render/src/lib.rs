@@ -18,9 +18,8 @@
 //! Everything is generic over `B: Backend`, except what reads the volume, which is generic over
 //! [`ops::RenderOps`], the crate's backend extension (fused kernels where a backend has them).
 //! Randomness (pixels, sample offsets) comes from seeded host streams uploaded with `from_data`,
-//! so a seed means the same samples on every backend. [`mod@bench`] holds the fixed-shape decoder benchmark used by `benches/decoder.rs`.
+//! so a seed means the same samples on every backend.
 
-pub mod bench;
 pub mod composite;
 pub mod error;
 pub mod neus;

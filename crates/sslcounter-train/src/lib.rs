@@ -13,7 +13,6 @@
 //!   trained model, and PNG figures (titled panel strips, loss curves).
 //! - [`parallel`]: data-parallel training over several devices and processes on burn's
 //!   collective operations (one all-reduce of the gradients per step).
-//! - [`parity`]: the same forward and backward passes on any backend, for comparing backends.
 //! - [`run_dir`]: the run directory (locked, atomically written, JSON-lines metrics log).
 #![deny(missing_docs)]
 
@@ -28,7 +27,6 @@ pub mod inspect;
 pub mod losses;
 pub mod metrics;
 pub mod parallel;
-pub mod parity;
 pub mod run_dir;
 pub mod schedule;
 pub mod step;

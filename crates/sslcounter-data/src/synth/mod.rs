@@ -31,7 +31,6 @@
 pub mod crowd;
 pub mod prior;
 pub mod raycast;
-pub mod speed;
 pub mod world;
 
 use nalgebra::{Point2, Point3, Vector3};
