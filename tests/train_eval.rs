@@ -6,7 +6,8 @@ use sslcounter_suite::{TestBackend, TrainBackend};
 use sslcounter_train::step::{frame_losses, StepKind};
 use sslcounter_train::trainer::frame_grid;
 use sslcounter_train::{
-    evaluate, init_system, model_config, train, RunDir, System, TrainConfig, TrainOptions,
+    evaluate, init_system, model_config, predict_counts, train, LossTerm, RunDir, System, TrainConfig,
+    TrainOptions,
 };
 
 fn dataset() -> Dataset {
@@ -55,7 +56,7 @@ fn supervised_loss(system: &System<TrainBackend>, config: &TrainConfig, data: &D
     let terms =
         frame_losses(system, config, sample.frame(), Some(sample.labels()), &grid, kind, &Default::default())
             .expect("losses");
-    let volume = terms.terms.iter().find(|(n, _)| *n == "volume_density").expect("volume term").1.clone();
+    let volume = terms.get(LossTerm::VolumeDensity).expect("volume term").clone();
     (terms.total().expect("a term").into_scalar() as f64, volume.into_scalar() as f64)
 }
 
@@ -87,6 +88,39 @@ fn training_lowers_the_supervised_loss_and_evaluates() {
     .unwrap();
     assert!(eval.scene.mae.is_finite() && eval.scene.frames > 0);
     assert_eq!(eval.per_view.len(), data.samples[0].frame().views.len());
+}
+
+/// The optional scene-count term is the squared error of the very count evaluation reports
+/// (`predict_counts`, clamped volume sum over the density scale), absent at weight 0, and sits
+/// after the point term in the log's order.
+#[test]
+fn the_scene_count_term_reads_the_evaluated_count() {
+    let data = dataset();
+    let mut config = config(1).without_ssl();
+    let network = model_config(&config, &data).unwrap();
+    let system = init_system::<TrainBackend>(&network, config.seed, &Default::default()).unwrap();
+    let sample = data.split(Split::Train).next().expect("a training frame");
+    let grid = frame_grid(&data, sample.frame()).expect("grid");
+    let kind = StepKind { supervised: true, ssl: false, seed: 7 };
+    let step = |config: &TrainConfig| {
+        frame_losses(&system, config, sample.frame(), Some(sample.labels()), &grid, kind, &Default::default())
+            .expect("losses")
+    };
+    assert!(step(&config).get(LossTerm::SceneCount).is_none());
+    config.weights.scene_count = 0.5;
+    let terms = step(&config);
+    let order: Vec<LossTerm> = terms.terms.iter().map(|(t, _)| *t).collect();
+    assert_eq!(
+        order,
+        [LossTerm::ImageDensity, LossTerm::VolumeDensity, LossTerm::PointDensity, LossTerm::SceneCount]
+    );
+    let value = f64::from(terms.get(LossTerm::SceneCount).expect("count term").clone().into_scalar());
+    let predicted = predict_counts(&system, sample.frame(), &grid, config.density_scale, &Default::default())
+        .expect("counts")
+        .scene;
+    let error = predicted - sample.labels().scene_count as f64;
+    assert!(error.abs() > 0.1, "an untrained model misses the count ({predicted})");
+    assert!((value - 0.5 * error * error).abs() <= 1e-3 * value.max(1.0), "{value} vs 0.5 x {error}^2");
 }
 
 #[test]

@@ -301,8 +301,8 @@ fn step_pass<B: RenderAutodiff>(
     let terms = |system: &System<B>| -> Result<(Vec<f32>, Option<Tensor<B, 1>>), TrainError> {
         let losses = frame_losses(system, &config, frame, Some(labels), &grid, kind, device)?;
         let mut values = Vec::with_capacity(losses.terms.len());
-        for (name, t) in &losses.terms {
-            values.extend(host(name, t.clone())?.values);
+        for (term, t) in &losses.terms {
+            values.extend(host(term.name(), t.clone())?.values);
         }
         Ok((values, losses.total()))
     };

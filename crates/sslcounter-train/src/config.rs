@@ -4,6 +4,7 @@ use serde::{Deserialize, Serialize};
 use sslcounter_data::DepthPriorKind;
 
 use crate::error::TrainError;
+use crate::terms::LossTerm;
 
 /// How the depth term compares rendered depth with the prior. Chosen from the dataset's
 /// declared prior kind ([`DepthLoss::for_prior`]), never guessed: a relative (affine-invariant)
@@ -86,6 +87,35 @@ pub struct LossWeights {
     pub ssl_depth: f64,
     /// Self-supervised colour `C_r` vs the input pixel.
     pub ssl_colour: f64,
+    /// Supervised scene count ([`LossTerm::SceneCount`], not a term of the paper): the squared
+    /// error of the predicted volume's count in people. 0 (off) by default and then left out of
+    /// the saved config, so that configs without it keep their hash.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub scene_count: f64,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
+}
+
+impl LossWeights {
+    /// The weight of `term`.
+    pub fn get(&self, term: LossTerm) -> f64 {
+        match term {
+            LossTerm::ImageDensity => self.image_density,
+            LossTerm::VolumeDensity => self.volume_density,
+            LossTerm::PointDensity => self.point_density,
+            LossTerm::SceneCount => self.scene_count,
+            LossTerm::SslColour => self.ssl_colour,
+            LossTerm::SslDepth => self.ssl_depth,
+            LossTerm::SslDensity => self.ssl_density,
+        }
+    }
+
+    /// Whether `term` is on (weight above 0).
+    pub fn on(&self, term: LossTerm) -> bool {
+        self.get(term) > 0.0
+    }
 }
 
 impl Default for LossWeights {
@@ -97,6 +127,7 @@ impl Default for LossWeights {
             ssl_density: 0.01,
             ssl_depth: 0.1,
             ssl_colour: 1.0,
+            scene_count: 0.0,
         }
     }
 }
@@ -232,19 +263,16 @@ impl TrainConfig {
                 return Err(TrainError::config(name, format!("must be finite and > 0, got {v}")));
             }
         }
-        for (name, v) in [
+        let weights = LossTerm::ALL.map(|t| (format!("weights.{t}"), self.weights.get(t)));
+        let others = [
             ("weight_decay", self.weight_decay),
             ("grad_clip", self.grad_clip),
             ("final_lr_fraction", self.final_lr_fraction),
-            ("weights.image_density", self.weights.image_density),
-            ("weights.point_density", self.weights.point_density),
-            ("weights.volume_density", self.weights.volume_density),
-            ("weights.ssl_density", self.weights.ssl_density),
-            ("weights.ssl_depth", self.weights.ssl_depth),
-            ("weights.ssl_colour", self.weights.ssl_colour),
-        ] {
+        ]
+        .map(|(name, v)| (name.to_string(), v));
+        for (name, v) in others.into_iter().chain(weights) {
             if !(v.is_finite() && v >= 0.0) {
-                return Err(TrainError::config(name, format!("must be finite and >= 0, got {v}")));
+                return Err(TrainError::config(&name, format!("must be finite and >= 0, got {v}")));
             }
         }
         if self.rays_per_view == 0 || self.samples_per_ray < 2 {
@@ -291,9 +319,7 @@ impl TrainConfig {
     /// Whether any self-supervised term can run.
     pub fn any_ssl(&self) -> bool {
         (self.ssl_on_train || self.ssl_on_val)
-            && (self.weights.ssl_density > 0.0
-                || self.weights.ssl_depth > 0.0
-                || self.weights.ssl_colour > 0.0)
+            && LossTerm::ALL.into_iter().any(|t| t.is_ssl() && self.weights.on(t))
     }
 
     /// A stable hash of the config (FNV-1a over its JSON), naming the run in its directory.
@@ -405,5 +431,26 @@ mod tests {
         assert_ne!(two.hash(), tiny.hash());
         assert_eq!(serde_json::to_value(&two).unwrap()["batch_size"], 2);
         assert!(TrainConfig { batch_size: 0, ..TrainConfig::tiny() }.validate().is_err());
+    }
+
+    #[test]
+    fn the_scene_count_weight_is_off_unsaved_by_default_and_checked_by_name() {
+        let tiny = TrainConfig::tiny();
+        let json = serde_json::to_value(&tiny).unwrap();
+        assert!(json["weights"].get("scene_count").is_none(), "{json}");
+        assert_eq!(tiny.hash(), TINY_HASH);
+        let mut counted = TrainConfig::tiny();
+        counted.weights.scene_count = 0.1;
+        assert_eq!(serde_json::to_value(&counted).unwrap()["weights"]["scene_count"], 0.1);
+        assert_ne!(counted.hash(), tiny.hash());
+        assert_eq!(counted.weights.get(LossTerm::SceneCount), 0.1);
+        let parsed: TrainConfig = serde_json::from_value(serde_json::to_value(&counted).unwrap()).unwrap();
+        assert_eq!(parsed, counted);
+        counted.weights.scene_count = -1.0;
+        let err = counted.validate().unwrap_err().to_string();
+        assert!(err.contains("weights.scene_count") && err.contains(">= 0"), "{err}");
+        for term in LossTerm::ALL {
+            assert_eq!(TrainConfig::tiny().weights.on(term), term != LossTerm::SceneCount, "{term}");
+        }
     }
 }

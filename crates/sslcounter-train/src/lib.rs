@@ -2,6 +2,8 @@
 //!
 //! - [`losses`]: the paper's terms (MSE, masked MSE, scale-and-shift-invariant MSE) and which
 //!   side of each consistency term receives gradient.
+//! - [`terms`]: the objective's terms as a type ([`LossTerm`]) and one value per term
+//!   ([`PerTerm`]).
 //! - [`step`]: one frame's forward pass through encoder, lifting, fields and NeuS compositing,
 //!   and its weighted loss terms.
 //! - [`trainer`]: the semi-supervised protocol (labeled fraction, SSL on training and on
@@ -31,6 +33,7 @@ pub mod run_dir;
 pub mod schedule;
 pub mod step;
 pub mod system;
+pub mod terms;
 pub mod trainer;
 
 pub use config::{DensityConsistency, DepthLoss, LossWeights, TrainConfig};
@@ -42,6 +45,7 @@ pub use metrics::{CountErrors, Evaluation, LayerMass};
 pub use parallel::{train_parallel, ParallelConfig, RunAccess};
 pub use run_dir::RunDir;
 pub use system::System;
+pub use terms::{LossTerm, PerTerm};
 pub use trainer::{
     init_system, latest_checkpoint, load_model, model_config, read_model_config, step_plan, train, StepLog,
     StepPlan, TrainOptions,

@@ -8,9 +8,15 @@
 //!   gradient flow into the 2D head as well would let both sides collapse to agree on zero.
 //! - **depth prior** `Z_r` vs `Z_bar`: the prior is a fixed input (no parameters).
 //! - **colour** `C_r` vs the input pixel: the pixel is data.
+//!
+//! Besides the paper's terms, [`scene_count_term`] (off unless a config weighs it) penalises the
+//! volume's count directly: the MSE over voxels weighs a count error spread over the box as
+//! little as its square divided by the number of voxels.
 
 use burn::tensor::backend::Backend;
 use burn::tensor::Tensor;
+
+use crate::config::DepthLoss;
 
 /// The opacity below which [`expected_depth`] stops dividing (a ray this transparent has no
 /// meaningful surface; its normalised depth then shrinks towards 0 instead of amplifying noise).
@@ -139,6 +145,46 @@ pub fn scaled_density_consistency<B: Backend>(
     })
 }
 
+/// The paper's depth term `MSE(Z_r, Z_bar_r)`, per view (a relative prior's unknown scale and
+/// shift differ between images) and averaged over the views, in the form `kind` chooses.
+///
+/// `depth` `[K]` is each ray's expected depth given that it stops ([`expected_depth`]: the
+/// composited depth divided by the opacity), so that neither the disparity `1 / Z` nor the
+/// depth carries a per-ray opacity factor; `prior` and `prior_mask` are `[K]`, `per_view` rays
+/// per view in view order. Returns `[1]`.
+pub fn depth_term<B: Backend>(
+    kind: DepthLoss,
+    depth: Tensor<B, 1>,
+    prior: Tensor<B, 1>,
+    prior_mask: Tensor<B, 1>,
+    per_view: usize,
+) -> Tensor<B, 1> {
+    let zero = depth.clone().sum() * 0.0;
+    mean_over_views(depth.dims()[0], per_view, zero, |rays| {
+        let d = depth.clone().slice([rays.clone()]);
+        let y = prior.clone().slice([rays.clone()]);
+        let m = prior_mask.clone().slice([rays]);
+        match kind {
+            DepthLoss::SsiDisparity => ssi_mse(d.clamp_min(1e-3).recip(), y, m),
+            DepthLoss::SsiDepth => ssi_mse(d, y, m),
+            DepthLoss::MetricMse => masked_mse(d, y, m),
+        }
+    })
+}
+
+/// The scene-count term (not one of the paper's): `(sum max(v, 0) / scale - n)^2`, the squared
+/// error in people of the count that evaluation reads from the predicted scene density `volume`
+/// (any shape, people per voxel times `scale`, the training's density scale), against the
+/// frame's true scene count `n`. Negative voxels are clamped as evaluation clamps them, so they
+/// get no gradient from this term. Returns `[1]`.
+pub fn scene_count_term<B: Backend, const D: usize>(
+    volume: Tensor<B, D>,
+    count: f64,
+    scale: f64,
+) -> Tensor<B, 1> {
+    (volume.clamp_min(0.0).sum() / scale - count).powi_scalar(2)
+}
+
 /// The mean over views of a per-view term: `term(rays)` for the ray range of each of the
 /// `k / per_view` views (rays in view order, `per_view` per view), or `empty` (a `[1]` zero
 /// with a live graph) when there is no whole view.
@@ -220,6 +266,51 @@ pub(crate) mod tests {
         let z: Vec<f32> = z.into_data().convert::<f32>().to_vec().unwrap();
         for (got, want) in z.iter().zip([2.0, 5.0, 8.0, 0.0]) {
             assert!((got - want).abs() < 1e-5, "{z:?}");
+        }
+    }
+
+    /// One view whose rays stop at known depths with different opacities, against an exact
+    /// affine disparity prior: the disparity term vanishes once the depth is normalised by the
+    /// opacity, and does not when `1 / Z` is taken of the composited depth itself.
+    #[test]
+    fn the_disparity_term_sees_the_depth_not_the_opacity() {
+        let surface = [2.0f32, 3.0, 4.0, 6.0, 9.0];
+        let opacity = [0.35f32, 0.9, 0.5, 1.0, 0.7];
+        let composited: Vec<f32> = surface.iter().zip(&opacity).map(|(z, o)| z * o).collect();
+        let prior: Vec<f32> = surface.iter().map(|z| 3.0 / z + 0.2).collect();
+        let mask = t(&[1.0; 5]);
+        let normalised = expected_depth(t(&composited), t(&opacity));
+        for kind in [DepthLoss::SsiDisparity, DepthLoss::SsiDepth] {
+            let y = match kind {
+                DepthLoss::SsiDisparity => t(&prior),
+                _ => t(&surface) * 0.5 + 1.0,
+            };
+            let fixed = scalar(depth_term(kind, normalised.clone(), y.clone(), mask.clone(), 5));
+            assert!(fixed < 1e-8, "{kind:?}: {fixed}");
+            let raw = scalar(depth_term(kind, t(&composited), y, mask.clone(), 5));
+            assert!(raw > 1e-3, "{kind:?}: the composited depth alone gives {raw}");
+        }
+    }
+
+    /// Two people (scale 100: 200 in the volume's unit) spread over voxels, one voxel negative:
+    /// the term is the squared count error in people, with the negative voxel clamped as
+    /// evaluation clamps it, and its gradient is `2 e / scale` on every positive voxel.
+    #[test]
+    fn the_scene_count_term_is_the_squared_count_error_in_people() {
+        let exact = t(&[120.0, 50.0, 30.0, -10.0]);
+        assert!(scalar(scene_count_term(exact.clone(), 2.0, 100.0)).abs() < 1e-9);
+        assert!((scalar(scene_count_term(exact, 5.0, 100.0)) - 9.0).abs() < 1e-4);
+        type A = Autodiff<NdArray<f32>>;
+        let v = Tensor::<A, 1>::from_data(
+            TensorData::new(vec![150.0f32, 100.0, 0.5, -3.0], [4]),
+            &Default::default(),
+        )
+        .require_grad();
+        let grads = scene_count_term(v.clone(), 2.0, 100.0).backward();
+        let g: Vec<f32> = v.grad(&grads).unwrap().into_data().convert::<f32>().to_vec().unwrap();
+        // Count 2.505, error 0.505: gradient 2 * 0.505 / 100 where positive, 0 where clamped.
+        for (got, want) in g.iter().zip([0.0101f32, 0.0101, 0.0101, 0.0]) {
+            assert!((got - want).abs() < 1e-6, "{g:?}");
         }
     }
 

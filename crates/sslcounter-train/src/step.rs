@@ -10,30 +10,30 @@ use sslcounter_render::{
 };
 
 use crate::batch::{frame_inputs, frame_targets, sample_rays, RaySpec};
-use crate::config::DensityConsistency;
-use crate::config::{DepthLoss, TrainConfig};
+use crate::config::{DensityConsistency, TrainConfig};
 use crate::error::TrainError;
 use crate::losses::{
-    density_consistency, density_per_cell, expected_depth, masked_mse, mean_over_views, mse,
-    scaled_density_consistency, ssi_mse,
+    density_consistency, density_per_cell, depth_term, expected_depth, masked_mse, mse,
+    scaled_density_consistency, scene_count_term,
 };
-
-/// Every loss term [`frame_losses`] can compute, in the order it computes them (the order the
-/// metrics log lists them in).
-pub const TERM_NAMES: [&str; 6] =
-    ["image_density", "volume_density", "point_density", "ssl_colour", "ssl_depth", "ssl_density"];
+use crate::terms::LossTerm;
 
 /// The loss terms of one frame, each a `[1]` tensor (absent terms are not computed).
 #[derive(Debug, Clone)]
 pub struct LossTerms<B: Backend> {
-    /// `(name, weighted value)` of every computed term.
-    pub terms: Vec<(&'static str, Tensor<B, 1>)>,
+    /// `(term, weighted value)` of every computed term, in [`LossTerm::ALL`] order.
+    pub terms: Vec<(LossTerm, Tensor<B, 1>)>,
 }
 
 impl<B: Backend> LossTerms<B> {
     /// The weighted sum of all terms (`[1]`), or `None` when no term ran.
     pub fn total(&self) -> Option<Tensor<B, 1>> {
         self.terms.iter().map(|(_, t)| t.clone()).reduce(|a, b| a + b)
+    }
+
+    /// The weighted value of `term`, if it was computed.
+    pub fn get(&self, term: LossTerm) -> Option<&Tensor<B, 1>> {
+        self.terms.iter().find(|(t, _)| *t == term).map(|(_, v)| v)
     }
 }
 
@@ -83,22 +83,28 @@ pub fn frame_losses<B: RenderOps>(
                 ),
             ));
         }
-        if w.image_density > 0.0 {
-            terms.push((
-                "image_density",
-                mse(out.image_density.clone(), t.density_maps.clone()) * w.image_density,
-            ));
+        if w.on(LossTerm::ImageDensity) {
+            let term = mse(out.image_density.clone(), t.density_maps.clone());
+            terms.push((LossTerm::ImageDensity, term * w.image_density));
         }
-        if w.volume_density > 0.0 {
-            terms.push((
-                "volume_density",
-                mse(out.scene_density.clone(), t.volume.clone()) * w.volume_density,
-            ));
+        if w.on(LossTerm::VolumeDensity) {
+            let term = mse(out.scene_density.clone(), t.volume.clone());
+            terms.push((LossTerm::VolumeDensity, term * w.volume_density));
         }
     }
-    let need_rays = (targets.is_some() && w.point_density > 0.0)
-        || (kind.ssl && (w.ssl_density > 0.0 || w.ssl_depth > 0.0 || w.ssl_colour > 0.0));
+    // The scene count comes after the point term in the log's order, but needs no rays.
+    let count_term = match (&targets, labels) {
+        (Some(_), Some(l)) if w.on(LossTerm::SceneCount) => {
+            let term =
+                scene_count_term(out.scene_density.clone(), l.scene_count as f64, config.density_scale);
+            Some((LossTerm::SceneCount, term * w.scene_count))
+        }
+        _ => None,
+    };
+    let need_rays = (targets.is_some() && w.on(LossTerm::PointDensity))
+        || (kind.ssl && LossTerm::ALL.into_iter().any(|t| t.is_ssl() && w.on(t)));
     if !need_rays {
+        terms.extend(count_term);
         return Ok(LossTerms { terms });
     }
     let [_, _, mh, mw] = out.image_density.dims();
@@ -120,14 +126,15 @@ pub fn frame_losses<B: RenderOps>(
     // own (the lookup would repeat the floor layer).
     let inside = points.clone().abs().max_dim(1).lower_equal_elem(1.0 + 1e-6).float().reshape([k, m]);
     if let Some(t) = &targets {
-        if w.point_density > 0.0 {
+        if w.on(LossTerm::PointDensity) {
             let gt = trilinear(t.volume.clone(), points.unsqueeze_dim::<3>(0), TrilinearMethod::default())
                 .map_err(TrainError::render)?
                 .reshape([k, m]);
             let mask = rays.valid.clone().unsqueeze_dim::<2>(1).expand([k, m]) * inside.clone();
-            terms.push(("point_density", masked_mse(density.clone(), gt, mask) * w.point_density));
+            terms.push((LossTerm::PointDensity, masked_mse(density.clone(), gt, mask) * w.point_density));
         }
     }
+    terms.extend(count_term);
     if kind.ssl {
         let comp = composite(
             &rays.samples,
@@ -137,28 +144,28 @@ pub fn frame_losses<B: RenderOps>(
             system.sharpness.beta(),
         )
         .map_err(TrainError::render)?;
-        if w.ssl_colour > 0.0 {
+        if w.on(LossTerm::SslColour) {
             let mask = rays.valid.clone().unsqueeze_dim::<2>(1).expand([k, 3]);
-            terms
-                .push(("ssl_colour", masked_mse(comp.colour.clone(), rays.rgb.clone(), mask) * w.ssl_colour));
+            let term = masked_mse(comp.colour.clone(), rays.rgb.clone(), mask);
+            terms.push((LossTerm::SslColour, term * w.ssl_colour));
         }
-        if w.ssl_depth > 0.0 {
+        if w.on(LossTerm::SslDepth) {
             let depth_loss = config.depth_loss.ok_or_else(|| {
                 TrainError::config(
                     "depth_loss",
                     "not resolved against the dataset's prior kind (TrainConfig::resolved_for)",
                 )
             })?;
-            let depth_term = per_view_depth_loss(
+            let term = depth_term(
                 depth_loss,
                 expected_depth(comp.depth.clone(), comp.opacity.clone()),
                 rays.prior.clone(),
                 rays.prior_mask.clone(),
                 config.rays_per_view,
             );
-            terms.push(("ssl_depth", depth_term * w.ssl_depth));
+            terms.push((LossTerm::SslDepth, term * w.ssl_depth));
         }
-        if w.ssl_density > 0.0 {
+        if w.on(LossTerm::SslDensity) {
             // The encoder's density at each ray's cell is the target (detached, see losses.rs).
             let [v, _, _, _] = out.image_density.dims();
             let flat = out.image_density.clone().detach().reshape([v * mh * mw]);
@@ -179,63 +186,8 @@ pub fn frame_losses<B: RenderOps>(
                     scaled_density_consistency(comp.density, target, rays.valid.clone(), config.rays_per_view)
                 }
             };
-            terms.push(("ssl_density", term * w.ssl_density));
+            terms.push((LossTerm::SslDensity, term * w.ssl_density));
         }
     }
     Ok(LossTerms { terms })
-}
-
-/// Depth term, per view (the prior's unknown scale and shift differ between images).
-///
-/// `depth` `[K]` is each ray's expected depth given that it stops ([`expected_depth`]: the
-/// composited depth divided by the opacity), so that neither the disparity `1 / Z` nor the
-/// depth carries a per-ray opacity factor; `prior` and `prior_mask` are `[K]`, `per_view` rays
-/// per view in view order.
-fn per_view_depth_loss<B: Backend>(
-    kind: DepthLoss,
-    depth: Tensor<B, 1>,
-    prior: Tensor<B, 1>,
-    prior_mask: Tensor<B, 1>,
-    per_view: usize,
-) -> Tensor<B, 1> {
-    let zero = depth.clone().sum() * 0.0;
-    mean_over_views(depth.dims()[0], per_view, zero, |rays| {
-        let d = depth.clone().slice([rays.clone()]);
-        let y = prior.clone().slice([rays.clone()]);
-        let m = prior_mask.clone().slice([rays]);
-        match kind {
-            DepthLoss::SsiDisparity => ssi_mse(d.clamp_min(1e-3).recip(), y, m),
-            DepthLoss::SsiDepth => ssi_mse(d, y, m),
-            DepthLoss::MetricMse => masked_mse(d, y, m),
-        }
-    })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::losses::tests::{scalar, t};
-
-    /// One view whose rays stop at known depths with different opacities, against an exact
-    /// affine disparity prior: the disparity term vanishes once the depth is normalised by the
-    /// opacity, and does not when `1 / Z` is taken of the composited depth itself.
-    #[test]
-    fn the_disparity_term_sees_the_depth_not_the_opacity() {
-        let surface = [2.0f32, 3.0, 4.0, 6.0, 9.0];
-        let opacity = [0.35f32, 0.9, 0.5, 1.0, 0.7];
-        let composited: Vec<f32> = surface.iter().zip(&opacity).map(|(z, o)| z * o).collect();
-        let prior: Vec<f32> = surface.iter().map(|z| 3.0 / z + 0.2).collect();
-        let mask = t(&[1.0; 5]);
-        let normalised = expected_depth(t(&composited), t(&opacity));
-        for kind in [DepthLoss::SsiDisparity, DepthLoss::SsiDepth] {
-            let y = match kind {
-                DepthLoss::SsiDisparity => t(&prior),
-                _ => t(&surface) * 0.5 + 1.0,
-            };
-            let fixed = scalar(per_view_depth_loss(kind, normalised.clone(), y.clone(), mask.clone(), 5));
-            assert!(fixed < 1e-8, "{kind:?}: {fixed}");
-            let raw = scalar(per_view_depth_loss(kind, t(&composited), y, mask.clone(), 5));
-            assert!(raw > 1e-3, "{kind:?}: the composited depth alone gives {raw}");
-        }
-    }
 }

@@ -33,7 +33,8 @@ use crate::error::TrainError;
 use crate::parallel::{Peer, RunAccess};
 use crate::run_dir::{read_json, write_json_atomic, RunDir};
 use crate::schedule::WarmupCosine;
-use crate::step::{frame_losses, StepKind, TERM_NAMES};
+use crate::step::{frame_losses, StepKind};
+use crate::terms::{LossTerm, PerTerm};
 
 /// Which part of the protocol a pool entry belongs to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -60,6 +61,49 @@ pub struct StepLog {
     pub terms: Vec<(String, f64)>,
     /// The kind of frame the step used.
     pub kind: PoolKind,
+}
+
+/// One step's loss statistics on a peer, before and after the peers average them.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+struct StepStats {
+    /// Per term: its weighted value summed over the peer's frames (then divided by the frames
+    /// per peer, so a frame without the term counts as 0).
+    sums: PerTerm<f64>,
+    /// Per term: the number of frames that computed it.
+    frames: PerTerm<f64>,
+    /// The number of frames that computed any term.
+    frames_with_terms: f64,
+}
+
+impl StepStats {
+    /// The flat form the peers all-reduce: sums, then frames, then `frames_with_terms`.
+    fn to_values(self) -> Vec<f32> {
+        let flat = self.sums.0.into_iter().chain(self.frames.0).chain([self.frames_with_terms]);
+        flat.map(|v| v as f32).collect()
+    }
+
+    /// The inverse of [`StepStats::to_values`].
+    fn from_values(values: &[f32]) -> Result<Self, TrainError> {
+        let n = LossTerm::COUNT;
+        if values.len() != 2 * n + 1 {
+            return Err(TrainError::config(
+                "step statistics",
+                format!("expected {} values from the peers, got {}", 2 * n + 1, values.len()),
+            ));
+        }
+        let part = |offset: usize| PerTerm(std::array::from_fn(|i| f64::from(values[offset + i])));
+        Ok(Self { sums: part(0), frames: part(n), frames_with_terms: f64::from(values[2 * n]) })
+    }
+
+    /// `(name, mean weighted value)` of every term some frame computed, in [`LossTerm::ALL`]
+    /// order: the step's entry in the metrics log.
+    fn logged(&self) -> Vec<(String, f64)> {
+        self.sums
+            .iter()
+            .filter(|(t, _)| self.frames[*t] > 0.0)
+            .map(|(t, v)| (t.name().to_string(), *v))
+            .collect()
+    }
 }
 
 /// What a checkpoint records besides the model and optimiser.
@@ -482,8 +526,7 @@ pub(crate) fn run_peer<B: RenderAutodiff>(
     };
     for step in start..end {
         let lr = schedule.at(step);
-        // Per term: the sum over this peer's frames, and how many frames computed it.
-        let (mut term_sums, mut term_counts) = ([0.0f64; TERM_NAMES.len()], [0usize; TERM_NAMES.len()]);
+        let mut stats = StepStats::default();
         let mut totals: Vec<Tensor<B, 1>> = Vec::new();
         for slot in peer.rank * per_peer..(peer.rank + 1) * per_peer {
             let (index, ray_sample) = samples.sample(step * global + slot);
@@ -492,17 +535,13 @@ pub(crate) fn run_peer<B: RenderAutodiff>(
             let (frame, labels, kind, _) = entry_step(entry, config, step_seed);
             let grid = frame_grid(dataset, frame)?;
             let losses = frame_losses(&model, &step_config, frame, labels, &grid, kind, device)?;
-            for (name, t) in &losses.terms {
-                let i = TERM_NAMES
-                    .iter()
-                    .position(|n| n == name)
-                    .ok_or_else(|| TrainError::config("loss terms", format!("unknown term {name}")))?;
-                term_sums[i] += f64::from(t.clone().into_scalar().to_f32_lossy());
-                term_counts[i] += 1;
+            for (term, t) in &losses.terms {
+                stats.sums[*term] += f64::from(t.clone().into_scalar().to_f32_lossy());
+                stats.frames[*term] += 1.0;
             }
             totals.extend(losses.total());
         }
-        let frames_with_terms = totals.len();
+        stats.frames_with_terms = totals.len() as f64;
         let grads = match totals.into_iter().reduce(|a, b| a + b) {
             Some(total) => {
                 // The batch loss is the mean over the peer's frames (a frame without terms adds 0).
@@ -511,30 +550,20 @@ pub(crate) fn run_peer<B: RenderAutodiff>(
             }
             None => GradientsParams::new(),
         };
-        // Per term: mean over the frames, and the number of frames computing it; then the
-        // number of frames with any term.
-        let mut stats: Vec<f64> = term_sums.iter().map(|s| s / per_peer as f64).collect();
-        stats.extend(term_counts.iter().map(|&c| c as f64));
-        stats.push(frames_with_terms as f64);
+        // Each term's mean over the peer's frames (a frame without it adds 0).
+        stats.sums.0.iter_mut().for_each(|s| *s /= per_peer as f64);
         let (grads, stats) = match &peer.sync {
             None => (grads, stats),
             Some(sync) => {
-                let local: Vec<f32> = stats.iter().map(|&v| v as f32).collect();
-                let (grads, mean) = sync.reduce_step(&model, grads, &local, step + 1, device)?;
-                (grads, mean.into_iter().map(f64::from).collect())
+                let (grads, mean) = sync.reduce_step(&model, grads, &stats.to_values(), step + 1, device)?;
+                (grads, StepStats::from_values(&mean)?)
             }
         };
-        let n = TERM_NAMES.len();
-        if stats[2 * n] <= 0.0 {
+        if stats.frames_with_terms <= 0.0 {
             // No frame of the batch computed any term: nothing to learn from.
             continue;
         }
-        let values: Vec<(String, f64)> = TERM_NAMES
-            .iter()
-            .enumerate()
-            .filter(|(i, _)| stats[n + i] > 0.0)
-            .map(|(i, name)| (name.to_string(), stats[i]))
-            .collect();
+        let values = stats.logged();
         let loss_value: f64 = values.iter().map(|(_, v)| v).sum();
         if !loss_value.is_finite() {
             return Err(non_finite(&checkpoints, step + 1, "loss".into(), &values));
@@ -649,6 +678,22 @@ fn remove_leftovers(root: &Path) -> Result<(), TrainError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn step_statistics_survive_the_peers_flat_form_and_log_computed_terms_only() {
+        let mut stats = StepStats::default();
+        stats.sums[LossTerm::ImageDensity] = 1.5;
+        stats.sums[LossTerm::SceneCount] = 0.25;
+        stats.frames[LossTerm::ImageDensity] = 2.0;
+        stats.frames[LossTerm::SceneCount] = 1.0;
+        stats.frames_with_terms = 2.0;
+        let flat = stats.to_values();
+        assert_eq!(flat.len(), 2 * LossTerm::COUNT + 1);
+        assert_eq!(StepStats::from_values(&flat).unwrap(), stats);
+        assert!(StepStats::from_values(&flat[1..]).is_err());
+        let logged = stats.logged();
+        assert_eq!(logged, [("image_density".to_string(), 1.5), ("scene_count".to_string(), 0.25)]);
+    }
 
     #[test]
     fn equal_supervised_updates_repeat_the_supervised_only_schedule() {
