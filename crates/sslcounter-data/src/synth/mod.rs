@@ -306,8 +306,10 @@ impl SynthConfig {
             },
             distortion: true,
             occluders: OccluderCounts { boxes: 2, poles: 3, trees: 1 },
-            split_mode: SplitMode::Clips { clips: [[2, 1, 1], [8, 4, 6], [20, 4, 16]][si] },
-            frames: [[2, 1, 1], [80, 20, 60], [1000, 105, 794]][si],
+            // `small` trains on 40 clips of 10 frames: with 8 clips a supervised model learns its
+            // crowds rather than a count (docs/experiments.md sections 3 and 6).
+            split_mode: SplitMode::Clips { clips: [[2, 1, 1], [40, 20, 6], [20, 4, 16]][si] },
+            frames: [[2, 1, 1], [400, 200, 60], [1000, 105, 794]][si],
             frame_interval_s: 0.5,
             noise_sigma: 0.01,
             shadows: true,
@@ -330,8 +332,9 @@ impl SynthConfig {
                     hfov_deg: [60.0, 75.0],
                 },
                 occluders: OccluderCounts { boxes: 4, poles: 10, trees: 6 },
-                split_mode: SplitMode::Clips { clips: [[2, 1, 1], [6, 3, 5], [9, 3, 8]][si] },
-                frames: [[2, 1, 1], [60, 10, 30], [270, 30, 200]][si],
+                // `small`: 30 training clips of 10 frames, for the reason given for `pets`.
+                split_mode: SplitMode::Clips { clips: [[2, 1, 1], [30, 6, 6], [9, 3, 8]][si] },
+                frames: [[2, 1, 1], [300, 60, 60], [270, 30, 200]][si],
                 frame_interval_s: 1.0,
                 ..base
             },
@@ -349,8 +352,9 @@ impl SynthConfig {
                 },
                 distortion: false,
                 occluders: OccluderCounts { boxes: 8, poles: 12, trees: 8 },
+                // `small`: 8 training scenes of 4 clips (32 crowds), for the reason given for `pets`.
                 split_mode: SplitMode::CrossScene {
-                    scenes: [[1, 1, 1], [4, 1, 2], [20, 3, 8]][si],
+                    scenes: [[1, 1, 1], [8, 2, 2], [20, 3, 8]][si],
                     clips_per_scene: [1, 4, 10][si],
                 },
                 frames: [[2, 2, 2], [20, 20, 20], [100, 100, 100]][si],
