@@ -15,6 +15,7 @@
 //! Tasks call `cargo` rather than reimplementing it.
 
 mod curve;
+mod jobs;
 mod tables;
 
 use std::path::{Path, PathBuf};
@@ -83,6 +84,11 @@ enum Task {
         /// results/<profile>-real/.
         #[arg(long = "data-root", value_name = "BENCHMARK=DIR")]
         data_roots: Vec<String>,
+        /// Train this many cells at once, each with an equal share of the cores (on 2 cores two
+        /// one-thread runs make more steps per second in all than one two-thread run; see
+        /// docs/reproduction.md). Each cell trains as it would alone, on fewer threads.
+        #[arg(long, default_value_t = 1)]
+        jobs: usize,
     },
     /// Validation scene MAE against steps of one supervised-only run (100 % labels) of a
     /// benchmark's synthetic preset, evaluated every --every steps; writes
@@ -114,7 +120,7 @@ fn main() -> Result<()> {
         Task::Bench { quick, flex, wgpu, report_only, backends } => {
             bench(&BenchPlan { quick, flex, wgpu, report_only, backends })
         }
-        Task::ReproduceTables { profile, only, report_only, check, binary, data_roots } => {
+        Task::ReproduceTables { profile, only, report_only, check, binary, data_roots, jobs } => {
             if check && !report_only {
                 bail!("--check needs --report-only (a check trains nothing and writes nothing)");
             }
@@ -126,7 +132,8 @@ fn main() -> Result<()> {
                 None if report_only => None,
                 None => Some(build_cli(&tables::Profile::named(&profile)?)?),
             };
-            tables::reproduce(&root(), &profile, &only, binary, report_only, check, real_roots)
+            let options = tables::Options { only, binary, report_only, check, real_roots, jobs };
+            tables::reproduce(&root(), &profile, options)
         }
         Task::LearningCurve { profile, benchmark, steps, every, seed, binary } => {
             let binary = match binary {

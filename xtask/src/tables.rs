@@ -21,7 +21,7 @@
 //! its cells carry the imported manifest's hash in their name and content, so they are never
 //! confused with synthetic cells or with cells of another copy of the data.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
@@ -30,6 +30,8 @@ use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use sslcounter_bench::utc_now;
 use sslcounter_train::{config::fnv1a_hex as fnv1a, Evaluation, TrainConfig};
+
+use crate::jobs;
 
 /// A reproduction profile: data size, model, steps, seeds and backend.
 #[derive(Debug, Clone)]
@@ -68,19 +70,22 @@ impl Profile {
                 render_stride: 2,
             },
             // Small presets and model, five seeds (paired comparisons need them; see the claims).
+            // 3000 steps: the supervised model's validation MAE on the `pets` twin flattens
+            // between 2500 and 3000 steps of this schedule (docs/experiments.md section 9).
+            // flex: 1.6 x ndarray's training speed here (section 10).
             "cpu" => Profile {
                 name: "cpu",
                 size: "small",
                 base: TrainConfig {
-                    steps: 120,
+                    steps: 3000,
                     warmup_steps: 12,
-                    checkpoint_every: 40,
+                    checkpoint_every: 500,
                     ..TrainConfig::small()
                 },
                 seeds: vec![0, 1, 2, 3, 4],
                 release: true,
-                backend: "ndarray",
-                features: &[],
+                backend: "flex",
+                features: &["flex"],
                 render_stride: 1,
             },
             // Full presets, the paper-sized model, on wgpu.
@@ -354,6 +359,15 @@ struct CellResult {
     /// Optimiser steps the run made, and how many of them were supervised (on labeled frames).
     #[serde(default)]
     steps: Option<StepCounts>,
+    /// Cells the invocation trained at once (`--jobs`): with more than one, `train_seconds` is
+    /// this cell's wall time while it shared the machine (1 in cells of earlier versions).
+    #[serde(default = "one_job")]
+    jobs: usize,
+}
+
+/// `jobs` of a cell written before `--jobs` existed.
+const fn one_job() -> usize {
+    1
 }
 
 /// A run's optimiser steps, and how many of them were on labeled frames.
@@ -462,6 +476,8 @@ pub(crate) struct Context_ {
     check: bool,
     /// Real datasets by benchmark (`--data-root`); the others use the synthetic presets.
     real_roots: BTreeMap<String, PathBuf>,
+    /// Cells trained at once (`--jobs`, at least 1).
+    jobs: usize,
 }
 
 impl Context_ {
@@ -474,6 +490,7 @@ impl Context_ {
             report_only: false,
             check: false,
             real_roots: BTreeMap::new(),
+            jobs: 1,
         }
     }
 
@@ -535,11 +552,13 @@ impl Context_ {
                 args.join(" ")
             );
         };
-        let status = Command::new(binary)
-            .args(args)
-            .env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()))
-            .status()
-            .with_context(|| format!("running {}", binary.display()))?;
+        let mut command = Command::new(binary);
+        command.args(args).env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()));
+        if self.jobs > 1 {
+            let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+            command.envs(jobs::thread_env(jobs::threads_per_job(cores, self.jobs)));
+        }
+        let status = command.status().with_context(|| format!("running {}", binary.display()))?;
         if !status.success() {
             bail!("`sslcounter {}` failed ({status})", args.join(" "));
         }
@@ -702,6 +721,7 @@ impl Context_ {
             data: data.real.clone(),
             data_hash: Some(data.hash.clone()),
             steps: plan.map(|p| StepCounts { total: p.total_steps, supervised: p.supervised_samples }),
+            jobs: self.jobs,
         };
         write_file(&path, &serde_json::to_string_pretty(&cell)?)?;
         Ok(cell)
@@ -812,7 +832,11 @@ pub(crate) fn write_file(path: &Path, text: &str) -> Result<()> {
     if let Some(parent) = path.parent() {
         std::fs::create_dir_all(parent)?;
     }
-    let tmp = path.with_extension("json.tmp");
+    // One temporary name per call: cells trained at once (`--jobs`) may write the same file (a
+    // dataset's identity) at the same moment, and must not rename each other's temporary away.
+    static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let call = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let tmp = path.with_extension(format!("json.tmp-{}-{call}", std::process::id()));
     std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
     Ok(())
@@ -935,27 +959,51 @@ fn fmt_pm((m, s): (f64, f64), digits: usize, seeds: usize) -> String {
     }
 }
 
-/// Runs the profile's cells (or `only`'s part of them) and writes the report.
-///
-/// With `report_only`, nothing is trained: the report is written from the cells already on disk
-/// (missing ones show as "not run"), and no figures are drawn (the report links those on disk).
-/// With `check` as well, nothing is written: the report is compared with the generated region of
-/// `docs/reproduction.md`, and an out-of-date region is an error naming the file.
-pub fn reproduce(
-    root: &Path,
-    profile: &str,
-    only: &[String],
-    binary: Option<PathBuf>,
-    report_only: bool,
-    check: bool,
-    real_roots: BTreeMap<String, PathBuf>,
-) -> Result<()> {
+/// How [`reproduce`] runs (the command line's `reproduce-tables` flags).
+#[derive(Debug, Clone)]
+pub struct Options {
+    /// Only these tables (ids by prefix: `table1` .. `table6`, `figures`); empty for all.
+    pub only: Vec<String>,
+    /// The `sslcounter` binary that trains and evaluates.
+    pub binary: Option<PathBuf>,
+    /// Train nothing: report the cells on disk (missing ones show as "not run"), draw no figures
+    /// (link those on disk).
+    pub report_only: bool,
+    /// With `report_only`: write nothing, and compare the report with the generated region of
+    /// `docs/reproduction.md` (an out-of-date region is an error naming the file).
+    pub check: bool,
+    /// Real datasets by benchmark (`--data-root`).
+    pub real_roots: BTreeMap<String, PathBuf>,
+    /// Cells trained at once, each child on an equal share of the cores.
+    pub jobs: usize,
+}
+
+/// Every table, no binary, training missing cells one at a time on the synthetic presets.
+impl Default for Options {
+    fn default() -> Self {
+        Options {
+            only: Vec::new(),
+            binary: None,
+            report_only: false,
+            check: false,
+            real_roots: BTreeMap::new(),
+            jobs: 1,
+        }
+    }
+}
+
+/// Runs the profile's cells (or `only`'s part of them) and writes the report (see [`Options`]).
+pub fn reproduce(root: &Path, profile: &str, options: Options) -> Result<()> {
+    let Options { only, binary, report_only, check, real_roots, jobs } = options;
     let started = Instant::now();
     let profile = Profile::named(profile)?;
     if check && !report_only {
         bail!("--check needs --report-only (a check trains nothing and writes nothing)");
     }
-    let ctx = Context_ { root: root.to_path_buf(), profile, binary, report_only, check, real_roots };
+    if jobs == 0 {
+        bail!("--jobs 0: at least one cell must train at a time");
+    }
+    let ctx = Context_ { root: root.to_path_buf(), profile, binary, report_only, check, real_roots, jobs };
     let mut datasets: BTreeMap<String, DataSet> = BTreeMap::new();
     let wanted = |id: &str| only.is_empty() || only.iter().any(|o| id.starts_with(o.as_str()));
     let selected: Vec<Table> = tables().into_iter().filter(|t| wanted(t.id)).collect();
@@ -970,7 +1018,9 @@ pub fn reproduce(
     }
     let mut cells: BTreeMap<(String, String, u64), CellResult> = BTreeMap::new();
     let mut constants: BTreeMap<String, Evaluation> = BTreeMap::new();
-    let mut ran = 0usize;
+    // The cells to train, in the tables' order (each once).
+    let mut todo: Vec<(String, Variant, u64)> = Vec::new();
+    let mut seen: BTreeSet<(String, String, u64)> = BTreeSet::new();
     for table in &selected {
         for r in &table.rows {
             let variant = match r.source {
@@ -988,19 +1038,31 @@ pub fn reproduce(
             let data = &datasets[table.benchmark];
             for &seed in &ctx.profile.seeds {
                 let key = (table.benchmark.to_string(), variant.label(), seed);
-                if cells.contains_key(&key) {
+                if !seen.insert(key.clone()) {
                     continue;
                 }
-                let cell = match ctx.cached_cell(table.benchmark, data, &variant, seed)? {
-                    Some(cell) => cell,
-                    None if report_only => continue,
-                    None => {
-                        ran += 1;
-                        ctx.cell(table.benchmark, data, &variant, seed)?
+                match ctx.cached_cell(table.benchmark, data, &variant, seed)? {
+                    Some(cell) => {
+                        cells.insert(key, cell);
                     }
-                };
-                cells.insert(key, cell);
+                    None if report_only => {}
+                    None => todo.push((table.benchmark.to_string(), variant, seed)),
+                }
             }
+        }
+    }
+    // Each cell writes its result as it finishes, so an error loses none that finished.
+    let trained = jobs::run_all(&todo, jobs, |(benchmark, variant, seed)| {
+        ctx.cell(benchmark, &datasets[benchmark.as_str()], variant, *seed)
+    });
+    let ran = trained.iter().filter(|r| matches!(r, Some(Ok(_)))).count();
+    for ((benchmark, variant, seed), result) in todo.iter().zip(trained) {
+        match result {
+            Some(Ok(cell)) => {
+                cells.insert((benchmark.clone(), variant.label(), *seed), cell);
+            }
+            Some(Err(e)) => return Err(e),
+            None => {}
         }
     }
     let figures = match (wanted("figures"), report_only) {
@@ -1168,7 +1230,8 @@ fn write_report(
         }
     };
     let mut md = String::new();
-    let train_total: f64 = cells.values().map(|c| c.train_seconds + c.eval_seconds).sum();
+    // From +0.0: an empty float sum is -0.0, which would print as "-0 s".
+    let train_total: f64 = cells.values().fold(0.0, |t, c| t + c.train_seconds + c.eval_seconds);
     let data_text = if ctx.real_roots.is_empty() {
         format!("Synthetic presets at size `{}`", p.size)
     } else {
@@ -1208,9 +1271,15 @@ fn write_report(
     // When, how long and on which machine: in tables.md only, so that the generated region of
     // the docs is the same for the same cells (what `--check` compares).
     let stamp_at = md.len();
+    let most_jobs = cells.values().map(|c| c.jobs).max().unwrap_or(1);
+    let overlap = if most_jobs > 1 {
+        format!(" (up to {most_jobs} cells trained at once, so these times overlap)")
+    } else {
+        String::new()
+    };
     let stamp = format!(
         "Written {}. This invocation trained {ran} new cells and took {seconds:.0} s; the {} cells \
-         used took {train_total:.0} s of training and evaluation in all. Machine: {}.\n\n",
+         used took {train_total:.0} s of training and evaluation in all{overlap}. Machine: {}.\n\n",
         utc_now(),
         cells.len(),
         machine()
@@ -1478,6 +1547,7 @@ mod tests {
             data: None,
             data_hash: Some(data_hash.into()),
             steps: Some(StepCounts { total: 10, supervised: 10 }),
+            jobs: 1,
         }
     }
 
@@ -1561,6 +1631,7 @@ mod tests {
             report_only: true,
             check: false,
             real_roots: BTreeMap::new(),
+            jobs: 1,
         };
         let data = DataSet { dir: ctx.data("pets"), hash: hash.clone(), real: None };
         let (base, ssl) = (Variant::no_ssl(1.0), Variant::ssl(1.0, false));
@@ -1583,7 +1654,8 @@ mod tests {
         .unwrap();
         // Without the constant, the data or its recorded identity, the binary would be needed.
         let table1 = ["table1".to_string()];
-        let err = reproduce(tmp.path(), "cpu", &table1, None, true, false, BTreeMap::new()).unwrap_err();
+        let report = Options { only: table1.to_vec(), report_only: true, ..Options::default() };
+        let err = reproduce(tmp.path(), "cpu", report.clone()).unwrap_err();
         assert!(err.to_string().contains("--report-only was given no --binary"), "{err:#}");
         assert!(!dir.join("tables.md").exists());
 
@@ -1600,10 +1672,10 @@ mod tests {
         std::fs::create_dir_all(figure.parent().unwrap()).unwrap();
         std::fs::write(&figure, b"png").unwrap();
         // A check compares the docs' region, which only the full report fills: refused, unwritten.
-        let err = reproduce(tmp.path(), "cpu", &table1, None, true, true, BTreeMap::new()).unwrap_err();
+        let err = reproduce(tmp.path(), "cpu", Options { check: true, ..report.clone() }).unwrap_err();
         assert!(err.to_string().contains("--check compares the generated region"), "{err:#}");
         assert!(!dir.join("tables.md").exists());
-        reproduce(tmp.path(), "cpu", &table1, None, true, false, BTreeMap::new()).unwrap();
+        reproduce(tmp.path(), "cpu", report).unwrap();
         let tables = std::fs::read_to_string(dir.join("tables.md")).unwrap();
         assert!(tables.contains("Table 1: PETS2009"), "{tables}");
         assert!(tables.contains("trained 0 new cells"), "{tables}");
