@@ -544,7 +544,10 @@ impl Context_ {
         self.dir().join("cells").join(format!("{key}-{}-s{seed}-{}.json", variant.label(), &hash[..8]))
     }
 
-    fn sslcounter(&self, args: &[&str]) -> Result<()> {
+    /// Runs `sslcounter args`. `in_cell`: a cell's training or evaluation, which with `--jobs`
+    /// above 1 runs beside other cells and is limited to its share of the cores (data
+    /// generation and figures run alone and keep them all).
+    fn sslcounter(&self, args: &[&str], in_cell: bool) -> Result<()> {
         let Some(binary) = &self.binary else {
             bail!(
                 "`sslcounter {}` is needed, but --report-only was given no --binary (pass one, or \
@@ -554,7 +557,7 @@ impl Context_ {
         };
         let mut command = Command::new(binary);
         command.args(args).env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()));
-        if self.jobs > 1 {
+        if in_cell && self.jobs > 1 {
             let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
             command.envs(jobs::thread_env(jobs::threads_per_job(cores, self.jobs)));
         }
@@ -602,33 +605,29 @@ impl Context_ {
             }
             let d = path_str(&dir)?;
             match real_root {
-                None => self.sslcounter(&[
-                    "synth",
-                    "--preset",
-                    benchmark,
-                    "--size",
-                    self.profile.size,
-                    "--seed",
-                    "0",
-                    "--out",
-                    d,
-                ])?,
+                None => self.sslcounter(
+                    &["synth", "--preset", benchmark, "--size", self.profile.size, "--seed", "0", "--out", d],
+                    false,
+                )?,
                 Some(root) => {
                     eprintln!("importing {benchmark} from {} into {d}", root.display());
                     let val = real_val_count(benchmark).to_string();
-                    self.sslcounter(&[
-                        "import",
-                        "--layout",
-                        benchmark,
-                        "--root",
-                        path_str(root)?,
-                        "--out",
-                        d,
-                        "--size",
-                        self.profile.size,
-                        "--val-count",
-                        &val,
-                    ])?
+                    self.sslcounter(
+                        &[
+                            "import",
+                            "--layout",
+                            benchmark,
+                            "--root",
+                            path_str(root)?,
+                            "--out",
+                            d,
+                            "--size",
+                            self.profile.size,
+                            "--val-count",
+                            &val,
+                        ],
+                        false,
+                    )?
                 }
             }
         }
@@ -742,7 +741,7 @@ impl Context_ {
         if late_fusion {
             args.push("--late-fusion");
         }
-        self.sslcounter(&args)?;
+        self.sslcounter(&args, true)?;
         read_json(&run.join(format!("eval-{split}.json")))
     }
 
@@ -752,7 +751,9 @@ impl Context_ {
         self.train_until(benchmark, data, variant, seed, None)
     }
 
-    /// [`Context_::train`], stopping once `stop_after` steps are done when given.
+    /// [`Context_::train`], stopping once `stop_after` steps are done when given. `data` is the
+    /// benchmark's dataset as [`Context_::ensure_data`] (or [`Context_::dataset`] outside
+    /// `--report-only`) returned it, so it is on disk already.
     pub(crate) fn train_until(
         &self,
         benchmark: &str,
@@ -762,11 +763,6 @@ impl Context_ {
         stop_after: Option<usize>,
     ) -> Result<PathBuf> {
         let config = variant.config(&self.profile.base, seed);
-        // Generates the synthetic preset on first use (real data was imported, and its manifest
-        // read, by `dataset`, so it is not read again for every cell).
-        if data.real.is_none() {
-            self.ensure_data(benchmark)?;
-        }
         let run = self.run_dir(benchmark, data, &config);
         std::fs::create_dir_all(run.parent().unwrap_or(&run))?;
         let key = Self::data_key(benchmark, data);
@@ -789,7 +785,7 @@ impl Context_ {
         if let Some(stop) = &stop {
             args.extend(["--stop-after", stop.as_str()]);
         }
-        self.sslcounter(&args)?;
+        self.sslcounter(&args, true)?;
         Ok(run)
     }
 
@@ -832,11 +828,7 @@ pub(crate) fn write_file(path: &Path, text: &str) -> Result<()> {
     if let Some(parent) = path.parent() {
         std::fs::create_dir_all(parent)?;
     }
-    // One temporary name per call: cells trained at once (`--jobs`) may write the same file (a
-    // dataset's identity) at the same moment, and must not rename each other's temporary away.
-    static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
-    let call = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    let tmp = path.with_extension(format!("json.tmp-{}-{call}", std::process::id()));
+    let tmp = path.with_extension("json.tmp");
     std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
     Ok(())
@@ -1113,23 +1105,26 @@ fn make_figures(ctx: &Context_) -> Result<Vec<PathBuf>> {
         let base_run = ctx.train(benchmark, &data, &base, seed)?;
         let bench_out = out.join(benchmark);
         let stride = ctx.profile.render_stride.to_string();
-        ctx.sslcounter(&[
-            "render",
-            "--data",
-            path_str(&data.dir)?,
-            "--run",
-            path_str(&ssl_run)?,
-            "--baseline",
-            path_str(&base_run)?,
-            "--view",
-            "0",
-            "--stride",
-            &stride,
-            "--out",
-            path_str(&bench_out)?,
-            "--backend",
-            ctx.profile.backend,
-        ])?;
+        ctx.sslcounter(
+            &[
+                "render",
+                "--data",
+                path_str(&data.dir)?,
+                "--run",
+                path_str(&ssl_run)?,
+                "--baseline",
+                path_str(&base_run)?,
+                "--view",
+                "0",
+                "--stride",
+                &stride,
+                "--out",
+                path_str(&bench_out)?,
+                "--backend",
+                ctx.profile.backend,
+            ],
+            false,
+        )?;
     }
     existing_figures(&out)
 }
