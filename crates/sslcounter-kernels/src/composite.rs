@@ -1,6 +1,6 @@
 //! NeuS compositing along rays, forward and backward.
 //!
-//! The spec is `sslcounter_render::composite::composite` with `neus::neus_alpha`,
+//! The spec is `sslcounter_render::composite::composite_reference` with `neus::neus_alpha`,
 //! `neus::exclusive_transmittance`, `neus::weights_from_alpha`, `composite::interval_values` and
 //! `RaySamples::interval_midpoints`. Per ray with `M >= 2` samples, in float32 and the
 //! reference's operation order:

@@ -6,14 +6,15 @@
 //!   ([`trilinear_forward`], [`trilinear_backward`]), the semantics of
 //!   `sslcounter_render::trilinear::trilinear_gather`.
 //! - [`composite`]: NeuS compositing along rays ([`composite_forward`], [`composite_backward`]),
-//!   the semantics of `sslcounter_render::composite::composite`.
+//!   the semantics of `sslcounter_render::composite::composite_reference`.
 //!
 //! Why hand-written: with burn's CPU backends each of these is a long chain of small tensor
 //! operations (the trilinear lookup alone is 8 row selects, the weight products and sums, each
 //! with its own allocation and autodiff node; compositing is a dozen ops plus a cumulative sum),
 //! and no crate provides them fused for burn. Here each kernel reads its inputs once per point
-//! or ray and keeps the intermediates in registers or small per-ray buffers. A later step wraps
-//! them as burn custom operations.
+//! or ray and keeps the intermediates in registers or small per-ray buffers.
+//! `sslcounter-render`'s `RenderOps` wraps both as burn operations (one autodiff node each, with
+//! these backward passes) on the CPU backends.
 //!
 //! # Layouts (all row-major, contiguous)
 //! | kernel | argument | shape |

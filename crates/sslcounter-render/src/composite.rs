@@ -21,6 +21,7 @@ use burn::tensor::{backend::Backend, Tensor};
 
 use crate::error::{check_shape, Result};
 use crate::neus::{neus_alpha, weights_from_alpha};
+use crate::ops::RenderOps;
 use crate::sampling::RaySamples;
 
 /// Per-ray outputs of compositing.
@@ -100,21 +101,49 @@ pub fn accumulation<B: Backend>(weights: Tensor<B, 2>) -> Tensor<B, 1> {
 /// - `colours`: `[K, M, 3]` colours at the samples.
 /// - `densities`: `[K, M]` scene densities at the samples.
 /// - `beta`: `[1]` sharpness ([`crate::neus::Sharpness::beta`]).
-pub fn composite<B: Backend>(
+///
+/// Runs the backend's [`RenderOps::neus_composite`]: the fused kernel of `sslcounter-kernels` on
+/// the CPU backends (one autodiff node under `Autodiff`), [`composite_reference`] elsewhere.
+pub fn composite<B: RenderOps>(
     samples: &RaySamples<B>,
     sdf: Tensor<B, 2>,
     colours: Tensor<B, 3>,
     densities: Tensor<B, 2>,
     beta: Tensor<B, 1>,
 ) -> Result<Composited<B>> {
-    let (k, m) = (samples.num_rays(), samples.num_samples());
+    B::neus_composite(samples.t.clone(), sdf, colours, densities, beta)
+}
+
+/// Checks the shapes of a compositing call against the sample distances `t` `[K, M]`.
+pub(crate) fn check_composite_shapes<B: Backend>(
+    t: &Tensor<B, 2>,
+    sdf: &Tensor<B, 2>,
+    colours: &Tensor<B, 3>,
+    densities: &Tensor<B, 2>,
+    beta: &Tensor<B, 1>,
+) -> Result<()> {
+    let [k, m] = t.dims();
     check_shape("sdf", &sdf.dims(), &[Some(k), Some(m)])?;
     check_shape("colours", &colours.dims(), &[Some(k), Some(m), Some(3)])?;
     check_shape("densities", &densities.dims(), &[Some(k), Some(m)])?;
-    check_shape("beta", &beta.dims(), &[Some(1)])?;
+    check_shape("beta", &beta.dims(), &[Some(1)])
+}
+
+/// The tensor-level reference of [`composite`], from the sample distances `t` `[K, M]`
+/// ([`RaySamples::t`]); the other arguments as there. Every backend can run it, and the f64
+/// finite-difference tests check it.
+pub fn composite_reference<B: Backend>(
+    t: Tensor<B, 2>,
+    sdf: Tensor<B, 2>,
+    colours: Tensor<B, 3>,
+    densities: Tensor<B, 2>,
+    beta: Tensor<B, 1>,
+) -> Result<Composited<B>> {
+    check_composite_shapes(&t, &sdf, &colours, &densities, &beta)?;
     let weights = weights_from_alpha(neus_alpha(sdf, beta)); // [K, M]
     Ok(Composited {
-        depth: render_depth(weights.clone(), samples.interval_midpoints()),
+        // `interval_values` of `t` is `RaySamples::interval_midpoints`, bit for bit.
+        depth: render_depth(weights.clone(), interval_values(t)),
         colour: render_colour(weights.clone(), interval_values(colours)),
         density: render_density(weights.clone(), interval_values(densities)),
         opacity: accumulation(weights.clone()),

@@ -76,8 +76,15 @@ impl<B: Backend> Sharpness<B> {
 /// `[-SIGMOID_LIMIT, SIGMOID_LIMIT]`: finite value and gradient for any finite input, including
 /// `beta s = +-1e12`. (burn's `sigmoid` runs in f32 whatever the float type, which would spoil
 /// f64 gradient checks.)
+///
+/// The reciprocal is a division, not `Tensor::recip`: burn-ndarray 0.21's SIMD build computes
+/// `recip` with the CPU's approximate reciprocal instruction (relative error up to about 3e-5),
+/// which quantises `phi` near 1 into steps of about 3e-5, larger than the opacity's guard
+/// `ALPHA_GUARD`, so the NeuS opacity of an interval in front of the surface came out up to
+/// four times too large (see the test `sigmoid_near_saturation_is_accurate_in_f32`).
 pub fn stable_sigmoid<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> {
-    (x.clamp(-SIGMOID_LIMIT, SIGMOID_LIMIT).neg().exp() + 1.0).recip()
+    let denominator = x.clamp(-SIGMOID_LIMIT, SIGMOID_LIMIT).neg().exp() + 1.0;
+    denominator.ones_like() / denominator
 }
 
 /// NeuS opacity of every interval.
@@ -142,6 +149,26 @@ mod tests {
 
     fn to_vec<const D: usize>(t: Tensor<TestBackend, D>) -> Vec<f32> {
         t.into_data().to_vec().unwrap()
+    }
+
+    /// `1 - phi` near saturation, in f32, over more values than a SIMD register holds: within
+    /// f32's spacing below 1 (6e-8) of the exact `e / (1 + e)`, `e = exp(-x)`. With
+    /// `Tensor::recip` the workspace's SIMD build of burn-ndarray gave 3.05e-5 at x = 13.93
+    /// (exactly 8.92e-7).
+    #[test]
+    fn sigmoid_near_saturation_is_accurate_in_f32() {
+        let xs = [5.0f32, 11.86, 13.93, 17.0];
+        let many: Vec<f32> = (0..64).map(|i| xs[i % 4]).collect();
+        let phi = to_vec(stable_sigmoid(Tensor::<TestBackend, 1>::from_floats(
+            many.as_slice(),
+            &Default::default(),
+        )));
+        for (x, p) in many.iter().zip(&phi) {
+            let e = (-f64::from(*x)).exp();
+            let exact = e / (1.0 + e);
+            let err = (1.0 - f64::from(*p) - exact).abs();
+            assert!(err < 1.5e-7 + 1e-6 * exact, "x {x}: 1 - phi {} against {exact}", 1.0 - p);
+        }
     }
 
     fn tensor2(v: Vec<f32>, k: usize, m: usize) -> Tensor<TestBackend, 2> {

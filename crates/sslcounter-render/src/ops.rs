@@ -8,11 +8,16 @@
 //!
 //! What runs where:
 //!
-//! | backend | [`RenderOps::trilinear_lookup`] |
-//! | --- | --- |
-//! | burn-ndarray (f32), burn-flex | the fused CPU kernel of `sslcounter-kernels`, forward and backward |
-//! | `Autodiff<B>` | B's fused kernel as one autodiff node with a hand-written backward, if B has one; else the reference under burn's autodiff |
-//! | burn-ndarray (f64), burn-wgpu | the reference ([`crate::trilinear::trilinear_gather`]) |
+//! | backend | [`RenderOps::trilinear_lookup`] | [`RenderOps::neus_composite`] |
+//! | --- | --- | --- |
+//! | burn-ndarray (f32), burn-flex | the fused CPU kernel of `sslcounter-kernels`, forward and backward | the same |
+//! | `Autodiff<B>` | B's fused kernel as one autodiff node with a hand-written backward, if B has one; else the reference under burn's autodiff | the same |
+//! | burn-ndarray (f64), burn-wgpu | the reference ([`crate::trilinear::trilinear_gather`]) | the reference ([`crate::composite::composite_reference`]) |
+//!
+//! burn's autodiff nodes have one output each, so the compositing node's output packs every
+//! per-ray result into `[K, 6 + M]` (depth, colour, density, opacity, then the weights); the
+//! [`Composited`] it returns holds views (`narrow`) of that tensor, whose backward burn
+//! assembles into the packed gradient the node's backward unpacks.
 //!
 //! The implementations for the concrete backends are behind this crate's features `ndarray`,
 //! `flex` and `wgpu` (a binary that names a backend turns on the matching feature); they are the
@@ -43,8 +48,12 @@ use burn::tensor::{
     backend::{AutodiffBackend, Backend},
     Tensor, TensorData, TensorPrimitive,
 };
-use sslcounter_kernels::{trilinear_backward, trilinear_forward, VolumeShape};
+use sslcounter_kernels::{
+    composite_backward, composite_forward, trilinear_backward, trilinear_forward, CompositeInputs,
+    CompositeOutputGrads, VolumeShape,
+};
 
+use crate::composite::{check_composite_shapes, composite_reference, Composited};
 use crate::error::{RenderError, Result};
 use crate::trilinear::{check_lookup_shapes, trilinear_gather};
 
@@ -65,6 +74,31 @@ pub trait RenderOps: Backend {
             Ok(HostLookup::read(volume, points)?.forward())
         } else {
             trilinear_gather(volume, points)
+        }
+    }
+
+    /// Whether [`RenderOps::neus_composite`] runs the fused kernel (for an `Autodiff<B>`: whether
+    /// B does).
+    const FUSED_COMPOSITE: bool = false;
+
+    /// NeuS compositing (semantics of [`crate::composite::composite_reference`]), differentiable in
+    /// every input.
+    ///
+    /// - `t`: `[K, M]` sample distances along the rays.
+    /// - `sdf`: `[K, M]`; `colours`: `[K, M, 3]`; `densities`: `[K, M]`.
+    /// - `beta`: `[1]` sharpness.
+    fn neus_composite(
+        t: Tensor<Self, 2>,
+        sdf: Tensor<Self, 2>,
+        colours: Tensor<Self, 3>,
+        densities: Tensor<Self, 2>,
+        beta: Tensor<Self, 1>,
+    ) -> Result<Composited<Self>> {
+        if Self::FUSED_COMPOSITE {
+            let host = HostComposite::read(t, sdf, colours, densities, beta)?;
+            Ok(unpack(host.forward(), host.m))
+        } else {
+            composite_reference(t, sdf, colours, densities, beta)
         }
     }
 }
@@ -194,6 +228,163 @@ impl<B: Backend> Backward<B, 2> for TrilinearBackward {
     }
 }
 
+/// Values per ray of the fused compositing's packed output: depth, colour (3), density, opacity,
+/// then the `M` weights.
+const PACKED_HEAD: usize = 6;
+
+/// A compositing call's inputs copied to the host (row-major, the reference's layouts).
+#[derive(Debug)]
+struct HostComposite<B: Backend> {
+    /// `[K, M]`.
+    t: Vec<f32>,
+    /// `[K, M]`.
+    sdf: Vec<f32>,
+    /// `[K, M, 3]`.
+    colour: Vec<f32>,
+    /// `[K, M]`.
+    density: Vec<f32>,
+    beta: f32,
+    /// `K`.
+    k: usize,
+    /// `M`.
+    m: usize,
+    device: B::Device,
+}
+
+impl<B: Backend> HostComposite<B> {
+    /// Checks the shapes and copies the inputs.
+    fn read(
+        t: Tensor<B, 2>,
+        sdf: Tensor<B, 2>,
+        colours: Tensor<B, 3>,
+        densities: Tensor<B, 2>,
+        beta: Tensor<B, 1>,
+    ) -> Result<Self> {
+        check_composite_shapes(&t, &sdf, &colours, &densities, &beta)?;
+        let [k, m] = t.dims();
+        let device = t.device();
+        let beta = host_f32("beta", beta.into_data())?[0];
+        Ok(Self {
+            t: host_f32("t", t.into_data())?,
+            sdf: host_f32("sdf", sdf.into_data())?,
+            colour: host_f32("colours", colours.into_data())?,
+            density: host_f32("densities", densities.into_data())?,
+            beta,
+            k,
+            m,
+            device,
+        })
+    }
+
+    fn inputs(&self) -> CompositeInputs<'_> {
+        CompositeInputs {
+            rays: self.k,
+            samples: self.m,
+            sdf: &self.sdf,
+            t: &self.t,
+            colour: &self.colour,
+            density: &self.density,
+            beta: self.beta,
+        }
+    }
+
+    /// The packed outputs `[K, 6 + M]` (see [`PACKED_HEAD`]).
+    fn forward(&self) -> Tensor<B, 2> {
+        let out = composite_kernel_result(composite_forward(&self.inputs()));
+        let (k, m) = (self.k, self.m);
+        let width = PACKED_HEAD + m;
+        let mut packed = vec![0.0f32; k * width];
+        for (r, row) in packed.chunks_exact_mut(width).enumerate() {
+            row[0] = out.depth[r];
+            row[1..4].copy_from_slice(&out.colour[3 * r..3 * r + 3]);
+            row[4] = out.density[r];
+            row[5] = out.opacity[r];
+            row[PACKED_HEAD..].copy_from_slice(&out.weights[m * r..m * (r + 1)]);
+        }
+        Tensor::from_data(TensorData::new(packed, [k, width]), &self.device)
+    }
+
+    /// The input gradients from the packed output's gradient `[K, 6 + M]` (host, row-major):
+    /// `(d t, d sdf, d colours, d densities, d beta)`.
+    #[allow(clippy::type_complexity)]
+    fn backward(
+        &self,
+        grad: &[f32],
+    ) -> (Tensor<B, 2>, Tensor<B, 2>, Tensor<B, 3>, Tensor<B, 2>, Tensor<B, 1>) {
+        let (k, m) = (self.k, self.m);
+        let width = PACKED_HEAD + m;
+        let (mut depth, mut colour, mut density, mut opacity) =
+            (vec![0.0; k], vec![0.0; 3 * k], vec![0.0; k], vec![0.0; k]);
+        let mut weights = vec![0.0; k * m];
+        for (r, row) in grad.chunks_exact(width).enumerate() {
+            depth[r] = row[0];
+            colour[3 * r..3 * r + 3].copy_from_slice(&row[1..4]);
+            density[r] = row[4];
+            opacity[r] = row[5];
+            weights[m * r..m * (r + 1)].copy_from_slice(&row[PACKED_HEAD..]);
+        }
+        let upstream = CompositeOutputGrads {
+            depth: Some(&depth),
+            colour: Some(&colour),
+            density: Some(&density),
+            opacity: Some(&opacity),
+            weights: Some(&weights),
+        };
+        let g = composite_kernel_result(composite_backward(&self.inputs(), &upstream));
+        let d = &self.device;
+        (
+            Tensor::from_data(TensorData::new(g.t, [k, m]), d),
+            Tensor::from_data(TensorData::new(g.sdf, [k, m]), d),
+            Tensor::from_data(TensorData::new(g.colour, [k, m, 3]), d),
+            Tensor::from_data(TensorData::new(g.density, [k, m]), d),
+            Tensor::from_data(TensorData::new(vec![g.beta], [1]), d),
+        )
+    }
+}
+
+/// The [`Composited`] views of a packed output `[K, 6 + M]`.
+fn unpack<B: Backend>(packed: Tensor<B, 2>, m: usize) -> Composited<B> {
+    let column = |i: usize| packed.clone().narrow(1, i, 1).squeeze_dim::<1>(1);
+    Composited {
+        depth: column(0),
+        colour: packed.clone().narrow(1, 1, 3),
+        density: column(4),
+        opacity: column(5),
+        weights: packed.clone().narrow(1, PACKED_HEAD, m),
+    }
+}
+
+/// A compositing kernel's result on inputs this module has checked (see [`kernel_result`]).
+#[allow(clippy::expect_used)]
+fn composite_kernel_result<T>(result: sslcounter_kernels::Result<T>) -> T {
+    result.expect("sslcounter-render: the fused compositing kernel rejected inputs whose shapes were checked")
+}
+
+/// The autodiff node of the fused compositing: parents `[t, sdf, colours, densities, beta]`, one
+/// packed output (burn's nodes have one output each), state the host inputs.
+#[derive(Debug)]
+struct CompositeBackward;
+
+impl<B: Backend> Backward<B, 5> for CompositeBackward {
+    type State = Arc<HostComposite<B>>;
+
+    fn backward(self, ops: Ops<Self::State, 5>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let grad = Tensor::<B, 2>::from_primitive(TensorPrimitive::Float(grads.consume::<B>(&ops.node)));
+        let grad = host_gradient(grad.into_data());
+        let (dt, dsdf, dcolour, ddensity, dbeta) = ops.state.backward(&grad);
+        let [t, sdf, colour, density, beta] = ops.parents;
+        for (node, g) in [(t, dt.into_primitive().tensor()), (sdf, dsdf.into_primitive().tensor())]
+            .into_iter()
+            .chain([(colour, dcolour.into_primitive().tensor())])
+            .chain([(density, ddensity.into_primitive().tensor()), (beta, dbeta.into_primitive().tensor())])
+        {
+            if let Some(node) = node {
+                grads.register::<B>(node.id, g);
+            }
+        }
+    }
+}
+
 impl<B: RenderOps, C: CheckpointStrategy> RenderOps for Autodiff<B, C> {
     const FUSED_TRILINEAR: bool = B::FUSED_TRILINEAR;
 
@@ -219,11 +410,47 @@ impl<B: RenderOps, C: CheckpointStrategy> RenderOps for Autodiff<B, C> {
         };
         Ok(Tensor::from_primitive(TensorPrimitive::Float(out)))
     }
+
+    const FUSED_COMPOSITE: bool = B::FUSED_COMPOSITE;
+
+    fn neus_composite(
+        t: Tensor<Self, 2>,
+        sdf: Tensor<Self, 2>,
+        colours: Tensor<Self, 3>,
+        densities: Tensor<Self, 2>,
+        beta: Tensor<Self, 1>,
+    ) -> Result<Composited<Self>> {
+        if !B::FUSED_COMPOSITE {
+            return composite_reference(t, sdf, colours, densities, beta);
+        }
+        let t = t.into_primitive().tensor();
+        let sdf = sdf.into_primitive().tensor();
+        let colours = colours.into_primitive().tensor();
+        let densities = densities.into_primitive().tensor();
+        let beta = beta.into_primitive().tensor();
+        // `HostComposite::read` checks the shapes before anything is copied.
+        let host = HostComposite::<B>::read(
+            Tensor::from_primitive(TensorPrimitive::Float(t.primitive.clone())),
+            Tensor::from_primitive(TensorPrimitive::Float(sdf.primitive.clone())),
+            Tensor::from_primitive(TensorPrimitive::Float(colours.primitive.clone())),
+            Tensor::from_primitive(TensorPrimitive::Float(densities.primitive.clone())),
+            Tensor::from_primitive(TensorPrimitive::Float(beta.primitive.clone())),
+        )?;
+        let m = host.m;
+        let out = host.forward().into_primitive().tensor();
+        let nodes = [t.node, sdf.node, colours.node, densities.node, beta.node];
+        let out = match CompositeBackward.prepare::<C>(nodes).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish(Arc::new(host), out),
+            OpsKind::UnTracked(prep) => prep.finish(out),
+        };
+        Ok(unpack(Tensor::from_primitive(TensorPrimitive::Float(out)), m))
+    }
 }
 
 #[cfg(any(feature = "ndarray", test))]
 impl RenderOps for burn::backend::NdArray<f32> {
     const FUSED_TRILINEAR: bool = true;
+    const FUSED_COMPOSITE: bool = true;
 }
 
 /// The reference: the f64 finite-difference tests check it, and the kernels are f32.
@@ -233,6 +460,7 @@ impl RenderOps for burn::backend::NdArray<f64> {}
 #[cfg(feature = "flex")]
 impl RenderOps for burn::backend::Flex {
     const FUSED_TRILINEAR: bool = true;
+    const FUSED_COMPOSITE: bool = true;
 }
 
 /// The reference (no GPU kernel yet).
@@ -325,6 +553,145 @@ mod tests {
         assert!(matches!(
             Cpu::trilinear_lookup(volume, wrong),
             Err(RenderError::Shape { what: "points", .. })
+        ));
+    }
+
+    /// Random compositing inputs: sorted `t`, an SDF that crosses zero along each ray, colours,
+    /// densities, and `beta`.
+    fn composite_inputs(k: usize, m: usize, beta: f32, seed: u64) -> [Tensor<Cpu, 2>; 4] {
+        let device = Default::default();
+        Cpu::seed(&device, seed);
+        let steps = Tensor::<Cpu, 2>::random([k, m], Distribution::Uniform(0.01, 0.2), &device);
+        let t = steps.cumsum(1) + 0.5; // [K, M], increasing
+        let offset = Tensor::<Cpu, 2>::random([k, 1], Distribution::Uniform(0.8, 2.5), &device);
+        let noise = Tensor::<Cpu, 2>::random([k, m], Distribution::Normal(0.0, 0.05), &device);
+        let sdf = offset.expand([k, m]) - t.clone() + noise; // positive in front, negative behind
+        let density = Tensor::<Cpu, 2>::random([k, m], Distribution::Uniform(0.0, 1.0), &device);
+        let b = Tensor::<Cpu, 2>::full([1, 1], beta, &device);
+        [t, sdf, density, b]
+    }
+
+    /// Fused compositing against the reference, both in f32, on random inputs (the kernel's own
+    /// tests compare it with an f64 transcription and finite differences; this one checks the
+    /// burn operation around it: packing, views, the node's parents and gradients).
+    #[test]
+    fn fused_composite_forward_and_backward_equal_the_reference() {
+        for seed in [5, 6] {
+            for (k, m, beta) in [(70, 16, 20.0), (130, 9, 3.0), (5, 1, 10.0), (3, 2, 400.0)] {
+                let [t, sdf, density, b] = composite_inputs(k, m, beta, seed);
+                let device = Default::default();
+                let colour = Tensor::<Cpu, 3>::random([k, m, 3], Distribution::Uniform(0.0, 1.0), &device);
+                let beta = b.reshape([1]);
+                let fused = Cpu::neus_composite(
+                    t.clone(),
+                    sdf.clone(),
+                    colour.clone(),
+                    density.clone(),
+                    beta.clone(),
+                )
+                .unwrap();
+                let reference = composite_reference(
+                    t.clone(),
+                    sdf.clone(),
+                    colour.clone(),
+                    density.clone(),
+                    beta.clone(),
+                )
+                .unwrap();
+                let case = format!("seed {seed}, K {k}, M {m}");
+                assert!(rel_diff(fused.depth, reference.depth) < 1e-5, "depth, {case}");
+                assert!(rel_diff(fused.colour, reference.colour) < 1e-5, "colour, {case}");
+                assert!(rel_diff(fused.density, reference.density) < 1e-5, "density, {case}");
+                assert!(rel_diff(fused.opacity, reference.opacity) < 1e-5, "opacity, {case}");
+                assert!(rel_diff(fused.weights, reference.weights) < 1e-5, "weights, {case}");
+
+                // Gradients of a loss that reads every output with its own random weights.
+                let probes: Vec<Tensor<Ad, 2>> = [[k, 1], [k, 3], [k, 1], [k, 1], [k, m]]
+                    .into_iter()
+                    .map(|shape| {
+                        Tensor::from_inner(Tensor::random(shape, Distribution::Normal(0.0, 1.0), &device))
+                    })
+                    .collect();
+                let grads = |fused: bool| {
+                    let tt = Tensor::<Ad, 2>::from_inner(t.clone()).require_grad();
+                    let s = Tensor::<Ad, 2>::from_inner(sdf.clone()).require_grad();
+                    let c = Tensor::<Ad, 3>::from_inner(colour.clone()).require_grad();
+                    let d = Tensor::<Ad, 2>::from_inner(density.clone()).require_grad();
+                    let bb = Tensor::<Ad, 1>::from_inner(beta.clone()).require_grad();
+                    let out = if fused {
+                        Ad::neus_composite(tt.clone(), s.clone(), c.clone(), d.clone(), bb.clone())
+                    } else {
+                        composite_reference(tt.clone(), s.clone(), c.clone(), d.clone(), bb.clone())
+                    }
+                    .unwrap();
+                    let loss = (out.depth.unsqueeze_dim::<2>(1) * probes[0].clone()).sum()
+                        + (out.colour * probes[1].clone()).sum()
+                        + (out.density.unsqueeze_dim::<2>(1) * probes[2].clone()).sum()
+                        + (out.opacity.unsqueeze_dim::<2>(1) * probes[3].clone()).sum()
+                        + (out.weights * probes[4].clone()).sum();
+                    let g = loss.backward();
+                    // The reference leaves the SDF and beta untouched at M = 1 (no gradient at all).
+                    (
+                        tt.grad(&g).unwrap(),
+                        s.grad(&g).unwrap_or_else(|| sdf.zeros_like()),
+                        c.grad(&g).unwrap(),
+                        d.grad(&g).unwrap(),
+                        bb.grad(&g).unwrap_or_else(|| beta.zeros_like()),
+                    )
+                };
+                let (ft, fs, fc, fd, fb) = grads(true);
+                let (rt, rs, rc, rd, rb) = grads(false);
+                // The reference's gradients are good to a few 1e-5 only on burn-ndarray's SIMD
+                // build (the workspace's): burn's division backward multiplies by `recip`, the
+                // CPU's approximate reciprocal there (see `neus::stable_sigmoid`); measured 4.7e-5
+                // of the largest SDF gradient at seed 5. The kernel's own tests hold it to an f64
+                // transcription and finite differences.
+                let tol = 2e-4;
+                assert!(rel_diff(ft, rt) < tol, "t gradient, {case}");
+                assert!(rel_diff(fs, rs) < tol, "sdf gradient, {case}");
+                assert!(rel_diff(fc, rc) < tol, "colour gradient, {case}");
+                assert!(rel_diff(fd, rd) < tol, "density gradient, {case}");
+                // beta's gradient is a sum over all rays: relative to its own size.
+                let (fb, rb): (Vec<f32>, Vec<f32>) =
+                    (fb.into_data().to_vec().unwrap(), rb.into_data().to_vec().unwrap());
+                assert!(
+                    (fb[0] - rb[0]).abs() <= tol * rb[0].abs().max(1.0),
+                    "beta gradient {fb:?} vs {rb:?}, {case}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn fused_composite_tracks_only_what_requires_grad_and_is_deterministic() {
+        let (k, m) = (40, 12);
+        let [t, sdf, density, b] = composite_inputs(k, m, 30.0, 9);
+        let colour = Tensor::<Cpu, 3>::ones([k, m, 3], &Default::default());
+        let beta = b.reshape([1]);
+        // Only the SDF tracked (the training case: t detached, beta a parameter elsewhere).
+        let s = Tensor::<Ad, 2>::from_inner(sdf.clone()).require_grad();
+        let tt = Tensor::<Ad, 2>::from_inner(t.clone());
+        let out = Ad::neus_composite(
+            tt.clone(),
+            s.clone(),
+            Tensor::from_inner(colour.clone()),
+            Tensor::from_inner(density.clone()),
+            Tensor::from_inner(beta.clone()),
+        )
+        .unwrap();
+        let g = out.depth.sum().backward();
+        assert!(s.grad(&g).is_some() && tt.grad(&g).is_none());
+        let run = || {
+            let out =
+                Cpu::neus_composite(t.clone(), sdf.clone(), colour.clone(), density.clone(), beta.clone())
+                    .unwrap();
+            out.weights.into_data().to_vec::<f32>().unwrap()
+        };
+        assert_eq!(run(), run());
+        let wrong = Tensor::<Cpu, 2>::zeros([k, m + 1], &Default::default());
+        assert!(matches!(
+            Cpu::neus_composite(t, wrong, colour, density, beta),
+            Err(RenderError::Shape { what: "sdf", .. })
         ));
     }
 }

@@ -165,7 +165,12 @@ pub fn depth_term<B: Backend>(
         let y = prior.clone().slice([rays.clone()]);
         let m = prior_mask.clone().slice([rays]);
         match kind {
-            DepthLoss::SsiDisparity => ssi_mse(d.clamp_min(1e-3).recip(), y, m),
+            DepthLoss::SsiDisparity => {
+                // A division, not `recip`: burn-ndarray's SIMD `recip` is the CPU's approximate
+                // reciprocal (relative error up to about 3e-5; see `stable_sigmoid`).
+                let d = d.clamp_min(1e-3);
+                ssi_mse(d.ones_like() / d, y, m)
+            }
             DepthLoss::SsiDepth => ssi_mse(d, y, m),
             DepthLoss::MetricMse => masked_mse(d, y, m),
         }

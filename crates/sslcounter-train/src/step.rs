@@ -118,9 +118,17 @@ pub fn frame_losses<B: RenderOps>(
     let [k, m, _] = rays.samples.points.dims();
     let points = normalise_points_in_box(rays.samples.points.clone().reshape([k * m, 3]), &frame.scene_box)
         .map_err(TrainError::render)?;
-    let dirs = rays.samples.expanded_directions().reshape([k * m, 3]);
-    let fields = model.query_fields(out.volume.clone(), points.clone(), dirs).map_err(TrainError::model)?;
-    let density = fields.density.reshape([k, m]);
+    // A step without the SSL terms composites nothing: it needs the density field alone, and
+    // skips the SDF and colour heads (two of the three heads' forward, and the direction encoding).
+    let (density, rendered) = if kind.ssl {
+        let dirs = rays.samples.expanded_directions().reshape([k * m, 3]);
+        let fields =
+            model.query_fields(out.volume.clone(), points.clone(), dirs).map_err(TrainError::model)?;
+        (fields.density.reshape([k, m]), Some((fields.sdf.reshape([k, m]), fields.rgb.reshape([k, m, 3]))))
+    } else {
+        let density = model.query_density(out.volume.clone(), points.clone()).map_err(TrainError::model)?;
+        (density.reshape([k, m]), None)
+    };
     // Samples inside the box: the rays that leave through the floor are sampled past it
     // (sslcounter_render::rays::FLOOR_MARGIN), where the ground-truth volume has no value of its
     // own (the lookup would repeat the floor layer).
@@ -135,15 +143,9 @@ pub fn frame_losses<B: RenderOps>(
         }
     }
     terms.extend(count_term);
-    if kind.ssl {
-        let comp = composite(
-            &rays.samples,
-            fields.sdf.reshape([k, m]),
-            fields.rgb.reshape([k, m, 3]),
-            density.clone(),
-            system.sharpness.beta(),
-        )
-        .map_err(TrainError::render)?;
+    if let Some((sdf, rgb)) = rendered {
+        let comp = composite(&rays.samples, sdf, rgb, density.clone(), system.sharpness.beta())
+            .map_err(TrainError::render)?;
         if w.on(LossTerm::SslColour) {
             let mask = rays.valid.clone().unsqueeze_dim::<2>(1).expand([k, 3]);
             let term = masked_mse(comp.colour.clone(), rays.rgb.clone(), mask);
