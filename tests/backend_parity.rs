@@ -23,7 +23,13 @@
 //!
 //! With colour and density composited at interval midpoints (and rays sampled past the floor),
 //! the compositing SDF gradient on that AMD EPYC differs by 1.07e-3, for flex and wgpu alike (so
-//! again ndarray's side); the gradient tolerance is 2e-3 since. The tolerances leave room for
+//! again ndarray's side); the gradient tolerance is 2e-3 since. The ndarray side's cause was found
+//! later: burn-ndarray's SIMD `recip` is the approximate reciprocal instruction (relative error
+//! about 3e-5), which the reference sigmoid then used and burn's division backward still uses
+//! (docs/experiments.md section 12). Those numbers predate two changes: the sigmoid divides now,
+//! and ndarray and flex composite with the same fused kernel, so `composite.*` compares the kernel
+//! with itself there (and with the reference on wgpu), while `composite_reference.*` compares the
+//! tensor reference across all three. The tolerances leave room for
 //! other CPUs and GPUs, though the AVX2 numbers are within a factor of two of them.
 //!
 //! The wgpu part needs a Vulkan (or Metal / DirectX) adapter. CI installs Mesa's software

@@ -14,7 +14,9 @@
 //! - `trilinear`: both trilinear lookups of a fixed volume at fixed points; output, volume and
 //!   point gradients;
 //! - `composite`: NeuS compositing of fixed SDF, colour and density samples; depth, colour,
-//!   density, opacity, and the gradients with respect to every input and `beta`;
+//!   density, opacity, and the gradients with respect to every input and `beta`; once through
+//!   the backend's `composite` (the fused kernel on ndarray and flex) and once through
+//!   `composite_reference` (`composite_reference.*`);
 //! - `step`: one training step on the frame (supervised and SSL terms, backward, gradient
 //!   clipping, AdamW); every loss term before the step and after it.
 //!
@@ -31,6 +33,7 @@ use sslcounter_data::{generate, Dataset, Frame, Labels, Preset, Size, Split, Syn
 use sslcounter_geometry::VoxelGrid;
 use sslcounter_model::encoder::pyramid_sizes;
 use sslcounter_model::LiftingPlan;
+use sslcounter_render::composite::composite_reference;
 use sslcounter_render::{composite, trilinear, RaySamples, RenderAutodiff, RenderOps, TrilinearMethod};
 
 use sslcounter_train::batch::frame_inputs;
@@ -260,33 +263,50 @@ fn composite_pass<B: RenderAutodiff>(device: &B::Device) -> Result<Vec<PassOutpu
         deltas,
         directions: tensor::<B, 2>(pattern(k * 3, 33), [k, 3], device),
     };
-    let sdf = tensor::<B, 2>(sdf_values, [k, m], device).require_grad();
-    let colours =
-        tensor::<B, 3>(pattern(k * m * 3, 34).iter().map(|p| 0.5 + 0.5 * p).collect(), [k, m, 3], device)
+    let mut out = Vec::new();
+    // The backend's compositing (the fused kernel on ndarray and flex) and the tensor reference,
+    // so that the reference is compared across backends too.
+    for (pass, reference) in [("composite", false), ("composite_reference", true)] {
+        let sdf = tensor::<B, 2>(sdf_values.clone(), [k, m], device).require_grad();
+        let colours =
+            tensor::<B, 3>(pattern(k * m * 3, 34).iter().map(|p| 0.5 + 0.5 * p).collect(), [k, m, 3], device)
+                .require_grad();
+        let densities = tensor::<B, 2>(pattern(k * m, 35).iter().map(|p| p.abs()).collect(), [k, m], device)
             .require_grad();
-    let densities =
-        tensor::<B, 2>(pattern(k * m, 35).iter().map(|p| p.abs()).collect(), [k, m], device).require_grad();
-    let beta = tensor::<B, 1>(vec![20.0], [1], device).require_grad();
-    let c = composite(&samples, sdf.clone(), colours.clone(), densities.clone(), beta.clone())
+        let beta = tensor::<B, 1>(vec![20.0], [1], device).require_grad();
+        let c = if reference {
+            composite_reference(
+                samples.t.clone(),
+                sdf.clone(),
+                colours.clone(),
+                densities.clone(),
+                beta.clone(),
+            )
+        } else {
+            composite(&samples, sdf.clone(), colours.clone(), densities.clone(), beta.clone())
+        }
         .map_err(TrainError::render)?;
-    let loss = weighted_sum(c.depth.clone(), 36)
-        + weighted_sum(c.colour.clone(), 37)
-        + weighted_sum(c.density.clone(), 38)
-        + weighted_sum(c.opacity.clone(), 39);
-    let grads = loss.backward();
-    let grad = |name: &str, t: Option<Tensor<B::InnerBackend, 2>>| {
-        t.ok_or_else(|| missing_grad(name)).and_then(|g| host(name, g))
-    };
-    Ok(vec![
-        host("composite.depth", c.depth)?,
-        host("composite.colour", c.colour)?,
-        host("composite.density", c.density)?,
-        host("composite.opacity", c.opacity)?,
-        grad("composite.grad_sdf", sdf.grad(&grads))?,
-        host("composite.grad_colours", colours.grad(&grads).ok_or_else(|| missing_grad("colours"))?)?,
-        grad("composite.grad_densities", densities.grad(&grads))?,
-        host("composite.grad_beta", beta.grad(&grads).ok_or_else(|| missing_grad("beta"))?)?,
-    ])
+        let loss = weighted_sum(c.depth.clone(), 36)
+            + weighted_sum(c.colour.clone(), 37)
+            + weighted_sum(c.density.clone(), 38)
+            + weighted_sum(c.opacity.clone(), 39);
+        let grads = loss.backward();
+        let name = |q: &str| format!("{pass}.{q}");
+        let grad = |q: &str, t: Option<Tensor<B::InnerBackend, 2>>| {
+            t.ok_or_else(|| missing_grad(&name(q))).and_then(|g| host(&name(q), g))
+        };
+        out.extend([
+            host(&name("depth"), c.depth)?,
+            host(&name("colour"), c.colour)?,
+            host(&name("density"), c.density)?,
+            host(&name("opacity"), c.opacity)?,
+            grad("grad_sdf", sdf.grad(&grads))?,
+            host(&name("grad_colours"), colours.grad(&grads).ok_or_else(|| missing_grad("colours"))?)?,
+            grad("grad_densities", densities.grad(&grads))?,
+            host(&name("grad_beta"), beta.grad(&grads).ok_or_else(|| missing_grad("beta"))?)?,
+        ]);
+    }
+    Ok(out)
 }
 
 fn step_pass<B: RenderAutodiff>(

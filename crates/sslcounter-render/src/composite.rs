@@ -19,7 +19,7 @@
 
 use burn::tensor::{backend::Backend, Tensor};
 
-use crate::error::{check_shape, Result};
+use crate::error::{check_shape, RenderError, Result};
 use crate::neus::{neus_alpha, weights_from_alpha};
 use crate::ops::RenderOps;
 use crate::sampling::RaySamples;
@@ -123,6 +123,9 @@ pub(crate) fn check_composite_shapes<B: Backend>(
     beta: &Tensor<B, 1>,
 ) -> Result<()> {
     let [k, m] = t.dims();
+    if m == 0 {
+        return Err(RenderError::Invalid { name: "samples per ray", detail: "0".to_string() });
+    }
     check_shape("sdf", &sdf.dims(), &[Some(k), Some(m)])?;
     check_shape("colours", &colours.dims(), &[Some(k), Some(m), Some(3)])?;
     check_shape("densities", &densities.dims(), &[Some(k), Some(m)])?;

@@ -202,8 +202,7 @@ fn kernel_result<T>(result: sslcounter_kernels::Result<T>) -> T {
 /// The upstream gradient on the host: burn hands the node a float tensor of its output's shape.
 #[allow(clippy::expect_used)]
 fn host_gradient(data: TensorData) -> Vec<f32> {
-    host_f32("grad", data)
-        .expect("sslcounter-render: the fused trilinear lookup's gradient is a float tensor")
+    host_f32("grad", data).expect("sslcounter-render: a fused operation's gradient is a float tensor")
 }
 
 /// The autodiff node of the fused lookup: parents `[volume, points]`, state the host inputs.
@@ -690,8 +689,15 @@ mod tests {
         assert_eq!(run(), run());
         let wrong = Tensor::<Cpu, 2>::zeros([k, m + 1], &Default::default());
         assert!(matches!(
-            Cpu::neus_composite(t, wrong, colour, density, beta),
+            Cpu::neus_composite(t, wrong, colour, density, beta.clone()),
             Err(RenderError::Shape { what: "sdf", .. })
+        ));
+        // No samples: an error, not a panic in the packed output's views.
+        let d = Default::default();
+        let empty = Tensor::<Cpu, 2>::zeros([k, 0], &d);
+        assert!(matches!(
+            Cpu::neus_composite(empty.clone(), empty.clone(), Tensor::zeros([k, 0, 3], &d), empty, beta),
+            Err(RenderError::Invalid { name: "samples per ray", .. })
         ));
     }
 }
