@@ -4,7 +4,7 @@
 //! RUN/
 //!   run.json            what this directory holds (kind, config hash), written once
 //!   config.json         the full training config, written once
-//!   LOCK                present while a command writes here (holds its process id)
+//!   LOCK                locked (an OS file lock) while a command writes here; holds its process id
 //!   metrics.jsonl       one JSON object per line, appended (a torn last line is ignored)
 //!   checkpoints/
 //!     step-000200/      written as .tmp-step-000200 and renamed when complete
@@ -15,7 +15,7 @@
 //! Every file is written to a temporary name and renamed, so a crash never leaves a half-written
 //! file under its real name.
 
-use std::fs::{self, File, OpenOptions};
+use std::fs::{self, File, OpenOptions, TryLockError};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -36,11 +36,13 @@ pub struct RunManifest {
 /// The current run-directory layout version.
 pub const RUN_FORMAT_VERSION: u32 = 1;
 
-/// An open, locked run directory. The lock is released on drop.
+/// An open, locked run directory. The lock is released on drop, and by the operating system
+/// when the process ends however it ends, so a crash never leaves a stale lock behind.
 #[derive(Debug)]
 pub struct RunDir {
     root: PathBuf,
-    lock: PathBuf,
+    /// `root/LOCK`, held with an exclusive OS lock for the life of this value.
+    lock: File,
 }
 
 impl RunDir {
@@ -150,37 +152,43 @@ impl RunDir {
 
 impl Drop for RunDir {
     fn drop(&mut self) {
-        // Best effort: a lock left behind by a crash is detected as stale by its process id.
-        let _ = fs::remove_file(&self.lock);
+        // Empty the holder's id; closing the file (right after) releases the OS lock. The file
+        // itself stays: removing it would let a process that opened the old file and one that
+        // creates a new one both hold "the" lock.
+        let _ = self.lock.set_len(0);
+        let _ = self.lock.unlock();
     }
 }
 
-/// Takes `root/LOCK`, replacing it only when the process that wrote it is gone.
-fn take_lock(root: &Path) -> Result<PathBuf, TrainError> {
-    let lock = root.join("LOCK");
-    for _ in 0..2 {
-        match OpenOptions::new().write(true).create_new(true).open(&lock) {
-            Ok(mut f) => {
-                write!(f, "{}", std::process::id()).map_err(|e| TrainError::io(&lock, e))?;
-                return Ok(lock);
-            }
-            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
-                let holder = fs::read_to_string(&lock).unwrap_or_default();
-                let pid: Option<u32> = holder.trim().parse().ok();
-                let alive =
-                    pid.is_some_and(|p| p == std::process::id() || Path::new(&format!("/proc/{p}")).exists());
-                if alive {
-                    return Err(TrainError::Locked {
-                        path: root.to_path_buf(),
-                        holder: holder.trim().to_string(),
-                    });
-                }
-                fs::remove_file(&lock).map_err(|e| TrainError::io(&lock, e))?;
-            }
-            Err(e) => return Err(TrainError::io(&lock, e)),
+/// Takes `root/LOCK` with an exclusive, non-blocking OS file lock (`flock` on Unix, `LockFileEx`
+/// on Windows) and writes this process's id into it for the message another command shows. The
+/// file is never removed, so every command locks the same file; a holder that died has released
+/// its lock with its last file handle.
+fn take_lock(root: &Path) -> Result<File, TrainError> {
+    let path = root.join("LOCK");
+    let mut file = OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .map_err(|e| TrainError::io(&path, e))?;
+    match file.try_lock() {
+        Ok(()) => {}
+        Err(TryLockError::WouldBlock) => {
+            let holder = fs::read_to_string(&path).unwrap_or_default();
+            let holder = holder.trim();
+            return Err(TrainError::Locked {
+                path: root.to_path_buf(),
+                holder: if holder.is_empty() { "unknown".into() } else { holder.to_string() },
+            });
         }
+        Err(TryLockError::Error(e)) => return Err(TrainError::io(&path, e)),
     }
-    Err(TrainError::Locked { path: root.to_path_buf(), holder: "unknown".into() })
+    file.set_len(0).map_err(|e| TrainError::io(&path, e))?;
+    write!(file, "{}", std::process::id()).map_err(|e| TrainError::io(&path, e))?;
+    file.flush().map_err(|e| TrainError::io(&path, e))?;
+    Ok(file)
 }
 
 /// Writes `bytes` to `path` through a temporary file in the same folder, then renames it.
@@ -252,19 +260,30 @@ mod tests {
         assert!(err.contains("not empty"), "{err}");
     }
 
+    /// Whether some open file handle holds `root/LOCK`'s OS lock.
+    fn is_locked(root: &Path) -> bool {
+        let file = File::open(root.join("LOCK")).unwrap();
+        matches!(file.try_lock(), Err(TryLockError::WouldBlock))
+    }
+
     #[test]
-    fn lock_refuses_a_live_holder_and_replaces_a_stale_one() {
+    fn lock_refuses_a_second_opener_and_is_released_on_drop() {
         let dir = tempfile::tempdir().unwrap();
         let root = dir.path().join("run");
         let first = RunDir::open(&root, "h").unwrap();
-        // A live process holds the lock: pid 1 always exists.
-        drop(first);
-        fs::write(root.join("LOCK"), "1").unwrap();
+        assert!(is_locked(&root));
+        assert_eq!(fs::read_to_string(root.join("LOCK")).unwrap(), std::process::id().to_string());
+        // The lock belongs to the open file, so a second opener is refused even in this process.
         let err = RunDir::open(&root, "h").unwrap_err().to_string();
-        assert!(err.contains("locked"), "{err}");
-        // A stale lock from a dead process is taken over.
+        assert!(err.contains(&format!("locked by process {}", std::process::id())), "{err}");
+        drop(first);
+        assert!(!is_locked(&root), "dropping the run directory releases its lock");
+        assert_eq!(fs::read_to_string(root.join("LOCK")).unwrap(), "");
+        // A LOCK file left by a process that died (its id inside, no OS lock) is simply taken.
         fs::write(root.join("LOCK"), "4294967").unwrap();
-        assert!(RunDir::open(&root, "h").is_ok());
+        let again = RunDir::open(&root, "h").unwrap();
+        assert!(is_locked(&root));
+        drop(again);
     }
 
     #[test]

@@ -12,7 +12,7 @@ use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
 use burn::backend::NdArray;
-use common::{command, path, stderr, tiny_dataset};
+use common::{command, path, run_is_locked, stderr, tiny_dataset};
 use sslcounter_train::{load_model, read_model_config, TrainConfig};
 
 const STEPS: usize = 30;
@@ -143,7 +143,7 @@ fn killed_training_resumes_from_its_last_checkpoint_and_matches_an_uninterrupted
         let close = (a - b).abs() <= 1e-2 * b.abs().max(1.0);
         assert!(close, "step {}: loss {a} after resumes, {b} uninterrupted", i + 1);
     }
-    assert!(!run.join("LOCK").exists(), "the finished run released its lock");
+    assert!(!run_is_locked(&run), "the finished run released its lock");
     assert!(started.elapsed() < Duration::from_secs(120), "took {:?}", started.elapsed());
 }
 
@@ -185,8 +185,10 @@ fn two_commands_writing_one_run_directory_are_refused_by_the_lock() {
     assert!(first.try_wait().unwrap().is_none(), "the refused commands disturbed the first");
     first.kill().unwrap();
     first.wait().unwrap();
-    // The lock of the killed process is stale: a new command takes it over.
+    // The killed process could not clean up: its id is still in LOCK, but the operating system
+    // released its lock, and a new command takes the file over.
     assert_eq!(std::fs::read_to_string(run.join("LOCK")).unwrap().trim(), pid);
+    assert!(!run_is_locked(&run), "the killed process's lock was released");
     let short = write_config(dir.path(), 3);
     let other = dir.path().join("other");
     std::fs::create_dir_all(&other).unwrap();
@@ -194,5 +196,5 @@ fn two_commands_writing_one_run_directory_are_refused_by_the_lock() {
     let o = command(&["train", "--data", path(&data), "--out", path(&other), "--config", path(&short)])
         .output()
         .unwrap();
-    assert!(o.status.success(), "a stale lock was not taken over: {}", stderr(&o));
+    assert!(o.status.success(), "a left-behind LOCK file was not taken over: {}", stderr(&o));
 }

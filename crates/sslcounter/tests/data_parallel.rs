@@ -16,7 +16,7 @@ use burn::backend::{Autodiff, NdArray};
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::backend::Backend;
 use burn::tensor::Tensor;
-use common::{command, path, stderr, tiny_dataset};
+use common::{command, path, run_is_locked, stderr, tiny_dataset};
 use sslcounter_data::{generate, Dataset, Preset, Size, SynthConfig};
 use sslcounter_train::{
     latest_checkpoint, load_model, read_model_config, train_parallel, ParallelConfig, RunAccess, RunDir,
@@ -279,7 +279,7 @@ fn a_node_that_never_joins_stops_the_other_after_the_timeout() {
     assert!(e.contains("peer 0 of 2: the other peers did not all join within 3 s"), "{e}");
     eprintln!("never joined, after {took:?}: {}", e.lines().last().unwrap_or(""));
     assert!(took < Duration::from_secs(60), "took {took:?}");
-    assert!(!run.join("LOCK").exists(), "the stopped run released its lock");
+    assert!(!run_is_locked(&run), "the stopped run released its lock");
 }
 
 #[test]
@@ -306,7 +306,7 @@ fn a_node_that_dies_stops_the_other_and_the_run_resumes_on_one_process() {
     assert!(e.contains("peer 0 of 2: step "), "{e}");
     eprintln!("killed, stopped after {:?}: {}", killed.elapsed(), e.lines().last().unwrap_or(""));
     assert!(killed.elapsed() < Duration::from_secs(60), "took {:?}", killed.elapsed());
-    assert!(!run.join("LOCK").exists(), "the stopped run released its lock");
+    assert!(!run_is_locked(&run), "the stopped run released its lock");
     let newest = checkpoint_weights(&run).0;
     assert!((2..steps).contains(&newest), "{newest}");
     // Resume on 2 threads of one process for two more steps: the run continues from its last

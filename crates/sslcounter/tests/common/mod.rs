@@ -76,3 +76,9 @@ pub fn snapshot(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
     }
     out
 }
+
+/// Whether a process holds the OS lock of the run directory `run` (its `LOCK` file).
+pub fn run_is_locked(run: &Path) -> bool {
+    let file = std::fs::File::open(run.join("LOCK")).expect("the run directory has a LOCK file");
+    matches!(file.try_lock(), Err(std::fs::TryLockError::WouldBlock))
+}
