@@ -101,8 +101,17 @@ pub fn frame_losses<B: RenderOps>(
         }
         _ => None,
     };
+    // The SSL terms this step computes (none without `kind.ssl`, or when their weights are 0).
+    let ssl_on = |t: LossTerm| kind.ssl && w.on(t);
     let need_rays = (targets.is_some() && w.on(LossTerm::PointDensity))
-        || (kind.ssl && LossTerm::ALL.into_iter().any(|t| t.is_ssl() && w.on(t)));
+        || LossTerm::ALL.into_iter().any(|t| t.is_ssl() && ssl_on(t));
+    // Compositing (and so the SDF and colour fields) serves the colour and depth terms, and the
+    // density term only in its composited form; the per-cell density term integrates the density
+    // field alone.
+    let need_composite = ssl_on(LossTerm::SslColour)
+        || ssl_on(LossTerm::SslDepth)
+        || (ssl_on(LossTerm::SslDensity)
+            && config.density_consistency == DensityConsistency::ScaledComposite);
     if !need_rays {
         terms.extend(count_term);
         return Ok(LossTerms { terms });
@@ -118,9 +127,9 @@ pub fn frame_losses<B: RenderOps>(
     let [k, m, _] = rays.samples.points.dims();
     let points = normalise_points_in_box(rays.samples.points.clone().reshape([k * m, 3]), &frame.scene_box)
         .map_err(TrainError::render)?;
-    // A step without the SSL terms composites nothing: it needs the density field alone, and
-    // skips the SDF and colour heads (two of the three heads' forward, and the direction encoding).
-    let (density, rendered) = if kind.ssl {
+    // A step that composites nothing needs the density field alone, and skips the SDF and colour
+    // heads (two of the three heads' forward, and the direction encoding).
+    let (density, rendered) = if need_composite {
         let dirs = rays.samples.expanded_directions().reshape([k * m, 3]);
         let fields =
             model.query_fields(out.volume.clone(), points.clone(), dirs).map_err(TrainError::model)?;
@@ -143,15 +152,20 @@ pub fn frame_losses<B: RenderOps>(
         }
     }
     terms.extend(count_term);
-    if let Some((sdf, rgb)) = rendered {
-        let comp = composite(&rays.samples, sdf, rgb, density.clone(), system.sharpness.beta())
-            .map_err(TrainError::render)?;
-        if w.on(LossTerm::SslColour) {
+    let comp = match rendered {
+        Some((sdf, rgb)) => Some(
+            composite(&rays.samples, sdf, rgb, density.clone(), system.sharpness.beta())
+                .map_err(TrainError::render)?,
+        ),
+        None => None,
+    };
+    if let Some(comp) = &comp {
+        if ssl_on(LossTerm::SslColour) {
             let mask = rays.valid.clone().unsqueeze_dim::<2>(1).expand([k, 3]);
             let term = masked_mse(comp.colour.clone(), rays.rgb.clone(), mask);
             terms.push((LossTerm::SslColour, term * w.ssl_colour));
         }
-        if w.on(LossTerm::SslDepth) {
+        if ssl_on(LossTerm::SslDepth) {
             let depth_loss = config.depth_loss.ok_or_else(|| {
                 TrainError::config(
                     "depth_loss",
@@ -167,29 +181,31 @@ pub fn frame_losses<B: RenderOps>(
             );
             terms.push((LossTerm::SslDepth, term * w.ssl_depth));
         }
-        if w.on(LossTerm::SslDensity) {
-            // The encoder's density at each ray's cell is the target (detached, see losses.rs).
-            let [v, _, _, _] = out.image_density.dims();
-            let flat = out.image_density.clone().detach().reshape([v * mh * mw]);
-            let target = flat.select(0, rays.density_cell.clone());
-            let term = match config.density_consistency {
-                DensityConsistency::PerCell => {
-                    let rendered = density_per_cell(
-                        density,
-                        rays.samples.t.clone(),
-                        rays.samples.deltas.clone(),
-                        inside,
-                        rays.footprint.clone(),
-                        grid.voxel_volume(),
-                    );
-                    density_consistency(rendered, target, rays.box_only.clone())
-                }
-                DensityConsistency::ScaledComposite => {
-                    scaled_density_consistency(comp.density, target, rays.valid.clone(), config.rays_per_view)
-                }
-            };
-            terms.push((LossTerm::SslDensity, term * w.ssl_density));
-        }
+    }
+    if ssl_on(LossTerm::SslDensity) {
+        // The encoder's density at each ray's cell is the target (detached, see losses.rs).
+        let [v, _, _, _] = out.image_density.dims();
+        let flat = out.image_density.clone().detach().reshape([v * mh * mw]);
+        let target = flat.select(0, rays.density_cell.clone());
+        let term = match (config.density_consistency, comp) {
+            (DensityConsistency::PerCell, _) => {
+                let rendered = density_per_cell(
+                    density,
+                    rays.samples.t.clone(),
+                    rays.samples.deltas.clone(),
+                    inside,
+                    rays.footprint.clone(),
+                    grid.voxel_volume(),
+                );
+                density_consistency(rendered, target, rays.box_only.clone())
+            }
+            (DensityConsistency::ScaledComposite, comp) => {
+                // `need_composite` holds for this form, so the composite exists.
+                let comp = comp.ok_or_else(|| TrainError::config("ssl_density", "no composite"))?;
+                scaled_density_consistency(comp.density, target, rays.valid.clone(), config.rays_per_view)
+            }
+        };
+        terms.push((LossTerm::SslDensity, term * w.ssl_density));
     }
     Ok(LossTerms { terms })
 }
