@@ -6,8 +6,8 @@ use sslcounter_suite::{TestBackend, TrainBackend};
 use sslcounter_train::step::{frame_losses, StepKind};
 use sslcounter_train::trainer::frame_grid;
 use sslcounter_train::{
-    evaluate, init_system, model_config, predict_counts, train, LossTerm, RunDir, System, TrainConfig,
-    TrainOptions,
+    evaluate, init_system, model_config, predict_counts, term_gradient_norms, train, LossTerm, RunDir,
+    System, TrainConfig, TrainOptions,
 };
 
 fn dataset() -> Dataset {
@@ -121,6 +121,116 @@ fn the_scene_count_term_reads_the_evaluated_count() {
     let error = predicted - sample.labels().scene_count as f64;
     assert!(error.abs() > 0.1, "an untrained model misses the count ({predicted})");
     assert!((value - 0.5 * error * error).abs() <= 1e-3 * value.max(1.0), "{value} vs 0.5 x {error}^2");
+}
+
+/// An SSL step computes the SSL terms whose weights are on, and only those: a step with every SSL
+/// weight at 0 is the supervised step, and the density term alone (which needs no compositing,
+/// so the SDF and colour heads do not run) has the value it has beside the other two.
+#[test]
+fn an_ssl_step_computes_the_terms_its_weights_ask_for() {
+    let data = dataset();
+    let config = config(1);
+    let network = model_config(&config, &data).unwrap();
+    let system = init_system::<TrainBackend>(&network, config.seed, &Default::default()).unwrap();
+    let sample = data.split(Split::Train).next().expect("a training frame");
+    let grid = frame_grid(&data, sample.frame()).expect("grid");
+    let step = |config: &TrainConfig, ssl: bool| {
+        let config = config.resolved_for(data.depth_prior).expect("depth loss");
+        let kind = StepKind { supervised: true, ssl, seed: 7 };
+        let terms = frame_losses(
+            &system,
+            &config,
+            sample.frame(),
+            Some(sample.labels()),
+            &grid,
+            kind,
+            &Default::default(),
+        )
+        .expect("losses");
+        terms.terms.into_iter().map(|(t, v)| (t, f64::from(v.into_scalar()))).collect::<Vec<_>>()
+    };
+    let names = |terms: &[(LossTerm, f64)]| terms.iter().map(|(t, _)| *t).collect::<Vec<_>>();
+    let supervised = [LossTerm::ImageDensity, LossTerm::VolumeDensity, LossTerm::PointDensity];
+    let all = step(&config, true);
+    assert_eq!(
+        names(&all),
+        [&supervised[..], &[LossTerm::SslColour, LossTerm::SslDepth, LossTerm::SslDensity]].concat()
+    );
+    let mut off = config.clone();
+    (off.weights.ssl_colour, off.weights.ssl_depth, off.weights.ssl_density) = (0.0, 0.0, 0.0);
+    let none = step(&off, true);
+    assert_eq!(names(&none), supervised);
+    let mut density_only = off.clone();
+    density_only.weights.ssl_density = config.weights.ssl_density;
+    let density = step(&density_only, true);
+    assert_eq!(names(&density), [&supervised[..], &[LossTerm::SslDensity]].concat());
+    // Same rays (same seed), same density field: the values agree with the all-terms step (to the
+    // rounding of ndarray's threaded matrix products, see `assert_close`).
+    let value = |terms: &[(LossTerm, f64)], t: LossTerm| terms.iter().find(|(n, _)| *n == t).expect("term").1;
+    for t in supervised.into_iter().chain([LossTerm::SslDensity]) {
+        assert_close(&[value(&density, t)], &[value(&all, t)]);
+    }
+    for t in supervised {
+        assert_close(&[value(&none, t)], &[value(&step(&config, false), t)]);
+    }
+}
+
+/// Each term's gradient reaches the parts of the system its formula depends on, and no other:
+/// the image density term the encoder alone, the colour term not the density head, the per-cell
+/// density term neither the SDF nor the colour head nor the NeuS sharpness.
+#[test]
+fn term_gradients_reach_the_parts_each_term_depends_on() {
+    let data = dataset();
+    let config = config(1).resolved_for(data.depth_prior).expect("depth loss");
+    let network = model_config(&config, &data).unwrap();
+    let system = init_system::<TrainBackend>(&network, config.seed, &Default::default()).unwrap();
+    let sample = data.split(Split::Train).next().expect("a training frame");
+    let grid = frame_grid(&data, sample.frame()).expect("grid");
+    let kind = StepKind { supervised: true, ssl: true, seed: 7 };
+    let terms = term_gradient_norms(
+        &system,
+        &config,
+        sample.frame(),
+        Some(sample.labels()),
+        &grid,
+        kind,
+        &Default::default(),
+    )
+    .expect("gradients");
+    let norm = |term: LossTerm, group: &str| {
+        let t = terms.iter().find(|t| t.term == term).unwrap_or_else(|| panic!("{term} computed"));
+        t.norms.iter().find(|(g, _)| g == group).unwrap_or_else(|| panic!("group {group}")).1
+    };
+    let groups = [
+        "encoder",
+        "lifting",
+        "volume_net",
+        "fields.trunk",
+        "fields.sdf",
+        "fields.rgb",
+        "fields.density",
+        "sharpness",
+    ];
+    for t in &terms {
+        assert_eq!(t.norms.iter().map(|(g, _)| g.as_str()).collect::<Vec<_>>(), groups, "{}", t.term);
+        assert!(t.value.is_finite() && t.norms.iter().all(|(_, n)| n.is_finite()), "{t:?}");
+    }
+    assert!(norm(LossTerm::ImageDensity, "encoder") > 0.0);
+    for g in &groups[1..] {
+        assert_eq!(norm(LossTerm::ImageDensity, g), 0.0, "image density term on {g}");
+    }
+    for g in ["fields.trunk", "fields.rgb", "fields.sdf", "sharpness", "volume_net"] {
+        assert!(norm(LossTerm::SslColour, g) > 0.0, "colour term on {g}");
+    }
+    assert_eq!(norm(LossTerm::SslColour, "fields.density"), 0.0);
+    for g in ["fields.trunk", "fields.density", "volume_net", "encoder"] {
+        assert!(norm(LossTerm::SslDensity, g) > 0.0, "density term on {g}");
+        assert!(norm(LossTerm::VolumeDensity, g) > 0.0, "volume term on {g}");
+    }
+    for g in ["fields.sdf", "fields.rgb", "sharpness"] {
+        assert_eq!(norm(LossTerm::SslDensity, g), 0.0, "density term on {g}");
+        assert_eq!(norm(LossTerm::VolumeDensity, g), 0.0, "volume term on {g}");
+    }
 }
 
 #[test]

@@ -15,6 +15,7 @@
 //!   trained model, and PNG figures (titled panel strips, loss curves).
 //! - [`parallel`]: data-parallel training over several devices and processes on burn's
 //!   collective operations (one all-reduce of the gradients per step).
+//! - [`gradients`]: each loss term's gradient norm per part of the system (what a term pulls on).
 //! - [`run_dir`]: the run directory (locked, atomically written, JSON-lines metrics log).
 #![deny(missing_docs)]
 
@@ -25,6 +26,7 @@ pub mod eval;
 pub mod figures;
 pub mod finite;
 pub mod fusion;
+pub mod gradients;
 pub mod inspect;
 pub mod losses;
 pub mod metrics;
@@ -40,6 +42,7 @@ pub use config::{DensityConsistency, DepthLoss, LossWeights, TrainConfig};
 pub use error::TrainError;
 pub use eval::{constant_baseline, evaluate, predict_counts, FrameCounts};
 pub use fusion::{evaluate_late_fusion, fuse_density_maps, DEFAULT_PLANE_HEIGHT};
+pub use gradients::{parameter_group, term_gradient_norms, TermGradient};
 pub use inspect::{predicted_birds_eye, render_view, true_birds_eye, BirdsEye, RenderSettings, ViewRender};
 pub use metrics::{CountErrors, Evaluation, LayerMass};
 pub use parallel::{train_parallel, ParallelConfig, RunAccess};

@@ -5,6 +5,7 @@
 
 mod backend;
 mod depth_prior;
+mod gradients;
 mod inspect;
 
 use std::path::{Path, PathBuf};
@@ -53,6 +54,10 @@ enum Command {
     /// colour, depth and density side by side, and a bird's-eye panel of ground truth and
     /// prediction (PNG files).
     Render(inspect::RenderArgs),
+    /// Each loss term's gradient norm per part of the system (encoder, lifting, 3D network, the
+    /// fields' trunk and heads) on a run's last checkpoint or initial weights, averaged over a
+    /// few frames; prints a table and writes RUN/gradients-<split>-step<N>.json.
+    Gradients(gradients::GradientsArgs),
     /// The main job: synthesise a small CityStreet-like set, train SSLCounter with 70 % labels
     /// and SSL on, train the supervised-only baseline, and compare both with the constant
     /// baseline on the test split.
@@ -519,6 +524,10 @@ fn run(cli: Cli) -> Result<()> {
         Command::Render(a) => {
             let backend = a.backend;
             dispatch(backend, inspect::RenderJob { args: a })
+        }
+        Command::Gradients(a) => {
+            let backend = a.backend;
+            dispatch(backend, gradients::GradientsJob { args: a })
         }
         Command::Demo(a) => {
             let backend = a.backend;

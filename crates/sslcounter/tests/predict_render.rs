@@ -62,6 +62,28 @@ fn train_then_predict_and_render() {
     assert!(written[1].contains("birds-eye"));
     image::open(written[1]).unwrap();
 
+    // gradients: one row per loss term, at the checkpoint and at the initial weights, in JSON.
+    for (extra, step) in [(None, 4), (Some("--at-init"), 0)] {
+        let mut args = vec!["gradients", "--data", path(&data), "--run", path(&run), "--frames", "1"];
+        args.extend(extra);
+        let text = check(&sslcounter(&args));
+        let record: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(run.join(format!("gradients-train-step{step}.json"))).unwrap(),
+        )
+        .unwrap();
+        let terms = record["terms"].as_array().unwrap();
+        let names: Vec<&str> = terms.iter().map(|t| t["term"].as_str().unwrap()).collect();
+        assert!(names.contains(&"image_density") && names.contains(&"ssl_colour"), "{names:?}");
+        for t in terms {
+            assert!(text.contains(t["term"].as_str().unwrap()), "{text}");
+            let encoder = t["norms"]["encoder"].as_f64().unwrap();
+            assert!(encoder.is_finite() && encoder >= 0.0, "{t}");
+        }
+        assert!(terms[0]["norms"]["encoder"].as_f64().unwrap() > 0.0, "{}", terms[0]);
+    }
+    let o = sslcounter(&["gradients", "--data", path(&data), "--run", path(&run), "--frames", "0"]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--frames"));
+
     // predict: the first test frame's images with the dataset manifest as the rig file.
     let manifest: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(data.join("manifest.json")).unwrap()).unwrap();
