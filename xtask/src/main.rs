@@ -89,6 +89,11 @@ enum Task {
         /// docs/reproduction.md). Each cell trains as it would alone, on fewer threads.
         #[arg(long, default_value_t = 1)]
         jobs: usize,
+        /// Train only the cells of these of the profile's seeds, comma-separated (for example
+        /// `--seeds 0` for a first look at every table); the report still shows every cell on
+        /// disk. Default: all of the profile's seeds.
+        #[arg(long, value_delimiter = ',')]
+        seeds: Vec<u64>,
     },
     /// Validation scene MAE against steps of one supervised-only run (100 % labels) of a
     /// benchmark's synthetic preset, evaluated every --every steps; writes
@@ -120,7 +125,7 @@ fn main() -> Result<()> {
         Task::Bench { quick, flex, wgpu, report_only, backends } => {
             bench(&BenchPlan { quick, flex, wgpu, report_only, backends })
         }
-        Task::ReproduceTables { profile, only, report_only, check, binary, data_roots, jobs } => {
+        Task::ReproduceTables { profile, only, report_only, check, binary, data_roots, jobs, seeds } => {
             if check && !report_only {
                 bail!("--check needs --report-only (a check trains nothing and writes nothing)");
             }
@@ -132,7 +137,7 @@ fn main() -> Result<()> {
                 None if report_only => None,
                 None => Some(build_cli(&tables::Profile::named(&profile)?)?),
             };
-            let options = tables::Options { only, binary, report_only, check, real_roots, jobs };
+            let options = tables::Options { only, binary, report_only, check, real_roots, jobs, seeds };
             tables::reproduce(&root(), &profile, options)
         }
         Task::LearningCurve { profile, benchmark, steps, every, seed, binary } => {

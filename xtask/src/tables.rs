@@ -968,6 +968,9 @@ pub struct Options {
     pub real_roots: BTreeMap<String, PathBuf>,
     /// Cells trained at once, each child on an equal share of the cores.
     pub jobs: usize,
+    /// Train only the cells of these seeds (each one of the profile's); empty for all. Cells of
+    /// other seeds already on disk are still reported.
+    pub seeds: Vec<u64>,
 }
 
 /// Every table, no binary, training missing cells one at a time on the synthetic presets.
@@ -980,13 +983,14 @@ impl Default for Options {
             check: false,
             real_roots: BTreeMap::new(),
             jobs: 1,
+            seeds: Vec::new(),
         }
     }
 }
 
 /// Runs the profile's cells (or `only`'s part of them) and writes the report (see [`Options`]).
 pub fn reproduce(root: &Path, profile: &str, options: Options) -> Result<()> {
-    let Options { only, binary, report_only, check, real_roots, jobs } = options;
+    let Options { only, binary, report_only, check, real_roots, jobs, seeds } = options;
     let started = Instant::now();
     let profile = Profile::named(profile)?;
     if check && !report_only {
@@ -995,6 +999,10 @@ pub fn reproduce(root: &Path, profile: &str, options: Options) -> Result<()> {
     if jobs == 0 {
         bail!("--jobs 0: at least one cell must train at a time");
     }
+    if let Some(s) = seeds.iter().find(|s| !profile.seeds.contains(s)) {
+        bail!("--seeds {s}: the {} profile's seeds are {:?}", profile.name, profile.seeds);
+    }
+    let train_seed = |seed: u64| seeds.is_empty() || seeds.contains(&seed);
     let ctx = Context_ { root: root.to_path_buf(), profile, binary, report_only, check, real_roots, jobs };
     let mut datasets: BTreeMap<String, DataSet> = BTreeMap::new();
     let wanted = |id: &str| only.is_empty() || only.iter().any(|o| id.starts_with(o.as_str()));
@@ -1037,7 +1045,7 @@ pub fn reproduce(root: &Path, profile: &str, options: Options) -> Result<()> {
                     Some(cell) => {
                         cells.insert(key, cell);
                     }
-                    None if report_only => {}
+                    None if report_only || !train_seed(seed) => {}
                     None => todo.push((table.benchmark.to_string(), variant, seed)),
                 }
             }
@@ -1666,6 +1674,13 @@ mod tests {
         let figure = dir.join("figures/pets/birds-eye.png");
         std::fs::create_dir_all(figure.parent().unwrap()).unwrap();
         std::fs::write(&figure, b"png").unwrap();
+        // A seed outside the profile's is refused before anything runs.
+        let err = reproduce(tmp.path(), "cpu", Options { seeds: vec![7], ..report.clone() }).unwrap_err();
+        assert!(
+            err.to_string().contains("--seeds 7: the cpu profile's seeds are [0, 1, 2, 3, 4]"),
+            "{err:#}"
+        );
+        assert!(!dir.join("tables.md").exists());
         // A check compares the docs' region, which only the full report fills: refused, unwritten.
         let err = reproduce(tmp.path(), "cpu", Options { check: true, ..report.clone() }).unwrap_err();
         assert!(err.to_string().contains("--check compares the generated region"), "{err:#}");
