@@ -306,9 +306,10 @@ impl SynthConfig {
             },
             distortion: true,
             occluders: OccluderCounts { boxes: 2, poles: 3, trees: 1 },
-            // `small` trains on 40 clips of 10 frames: with 8 clips a supervised model learns its
-            // crowds rather than a count (docs/experiments.md sections 3 and 6).
-            split_mode: SplitMode::Clips { clips: [[2, 1, 1], [40, 20, 6], [20, 4, 16]][si] },
+            // `small` trains on 100 clips of 4 frames: with 8 clips of 10 a supervised model
+            // learns its crowds rather than a count, and at the same 400 frames 100 clips count
+            // better than 40 (docs/experiments.md sections 3, 6 and 16).
+            split_mode: SplitMode::Clips { clips: [[2, 1, 1], [100, 20, 6], [20, 4, 16]][si] },
             frames: [[2, 1, 1], [400, 200, 60], [1000, 105, 794]][si],
             frame_interval_s: 0.5,
             noise_sigma: 0.01,
@@ -332,8 +333,8 @@ impl SynthConfig {
                     hfov_deg: [60.0, 75.0],
                 },
                 occluders: OccluderCounts { boxes: 4, poles: 10, trees: 6 },
-                // `small`: 30 training clips of 10 frames, for the reason given for `pets`.
-                split_mode: SplitMode::Clips { clips: [[2, 1, 1], [30, 6, 6], [9, 3, 8]][si] },
+                // `small`: 75 training clips of 4 frames, for the reason given for `pets`.
+                split_mode: SplitMode::Clips { clips: [[2, 1, 1], [75, 6, 6], [9, 3, 8]][si] },
                 frames: [[2, 1, 1], [300, 60, 60], [270, 30, 200]][si],
                 frame_interval_s: 1.0,
                 ..base
@@ -1014,8 +1015,11 @@ mod tests {
     #[test]
     fn people_arrive_and_leave_within_a_clip() {
         let g = Generator::new(&SynthConfig::preset(Preset::CityStreet, Size::Small, 0)).unwrap();
-        // The first training clip: frames whose id shares the clip prefix.
-        let clip: Vec<usize> = (0..g.len()).filter(|&i| g.plan[i].id.starts_with("scene00-c00-")).collect();
+        // The first validation clip (10 frames; training clips have 4): the frames whose id
+        // shares the clip prefix of the first validation frame.
+        let first = (0..g.len()).find(|&i| g.plan[i].split == Split::Val).unwrap();
+        let prefix = g.plan[first].id.rsplit_once("-t").unwrap().0.to_string() + "-t";
+        let clip: Vec<usize> = (0..g.len()).filter(|&i| g.plan[i].id.starts_with(&prefix)).collect();
         assert!(clip.len() >= 5);
         let ids = |i: usize| g.plan[i].people.iter().map(|p| p.id).collect::<std::collections::BTreeSet<_>>();
         let (first, last) = (ids(clip[0]), ids(clip[clip.len() - 1]));
@@ -1106,18 +1110,26 @@ mod tests {
 
     #[test]
     fn consecutive_frames_are_correlated() {
-        // Frames 0 and 1 of the small preset lie in the first clip (of 10 frames).
         let cfg = SynthConfig::preset(Preset::CityStreet, Size::Small, 3);
         let g = Generator::new(&cfg).unwrap();
-        let (a, b) = (g.world(0).unwrap(), g.world(1).unwrap());
-        let steps: Vec<f64> = a
-            .people
-            .iter()
-            .filter_map(|p| b.people.iter().find(|q| q.id == p.id).map(|q| (p.position - q.position).norm()))
-            .collect();
-        assert!(steps.len() * 10 >= a.people.len() * 9, "most people stay from one frame to the next");
-        let mean_step = steps.iter().sum::<f64>() / steps.len() as f64;
-        assert!(mean_step > 0.0 && mean_step < 1.5, "mean step {mean_step} m");
+        // Consecutive frames of a training clip (4 frames, whose crowd drifts over 3 intervals)
+        // and of a validation clip (10 frames, over 9): the same people, a step apart.
+        let first_val = (0..g.len()).find(|&i| g.plan[i].split == Split::Val).unwrap();
+        for (i, most) in [(0, 0.8), (first_val, 0.9)] {
+            let (a, b) = (g.world(i).unwrap(), g.world(i + 1).unwrap());
+            let steps: Vec<f64> = a
+                .people
+                .iter()
+                .filter_map(|p| {
+                    b.people.iter().find(|q| q.id == p.id).map(|q| (p.position - q.position).norm())
+                })
+                .collect();
+            let stay = steps.len() as f64 / a.people.len() as f64;
+            println!("frames {i}, {}: {} of {} people stay", i + 1, steps.len(), a.people.len());
+            assert!(stay >= most, "frame {i}: only {stay:.2} of the people stay to the next frame");
+            let mean_step = steps.iter().sum::<f64>() / steps.len() as f64;
+            assert!(mean_step > 0.0 && mean_step < 1.5, "mean step {mean_step} m");
+        }
     }
 
     #[test]
