@@ -52,6 +52,24 @@ impl RunDir {
     pub fn open(root: &Path, config_hash: &str) -> Result<Self, TrainError> {
         fs::create_dir_all(root).map_err(|e| TrainError::io(root, e))?;
         let manifest_path = root.join("run.json");
+        // A foreign directory is refused before a LOCK file is created in it.
+        if !manifest_path.exists() {
+            let foreign = fs::read_dir(root)
+                .map_err(|e| TrainError::io(root, e))?
+                .filter_map(Result::ok)
+                .any(|e| e.file_name() != "LOCK");
+            if foreign {
+                return Err(TrainError::invalid(
+                    root,
+                    "directory",
+                    "is not empty and holds no run.json; refusing to write a run into it".into(),
+                ));
+            }
+        }
+        // The manifest is read and written under the lock, so that two commands starting at once
+        // cannot both find no run.json and the second overwrite the first's.
+        let lock = take_lock(root)?;
+        let dir = Self { root: root.to_path_buf(), lock };
         if manifest_path.exists() {
             let manifest: RunManifest = read_json(&manifest_path)?;
             if manifest.format_version > RUN_FORMAT_VERSION {
@@ -72,21 +90,6 @@ impl RunDir {
                 ));
             }
         } else {
-            let foreign = fs::read_dir(root)
-                .map_err(|e| TrainError::io(root, e))?
-                .filter_map(Result::ok)
-                .any(|e| e.file_name() != "LOCK");
-            if foreign {
-                return Err(TrainError::invalid(
-                    root,
-                    "directory",
-                    "is not empty and holds no run.json; refusing to write a run into it".into(),
-                ));
-            }
-        }
-        let lock = take_lock(root)?;
-        let dir = Self { root: root.to_path_buf(), lock };
-        if !manifest_path.exists() {
             let manifest =
                 RunManifest { format_version: RUN_FORMAT_VERSION, config_hash: config_hash.to_string() };
             write_json_atomic(&manifest_path, &manifest)?;
@@ -161,7 +164,8 @@ impl Drop for RunDir {
 }
 
 /// Takes `root/LOCK` with an exclusive, non-blocking OS file lock (`flock` on Unix, `LockFileEx`
-/// on Windows) and writes this process's id into it for the message another command shows. The
+/// on Windows) and writes this process's id into it for the message another command shows (on
+/// Unix: Windows' locks are mandatory, so there the message says "unknown"). The
 /// file is never removed, so every command locks the same file; a holder that died has released
 /// its lock with its last file handle.
 fn take_lock(root: &Path) -> Result<File, TrainError> {
@@ -272,10 +276,15 @@ mod tests {
         let root = dir.path().join("run");
         let first = RunDir::open(&root, "h").unwrap();
         assert!(is_locked(&root));
-        assert_eq!(fs::read_to_string(root.join("LOCK")).unwrap(), std::process::id().to_string());
         // The lock belongs to the open file, so a second opener is refused even in this process.
         let err = RunDir::open(&root, "h").unwrap_err().to_string();
-        assert!(err.contains(&format!("locked by process {}", std::process::id())), "{err}");
+        // Windows' locks are mandatory: another handle cannot read the holder's id there.
+        if cfg!(unix) {
+            assert_eq!(fs::read_to_string(root.join("LOCK")).unwrap(), std::process::id().to_string());
+            assert!(err.contains(&format!("locked by process {}", std::process::id())), "{err}");
+        } else {
+            assert!(err.contains("is locked by process"), "{err}");
+        }
         drop(first);
         assert!(!is_locked(&root), "dropping the run directory releases its lock");
         assert_eq!(fs::read_to_string(root.join("LOCK")).unwrap(), "");
