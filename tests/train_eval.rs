@@ -6,8 +6,8 @@ use sslcounter_suite::{TestBackend, TrainBackend};
 use sslcounter_train::step::{frame_losses, StepKind};
 use sslcounter_train::trainer::frame_grid;
 use sslcounter_train::{
-    evaluate, init_system, model_config, predict_counts, term_gradient_norms, train, LossTerm, RunDir,
-    System, TrainConfig, TrainOptions,
+    evaluate, init_system, model_config, predict_counts, term_gradient_norms, train, DensityConsistency,
+    LossTerm, RunDir, System, TrainConfig, TrainOptions,
 };
 
 fn dataset() -> Dataset {
@@ -173,6 +173,16 @@ fn an_ssl_step_computes_the_terms_its_weights_ask_for() {
     for t in supervised {
         assert_close(&[value(&none, t)], &[value(&step(&config, false), t)]);
     }
+    // The composited form of the density term composites even alone, and agrees too.
+    let scaled = |c: &TrainConfig| TrainConfig {
+        density_consistency: DensityConsistency::ScaledComposite,
+        ..c.clone()
+    };
+    let (all_scaled, alone_scaled) = (step(&scaled(&config), true), step(&scaled(&density_only), true));
+    assert_eq!(names(&alone_scaled), [&supervised[..], &[LossTerm::SslDensity]].concat());
+    let (a, b) = (value(&alone_scaled, LossTerm::SslDensity), value(&all_scaled, LossTerm::SslDensity));
+    assert_close(&[a], &[b]);
+    assert!((a - value(&density, LossTerm::SslDensity)).abs() > 1e-6 * a.abs(), "the two forms differ");
 }
 
 /// Each term's gradient reaches the parts of the system its formula depends on, and no other:

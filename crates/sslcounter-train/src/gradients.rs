@@ -90,10 +90,20 @@ pub fn term_gradient_norms<B: RenderOps + AutodiffBackend>(
     kind: StepKind,
     device: &B::Device,
 ) -> Result<Vec<TermGradient>, TrainError> {
-    let mut out = Vec::new();
-    // Pass `i` differentiates the `i`-th term; the first pass also says how many there are.
+    let mut out: Vec<TermGradient> = Vec::new();
+    let mut names: Vec<LossTerm> = Vec::new();
+    // Pass `i` differentiates the `i`-th term; the first pass also says which terms there are.
     loop {
         let losses = frame_losses(system, config, frame, labels, grid, kind, device)?;
+        let these: Vec<LossTerm> = losses.terms.iter().map(|(t, _)| *t).collect();
+        if out.is_empty() {
+            names = these;
+        } else if these != names {
+            return Err(TrainError::config(
+                "loss terms",
+                format!("a second pass over the frame computed {these:?}, the first {names:?}"),
+            ));
+        }
         let Some((term, value)) = losses.terms.into_iter().nth(out.len()) else { break };
         let scalar = value.clone().into_scalar().elem::<f64>();
         let grads = value.backward();

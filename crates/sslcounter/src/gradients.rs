@@ -9,7 +9,9 @@ use serde_json::json;
 use sslcounter_render::RenderAutodiff;
 use sslcounter_train::step::StepKind;
 use sslcounter_train::trainer::frame_grid;
-use sslcounter_train::{init_system, term_gradient_norms, TermGradient};
+use sslcounter_train::{
+    init_system, read_model_config, term_gradient_norms, RunDir, TermGradient, TrainConfig,
+};
 
 use crate::backend::{BackendChoice, BackendJob};
 use crate::inspect::load_run;
@@ -49,13 +51,24 @@ impl BackendJob for GradientsJob {
         }
         let dataset = a.data.load()?;
         let split = a.split.into();
-        let loaded = load_run::<B>(&a.run, &device)?;
-        let (system, step) = if a.at_init {
-            (init_system::<B>(&loaded.network, loaded.config.seed, &device)?, 0)
+        // The initial weights need the run's configs only, not a checkpoint.
+        let (system, step, config, run) = if a.at_init {
+            let config_path = a.run.join("config.json");
+            if !config_path.exists() {
+                anyhow::bail!(
+                    "{} is not a run directory (no config.json; `sslcounter train` writes one)",
+                    a.run.display()
+                );
+            }
+            let config = TrainConfig::from_json_file(&config_path)?;
+            let run = RunDir::open(&a.run, &config.hash())?;
+            let network = read_model_config(&a.run)?;
+            (init_system::<B>(&network, config.seed, &device)?, 0, config, run)
         } else {
-            (loaded.system, loaded.step)
+            let loaded = load_run::<B>(&a.run, &device)?;
+            (loaded.system, loaded.step, loaded.config, loaded.run)
         };
-        let config = loaded.config.resolved_for(dataset.depth_prior)?;
+        let config = config.resolved_for(dataset.depth_prior)?;
         let samples: Vec<_> = dataset.split(split).take(a.frames).collect();
         if samples.is_empty() {
             anyhow::bail!("the {} split has no frames", split_name(split));
@@ -114,8 +127,8 @@ impl BackendJob for GradientsJob {
             "note": "mean over the frames of each weighted loss term's value and of the L2 norm of its gradient per parameter group",
             "terms": rows,
         });
-        sslcounter_train::run_dir::write_json_atomic(&loaded.run.path(&name), &record)?;
-        println!("wrote {}", loaded.run.path(&name).display());
+        sslcounter_train::run_dir::write_json_atomic(&run.path(&name), &record)?;
+        println!("wrote {}", run.path(&name).display());
         Ok(())
     }
 }
