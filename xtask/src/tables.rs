@@ -999,6 +999,9 @@ pub fn reproduce(root: &Path, profile: &str, options: Options) -> Result<()> {
     if jobs == 0 {
         bail!("--jobs 0: at least one cell must train at a time");
     }
+    if report_only && !seeds.is_empty() {
+        bail!("--seeds chooses the cells to train; --report-only trains none");
+    }
     if let Some(s) = seeds.iter().find(|s| !profile.seeds.contains(s)) {
         bail!("--seeds {s}: the {} profile's seeds are {:?}", profile.name, profile.seeds);
     }
@@ -1065,7 +1068,9 @@ pub fn reproduce(root: &Path, profile: &str, options: Options) -> Result<()> {
             None => {}
         }
     }
-    let figures = match (wanted("figures"), report_only) {
+    // The figures come from the first seed's runs: drawn only when that seed trains.
+    let figure_seed = ctx.profile.seeds.first().is_some_and(|&s| train_seed(s));
+    let figures = match (wanted("figures"), report_only || !figure_seed) {
         (false, _) => Vec::new(),
         (true, true) => existing_figures(&ctx.dir().join("figures"))?,
         (true, false) => make_figures(&ctx)?,
@@ -1674,8 +1679,12 @@ mod tests {
         let figure = dir.join("figures/pets/birds-eye.png");
         std::fs::create_dir_all(figure.parent().unwrap()).unwrap();
         std::fs::write(&figure, b"png").unwrap();
-        // A seed outside the profile's is refused before anything runs.
-        let err = reproduce(tmp.path(), "cpu", Options { seeds: vec![7], ..report.clone() }).unwrap_err();
+        // A seed outside the profile's is refused before anything runs, and so are seeds with a
+        // report that trains nothing.
+        let err = reproduce(tmp.path(), "cpu", Options { seeds: vec![0], ..report.clone() }).unwrap_err();
+        assert!(err.to_string().contains("--report-only trains none"), "{err:#}");
+        let train = Options { report_only: false, ..report.clone() };
+        let err = reproduce(tmp.path(), "cpu", Options { seeds: vec![7], ..train }).unwrap_err();
         assert!(
             err.to_string().contains("--seeds 7: the cpu profile's seeds are [0, 1, 2, 3, 4]"),
             "{err:#}"
