@@ -9,12 +9,10 @@ use serde_json::json;
 use sslcounter_render::RenderAutodiff;
 use sslcounter_train::step::StepKind;
 use sslcounter_train::trainer::frame_grid;
-use sslcounter_train::{
-    init_system, read_model_config, term_gradient_norms, RunDir, TermGradient, TrainConfig,
-};
+use sslcounter_train::{init_system, term_gradient_norms, TermGradient};
 
 use crate::backend::{BackendChoice, BackendJob};
-use crate::inspect::load_run;
+use crate::inspect::{load_run, open_run};
 use crate::{split_name, DataSource, SplitArg};
 
 #[derive(Args)]
@@ -53,16 +51,7 @@ impl BackendJob for GradientsJob {
         let split = a.split.into();
         // The initial weights need the run's configs only, not a checkpoint.
         let (system, step, config, run) = if a.at_init {
-            let config_path = a.run.join("config.json");
-            if !config_path.exists() {
-                anyhow::bail!(
-                    "{} is not a run directory (no config.json; `sslcounter train` writes one)",
-                    a.run.display()
-                );
-            }
-            let config = TrainConfig::from_json_file(&config_path)?;
-            let run = RunDir::open(&a.run, &config.hash())?;
-            let network = read_model_config(&a.run)?;
+            let (config, network, run) = open_run(&a.run)?;
             (init_system::<B>(&network, config.seed, &device)?, 0, config, run)
         } else {
             let loaded = load_run::<B>(&a.run, &device)?;

@@ -35,6 +35,15 @@ pub struct LoadedRun<B: Backend> {
 
 /// Loads the last complete checkpoint of the run at `root`.
 pub fn load_run<B: Backend>(root: &Path, device: &B::Device) -> Result<LoadedRun<B>> {
+    let (config, network, run) = open_run(root)?;
+    let (step, checkpoint) =
+        latest_checkpoint(&run)?.with_context(|| format!("{} holds no checkpoint", root.display()))?;
+    let system = load_model::<B>(&checkpoint, &config, &network, device)?;
+    Ok(LoadedRun { config, network, system, run, step })
+}
+
+/// Opens (and locks) the run at `root`: its training config, network config and directory.
+pub fn open_run(root: &Path) -> Result<(TrainConfig, SslCounterConfig, RunDir)> {
     let config_path = root.join("config.json");
     if !config_path.exists() {
         anyhow::bail!(
@@ -44,11 +53,8 @@ pub fn load_run<B: Backend>(root: &Path, device: &B::Device) -> Result<LoadedRun
     }
     let config = TrainConfig::from_json_file(&config_path)?;
     let run = RunDir::open(root, &config.hash())?;
-    let (step, checkpoint) =
-        latest_checkpoint(&run)?.with_context(|| format!("{} holds no checkpoint", root.display()))?;
     let network = read_model_config(root)?;
-    let system = load_model::<B>(&checkpoint, &config, &network, device)?;
-    Ok(LoadedRun { config, network, system, run, step })
+    Ok((config, network, run))
 }
 
 #[derive(Args)]
