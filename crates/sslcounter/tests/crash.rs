@@ -99,7 +99,11 @@ fn killed_training_resumes_from_its_last_checkpoint_and_matches_an_uninterrupted
     let config = write_config(dir.path(), STEPS);
     // The uninterrupted reference.
     let reference = dir.path().join("reference");
+    let timer = Instant::now();
     let o = spawn_train(&data, &reference, &config).wait_with_output().unwrap();
+    // Kill moments are drawn over the reference run's own duration, so that the trials land
+    // inside a run however fast the machine and the build are.
+    let duration = timer.elapsed().as_secs_f64();
     assert!(o.status.success(), "{}", stderr(&o));
     let (ref_steps, ref_losses) = logged_steps(&reference, false);
     assert_eq!(ref_steps, (1..=STEPS).collect::<Vec<_>>());
@@ -111,7 +115,7 @@ fn killed_training_resumes_from_its_last_checkpoint_and_matches_an_uninterrupted
     for trial in 0..6 {
         let mut child = spawn_train(&data, &run, &config);
         // Random moments over the run (startup, steps, checkpoint writes).
-        std::thread::sleep(Duration::from_secs_f64(0.05 + 1.2 * rng.next_f64()));
+        std::thread::sleep(Duration::from_secs_f64(duration * (0.05 + 0.3 * rng.next_f64())));
         child.kill().unwrap(); // SIGKILL on unix
         let status = child.wait().unwrap();
         if status.success() {
