@@ -311,7 +311,8 @@ fn report(decoder_json: &Path) -> Result<String> {
     let s = &v["shape"];
     out.push_str(&format!(
         "## Decoder step (forward + backward)\n\nK = {} rays, M = {} samples, C = {} channels, volume {} x {} x {}, \
-         three 2x{} MLP heads, NeuS compositing, MSE losses.\n\n",
+         the model's fields ({}-wide trunk layer, SDF, density and colour heads with one hidden layer each), \
+         NeuS compositing, MSE losses. Reference = burn tensor ops, fused = the CPU kernels.\n\n",
         s["rays"], s["samples"], s["channels"], s["z"], s["y"], s["x"], s["hidden"]
     ));
     out.push_str("| backend | variant | median ms | samples / s |\n|---|---|---|---|\n");
@@ -320,7 +321,8 @@ fn report(decoder_json: &Path) -> Result<String> {
         let backend = run["backend"].as_str().unwrap_or("?");
         for d in run["decoder"].as_array().into_iter().flatten() {
             out.push_str(&format!(
-                "| {backend} | lookup {} | {:.1} | {:.0} |\n",
+                "| {backend} | fields {}, lookup {} | {:.1} | {:.0} |\n",
+                d["fields"].as_str().unwrap_or("Fused"),
                 d["method"].as_str().unwrap_or("?"),
                 d["median_ms"].as_f64().unwrap_or(f64::NAN),
                 d["samples_per_s"].as_f64().unwrap_or(f64::NAN)
@@ -412,8 +414,8 @@ fn pipeline_report(p: &Value) -> String {
         _ => out.push_str(" Nominal CPU peak: not known.\n\n"),
     }
     out.push_str(
-        "| backend | train step ms | frames / s | GFLOP/s | % of CPU peak | inference ms | inference GFLOP/s |\n\
-         |---|---|---|---|---|---|---|\n",
+        "| backend | train step ms | the same, reference fields | frames / s | GFLOP/s | % of CPU peak | inference ms | inference GFLOP/s |\n\
+         |---|---|---|---|---|---|---|---|\n",
     );
     for run in &runs {
         let t = &run["train_step"];
@@ -422,9 +424,10 @@ fn pipeline_report(p: &Value) -> String {
             _ => "n/a".into(),
         };
         out.push_str(&format!(
-            "| {} | {} | {} | {} | {share} | {} | {} |\n",
+            "| {} | {} | {} | {} | {} | {share} | {} | {} |\n",
             run["backend"].as_str().unwrap_or("?"),
             f(&t["median_ms"], 1),
+            f(&run["train_step_reference_fields"]["median_ms"], 1),
             f(&t["frames_per_s"], 2),
             f(&t["achieved_gflops"], 2),
             f(&run["inference"]["median_ms"], 1),

@@ -12,10 +12,14 @@ use sslcounter_bench::decoder::{
     BenchDecoder, DecoderShape,
 };
 use sslcounter_bench::{bench_args, loglog_slope, time_runs, Timing};
+use sslcounter_render::fields::FieldMethod;
 use sslcounter_render::trilinear::TrilinearMethod;
 
 #[derive(Serialize)]
 struct MethodTiming {
+    /// The field network's implementation.
+    fields: FieldMethod,
+    /// The lookup's.
     method: TrilinearMethod,
     #[serde(flatten)]
     timing: Timing,
@@ -78,6 +82,17 @@ struct Report {
 const METHODS: [TrilinearMethod; 3] =
     [TrilinearMethod::Fused, TrilinearMethod::Gather, TrilinearMethod::GridSampleSlices];
 
+/// The decoder variants timed at the fixed shape: everything fused, the reference (burn tensor
+/// ops for both the fields and the lookup), and each other combination but the slow
+/// slice-wise lookup under the reference fields.
+const VARIANTS: [(FieldMethod, TrilinearMethod); 5] = [
+    (FieldMethod::Fused, TrilinearMethod::Fused),
+    (FieldMethod::Reference, TrilinearMethod::Gather),
+    (FieldMethod::Fused, TrilinearMethod::Gather),
+    (FieldMethod::Reference, TrilinearMethod::Fused),
+    (FieldMethod::Fused, TrilinearMethod::GridSampleSlices),
+];
+
 struct Plan {
     warmup: usize,
     repetitions: usize,
@@ -96,17 +111,21 @@ fn run<B: sslcounter_render::RenderAutodiff>(
     let device = B::Device::default();
     eprintln!("== {backend}");
 
-    // The decoder at the fixed shape, with both lookups.
+    // The decoder at the fixed shape: the same weights under every variant.
     let inputs = bench_inputs::<B>(&shape, 7, &device)?;
-    let decoder = BenchDecoder::<B>::new(&shape, &device);
+    let decoder = BenchDecoder::<B>::new(&shape, FieldMethod::Fused, &device);
     let mut decoder_timings = Vec::new();
-    for method in METHODS {
+    for (fields, method) in VARIANTS {
+        let variant = decoder.clone().with_method(fields);
         let timing = time_runs(plan.warmup, plan.repetitions, |i| {
-            decoder_step(&decoder, &inputs, shape.samples, method, i as u64)
+            decoder_step(&variant, &inputs, shape.samples, method, i as u64)
         })?;
         let samples_per_s = shape.samples_per_step() as f64 / (timing.median_ms * 1e-3);
-        eprintln!("decoder {method:?}: {:.2} ms/step, {:.0} samples/s", timing.median_ms, samples_per_s);
-        decoder_timings.push(MethodTiming { method, timing, samples_per_s });
+        eprintln!(
+            "decoder fields {fields:?}, lookup {method:?}: {:.2} ms/step, {:.0} samples/s",
+            timing.median_ms, samples_per_s
+        );
+        decoder_timings.push(MethodTiming { fields, method, timing, samples_per_s });
     }
 
     // The same step in chunks of rays.
@@ -212,7 +231,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         run::<burn::backend::Autodiff<burn::backend::Flex>>("flex: Autodiff<Flex<f32>>", shape, &plan)?,
     ];
     let report = Report {
-        schema: "sslcounter-render/decoder-bench/v3",
+        schema: "sslcounter-bench/decoder-bench/v4",
         optimised: !cfg!(debug_assertions),
         available_parallelism: std::thread::available_parallelism().map_or(1, |n| n.get()),
         shape,

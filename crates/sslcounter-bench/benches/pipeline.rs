@@ -8,7 +8,8 @@
 //!   variance over the views that see each voxel, forward plus backward (voxel-views per second),
 //!   and its sweep over voxels x views;
 //! - a full training step (forward, backward, AdamW) and an inference pass per multi-view frame
-//!   for the `small` configuration on the synthetic CityStreet preset, with the achieved FLOP/s
+//!   for the `small` configuration on the synthetic CityStreet preset (the step also with the
+//!   fields run by burn's tensor ops instead of the fused kernel, same weights), with the achieved FLOP/s
 //!   of the training step from the analytic cost model (`SslCounterConfig::cost_for`: forward
 //!   FLOPs of the frame plus the decoded ray samples, times 3 for forward and backward);
 //! - the training step against image size (the sweep's log-log slope in pixels).
@@ -28,6 +29,7 @@ use sslcounter_data::{generate, Dataset, Frame, Labels, Preset, Size, Split, Syn
 use sslcounter_geometry::{Camera, VoxelGrid};
 use sslcounter_model::encoder::pyramid_sizes;
 use sslcounter_model::{FeatureSampler, LiftingConfig, LiftingPlan};
+use sslcounter_render::fields::FieldMethod;
 use sslcounter_render::RenderAutodiff;
 use sslcounter_train::batch::frame_inputs;
 use sslcounter_train::step::{frame_losses, StepKind};
@@ -106,6 +108,9 @@ struct BackendRun {
     lifting_sweep: Vec<LiftingPoint>,
     lifting_sweep_loglog_slope: Option<f64>,
     train_step: StepTiming,
+    /// The same training step with the fields run by burn's tensor ops
+    /// (`FieldMethod::Reference`) instead of the fused kernel.
+    train_step_reference_fields: Timing,
     inference: InferenceTiming,
     image_sweep: Vec<ImagePoint>,
     image_sweep_loglog_slope: Option<f64>,
@@ -210,14 +215,21 @@ struct StepSetup<B: AutodiffBackend> {
     system: System<B>,
 }
 
-fn small_setup<B: RenderAutodiff>(scale: f64, device: &B::Device) -> Result<StepSetup<B>, Error> {
+/// The `small` training setup on two synthetic CityStreet frames, images scaled by `scale`, the
+/// fields run with `fields`.
+fn small_setup<B: RenderAutodiff>(
+    scale: f64,
+    fields: FieldMethod,
+    device: &B::Device,
+) -> Result<StepSetup<B>, Error> {
     let mut cfg = SynthConfig::preset(Preset::CityStreet, Size::Small, 0);
     cfg.frames = [2, 0, 0];
     cfg.width = ((f64::from(cfg.width) * scale) as u32).max(16);
     cfg.height = ((f64::from(cfg.height) * scale) as u32).max(16);
     let dataset = generate(&cfg)?;
     let config = TrainConfig::small().resolved_for(dataset.depth_prior)?;
-    let network = model_config(&config, &dataset)?;
+    let mut network = model_config(&config, &dataset)?;
+    network.fields.method = fields;
     let system = init_system::<B>(&network, 0, device)?;
     Ok(StepSetup { dataset, config, system })
 }
@@ -303,7 +315,7 @@ fn run<B: RenderAutodiff>(
     let lifting_sweep_loglog_slope = loglog_slope(&fit);
 
     // Training step and inference for the small config.
-    let setup = small_setup::<B>(1.0, &device)?;
+    let setup = small_setup::<B>(1.0, FieldMethod::Fused, &device)?;
     let (frame, _) = first_frame(&setup.dataset)?;
     let views = frame.views.len();
     let image = [frame.views[0].image.height as usize, frame.views[0].image.width as usize];
@@ -327,6 +339,10 @@ fn run<B: RenderAutodiff>(
         flops_per_step,
         achieved_gflops,
     };
+    // The same step with the fields as burn tensor ops (the reference), same weights.
+    let reference = small_setup::<B>(1.0, FieldMethod::Reference, &device)?;
+    let (train_step_reference_fields, _) = train_steps(reference, plan.warmup, plan.repetitions, &device)?;
+    eprintln!("train step, reference fields: {:.1} ms", train_step_reference_fields.median_ms);
     let inference = {
         let (frame, _) = first_frame(&setup.dataset)?;
         let model = setup.system.valid();
@@ -352,7 +368,7 @@ fn run<B: RenderAutodiff>(
     // Training step against image size.
     let mut image_sweep = Vec::new();
     for &scale in plan.image_scales {
-        let setup = small_setup::<B>(scale, &device)?;
+        let setup = small_setup::<B>(scale, FieldMethod::Fused, &device)?;
         let (frame, _) = first_frame(&setup.dataset)?;
         let image = [frame.views[0].image.height as usize, frame.views[0].image.width as usize];
         let (t, _) = train_steps(setup, 1, plan.sweep_repetitions, &device)?;
@@ -368,6 +384,7 @@ fn run<B: RenderAutodiff>(
         lifting_sweep,
         lifting_sweep_loglog_slope,
         train_step,
+        train_step_reference_fields,
         inference,
         image_sweep_loglog_slope: loglog_slope(&fit),
         image_sweep,

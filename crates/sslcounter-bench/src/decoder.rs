@@ -3,25 +3,26 @@
 //! One step is the decoder of the paper, forward and backward: stratified samples on `K` rays
 //! (`M` per ray), trilinear lookup in a `C`-channel volume `Z x Y x X`, positional encodings of
 //! the normalised point (`L_p` frequencies: `3 + 6 L_p` values) and of the direction (`L_d`:
-//! `3 + 6 L_d`), three heads (SDF from point and feature, colour from point, feature and
-//! direction, density from point and feature), each `Linear -> ReLU -> Linear -> ReLU ->
-//! Linear` with hidden width `H`, NeuS compositing with a learnable sharpness, and one MSE loss
-//! each on depth, colour and density; then `backward` with gradients for every head parameter,
-//! the sharpness and the volume. The heads here are the benchmark's own (the model crate owns
-//! the real ones); their cost is what matters.
+//! `3 + 6 L_d`), the model's own fields (`sslcounter_model::fields::Fields`: one trunk layer of
+//! width `H` over `[PE(p), f]`, then the SDF, density and colour heads with one hidden layer of
+//! width `H` each, the colour reading `PE(d)` too), NeuS compositing with a learnable sharpness,
+//! and one MSE loss each on depth, colour and density; then `backward` with gradients for every
+//! field parameter, the sharpness and the volume. The fields run either as the fused kernel
+//! ([`FieldMethod::Fused`]) or as burn tensor ops ([`FieldMethod::Reference`]).
 //!
 //! `benches/decoder.rs` runs it on burn's ndarray backend (and flex with `--features flex`) and
 //! writes the JSON report; this module stays generic over the backend.
 //!
-//! # The JSON report (`schema: "sslcounter-render/decoder-bench/v3"`)
+//! # The JSON report (`schema: "sslcounter-bench/decoder-bench/v4"`)
 //! - `optimised`: whether it was an optimised build; `available_parallelism`: the threads the
 //!   OS offers; `shape`: the [`DecoderShape`] (`rays` K, `samples` M, `channels` C, `z`, `y`,
 //!   `x`, `point_frequencies`, `direction_frequencies`, `hidden`).
 //! - `runs`: one entry per backend, each with
 //!   - `backend`: the burn backend, in words;
-//!   - `decoder`: one entry per [`TrilinearMethod`] (`"Gather"`, `"GridSampleSlices"`): a
-//!     [`Timing`] of [`decoder_step`] (`median_ms`, `min_ms`, `max_ms`, `warmup`,
-//!     `repetitions`) and `samples_per_s` = `K M / median`;
+//!   - `decoder`: one entry per variant, `fields` (a [`FieldMethod`]: `"Fused"`,
+//!     `"Reference"`) and `method` (a [`TrilinearMethod`]: `"Fused"`, `"Gather"`,
+//!     `"GridSampleSlices"`): a [`Timing`] of [`decoder_step`] (`median_ms`, `min_ms`,
+//!     `max_ms`, `warmup`, `repetitions`) and `samples_per_s` = `K M / median`;
 //!   - `decoder_chunked`: the same step with the default lookup run in chunks of rays
 //!     ([`decoder_step_chunked`]): `chunk_rays`, a [`Timing`] and `samples_per_s`;
 //!   - `lookup_points` (`K M`) and `lookup`: per method, a [`Timing`] of [`lookup_step`]
@@ -33,9 +34,7 @@
 
 use burn::{
     module::Module,
-    nn::{Linear, LinearConfig},
     tensor::{
-        activation::{relu, sigmoid},
         backend::{AutodiffBackend, Backend},
         Distribution, ElementConversion, Tensor, TensorData,
     },
@@ -45,6 +44,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use sslcounter_geometry::{Aabb, Ray};
+use sslcounter_model::fields::{Fields, FieldsConfig};
+use sslcounter_render::fields::FieldMethod;
 
 use sslcounter_render::trilinear::normalise_points_in_box;
 use sslcounter_render::{
@@ -98,84 +99,34 @@ impl DecoderShape {
     pub fn samples_per_step(&self) -> usize {
         self.rays * self.samples
     }
-
-    /// Width of the point encoding, `3 + 6 L_p`.
-    pub fn point_encoding_width(&self) -> usize {
-        3 + 6 * self.point_frequencies
-    }
-
-    /// Width of the direction encoding, `3 + 6 L_d`.
-    pub fn direction_encoding_width(&self) -> usize {
-        3 + 6 * self.direction_frequencies
-    }
 }
 
-/// NeRF positional encoding of `x` `[N, 3]`: `[x, sin(2^0 pi x), cos(2^0 pi x), ...,
-/// sin(2^(L-1) pi x), cos(2^(L-1) pi x)]`, `[N, 3 + 6 L]` (frequency-major).
-pub fn positional_encoding<B: Backend>(x: Tensor<B, 2>, frequencies: usize) -> Tensor<B, 2> {
-    let [n, d] = x.dims();
-    if frequencies == 0 {
-        return x;
-    }
-    let scales: Vec<f32> =
-        (0..frequencies).map(|l| (2.0f64.powi(l as i32) * std::f64::consts::PI) as f32).collect();
-    let scales = Tensor::<B, 1>::from_floats(scales.as_slice(), &x.device()).reshape([1, frequencies, 1]);
-    let scaled = x.clone().unsqueeze_dim::<3>(1) * scales; // [N, L, 3]
-    let waves = Tensor::cat(vec![scaled.clone().sin(), scaled.cos()], 2); // [N, L, 6]
-    Tensor::cat(vec![x, waves.reshape([n, frequencies * 2 * d])], 1)
-}
-
-/// A head: `Linear -> ReLU -> Linear -> ReLU -> Linear`.
-#[derive(Module, Debug)]
-pub struct Head<B: Backend> {
-    hidden1: Linear<B>,
-    hidden2: Linear<B>,
-    output: Linear<B>,
-}
-
-impl<B: Backend> Head<B> {
-    /// A head from `input` features through two hidden layers of width `hidden` to `output`.
-    pub fn new(input: usize, hidden: usize, output: usize, device: &B::Device) -> Self {
-        Self {
-            hidden1: LinearConfig::new(input, hidden).init(device),
-            hidden2: LinearConfig::new(hidden, hidden).init(device),
-            output: LinearConfig::new(hidden, output).init(device),
-        }
-    }
-
-    /// `[N, input]` -> `[N, output]`.
-    pub fn forward(&self, x: Tensor<B, 2>) -> Tensor<B, 2> {
-        let h = relu(self.hidden1.forward(x));
-        let h = relu(self.hidden2.forward(h));
-        self.output.forward(h)
-    }
-}
-
-/// The benchmark decoder: three heads and the NeuS sharpness.
+/// The benchmark decoder: the model's own fields ([`Fields`]: a trunk layer and the SDF, colour
+/// and density heads, one hidden layer each) and the NeuS sharpness.
 #[derive(Module, Debug)]
 pub struct BenchDecoder<B: Backend> {
-    sdf: Head<B>,
-    colour: Head<B>,
-    density: Head<B>,
+    fields: Fields<B>,
     sharpness: Sharpness<B>,
-    point_frequencies: usize,
-    direction_frequencies: usize,
 }
 
 impl<B: RenderOps> BenchDecoder<B> {
-    /// Heads sized for `shape` (SDF and density read point encoding and feature; colour also
-    /// the direction encoding).
-    pub fn new(shape: &DecoderShape, device: &B::Device) -> Self {
-        let geo = shape.point_encoding_width() + shape.channels;
-        let dir = shape.direction_encoding_width();
-        Self {
-            sdf: Head::new(geo, shape.hidden, 1, device),
-            colour: Head::new(geo + dir, shape.hidden, 3, device),
-            density: Head::new(geo, shape.hidden, 1, device),
-            sharpness: SharpnessConfig::new().init(device),
-            point_frequencies: shape.point_frequencies,
-            direction_frequencies: shape.direction_frequencies,
-        }
+    /// The model's fields sized for `shape` (feature channels, hidden width, encodings), run
+    /// with `method` (the fused kernel or burn's tensor ops).
+    pub fn new(shape: &DecoderShape, method: FieldMethod, device: &B::Device) -> Self {
+        let fields = FieldsConfig::new(shape.channels, shape.hidden)
+            .with_position_frequencies(shape.point_frequencies)
+            .with_direction_frequencies(shape.direction_frequencies)
+            .with_method(method);
+        let decoder = Self { fields: fields.init(device), sharpness: SharpnessConfig::new().init(device) };
+        // Draw the lazily initialised weights now, so that `with_method` copies share them.
+        sslcounter_train::trainer::materialise(&decoder);
+        decoder
+    }
+
+    /// The same weights run with another field implementation.
+    pub fn with_method(mut self, method: FieldMethod) -> Self {
+        self.fields.method = method;
+        self
     }
 
     /// Fields at the samples and their compositing.
@@ -194,14 +145,14 @@ impl<B: RenderOps> BenchDecoder<B> {
         let c = volume.dims()[1];
         let u = normalise_points_in_box(samples.points.clone(), aabb)?.reshape([n, 3]); // [N, 3]
         let features = trilinear(volume, u.clone().reshape([1, n, 3]), method)?.reshape([n, c]); // [N, C]
-        let pe_point = positional_encoding(u, self.point_frequencies); // [N, 39]
         let dirs = samples.expanded_directions().reshape([n, 3]);
-        let pe_dir = positional_encoding(dirs, self.direction_frequencies); // [N, 27]
-        let geo = Tensor::cat(vec![pe_point, features], 1); // [N, 55]
-        let sdf = self.sdf.forward(geo.clone()).reshape([k, m]);
-        let colour =
-            sigmoid(self.colour.forward(Tensor::cat(vec![geo.clone(), pe_dir], 1))).reshape([k, m, 3]);
-        let density = relu(self.density.forward(geo)).reshape([k, m]);
+        let out = self
+            .fields
+            .forward(u, features, dirs)
+            .map_err(|e| BenchError::Invalid { name: "fields", detail: e.to_string() })?;
+        let sdf = out.sdf.reshape([k, m]);
+        let colour = out.rgb.reshape([k, m, 3]);
+        let density = out.density.reshape([k, m]);
         Ok(composite(samples, sdf, colour, density, self.sharpness.beta())?)
     }
 }
@@ -392,26 +343,19 @@ mod tests {
     type TestBackend = burn::backend::Autodiff<burn::backend::NdArray>;
 
     #[test]
-    fn encodings_have_the_documented_widths() {
-        let device = Default::default();
-        let x = Tensor::<TestBackend, 2>::zeros([5, 3], &device);
-        assert_eq!(positional_encoding(x.clone(), 6).dims(), [5, 39]);
-        assert_eq!(positional_encoding(x.clone(), 4).dims(), [5, 27]);
-        // cos(0) = 1 in every cosine slot, sin(0) = 0 elsewhere.
-        let pe: Vec<f32> = positional_encoding(x, 1).into_data().to_vec().unwrap();
-        assert_eq!(&pe[..9], &[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0]);
-    }
-
-    #[test]
     fn a_small_step_runs_and_gives_a_finite_loss() {
         let device = Default::default();
         let shape =
             DecoderShape { rays: 16, samples: 8, channels: 4, z: 2, y: 6, x: 6, ..DecoderShape::default() };
         let inputs = bench_inputs::<TestBackend>(&shape, 1, &device).unwrap();
-        let decoder = BenchDecoder::new(&shape, &device);
+        let decoder = BenchDecoder::new(&shape, FieldMethod::Fused, &device);
+        let reference = decoder.clone().with_method(FieldMethod::Reference);
         for method in [TrilinearMethod::Gather, TrilinearMethod::GridSampleSlices] {
             let loss = decoder_step(&decoder, &inputs, shape.samples, method, 3).unwrap();
             assert!(loss.is_finite() && loss > 0.0);
+            // The same weights through burn's tensor ops: the same loss to rounding.
+            let other = decoder_step(&reference, &inputs, shape.samples, method, 3).unwrap();
+            assert!((loss - other).abs() <= 1e-5 * loss.abs(), "{loss} vs {other}");
             let chunked = decoder_step_chunked(&decoder, &inputs, shape.samples, method, 3, 5).unwrap();
             assert!(chunked.is_finite() && chunked > 0.0);
         }

@@ -7,6 +7,9 @@
 //!   `sslcounter_render::trilinear::trilinear_gather`.
 //! - [`composite`]: NeuS compositing along rays ([`composite_forward`], [`composite_backward`]),
 //!   the semantics of `sslcounter_render::composite::composite_reference`.
+//! - [`fields`]: the decoder's field network (positional encodings, trunk, heads) over blocks of
+//!   points ([`fields_forward`], [`fields_backward`]), the semantics of
+//!   `sslcounter_render::fields::field_network_reference`.
 //!
 //! Why hand-written: with burn's CPU backends each of these is a long chain of small tensor
 //! operations (the trilinear lookup alone is 8 row selects, the weight products and sums, each
@@ -91,18 +94,22 @@
 //! - **`d t`.** Returned as well (through the interval midpoints of the depth), although the
 //!   reference's sample distances usually do not require a gradient.
 //!
-//! Everything is safe Rust (`unsafe` is forbidden); the inner loops are written over slices so
-//! that they auto-vectorise (channel loops, the fixed-lane dot product, elementwise passes
-//! along a ray).
+//! Everything is safe Rust except one function: the field network's matrix products call the
+//! `gemm` crate (runtime-dispatched SIMD kernels, the ones burn-flex uses), whose entry point
+//! takes raw pointers; `fields::matmul` checks every extent before that call. `unsafe` is denied
+//! everywhere else. The other inner loops are written over slices so that they auto-vectorise
+//! (channel loops, the fixed-lane dot product, elementwise passes along a ray).
 
-#![forbid(unsafe_code)]
+#![deny(unsafe_code)]
 
 pub mod composite;
 pub mod error;
+pub mod fields;
 pub mod trilinear;
 
 pub use composite::{
     composite_backward, composite_forward, CompositeGrads, CompositeInputs, CompositeOutputGrads, Composited,
 };
 pub use error::{KernelError, Result};
+pub use fields::{fields_backward, fields_forward, FieldGrads, FieldInputs, FieldNetShape, HeadShape};
 pub use trilinear::{trilinear_backward, trilinear_forward, TrilinearGrads, VolumeShape};

@@ -193,34 +193,9 @@ pub fn apply_conv2d<B: Backend>(conv: &Conv2d<B>, x: Tensor<B, 4>, kernel: ConvK
     }
 }
 
-/// Frequencies `2^k pi`, `k = 0 .. L - 1`, of the positional encoding.
-fn frequencies(levels: usize) -> Vec<f32> {
-    (0..levels).map(|k| (2.0f64.powi(k as i32) * std::f64::consts::PI) as f32).collect()
-}
-
-/// Width of [`positional_encoding`] of a 3-vector with `levels` frequencies: `3 + 6 L` (39 for
-/// `L = 6`, 27 for `L = 4`).
-pub const fn encoded_width(levels: usize) -> usize {
-    3 + 6 * levels
-}
-
-/// NeRF positional encoding of 3-vectors.
-///
-/// `x` is `[N, 3]`; returns `[N, 3 + 6 L]` laid out as `[x, sin(2^0 pi x), ..., sin(2^(L-1) pi
-/// x), cos(2^0 pi x), ..., cos(2^(L-1) pi x)]` (each block 3 wide, frequency-major). `L = 0`
-/// returns `x` itself.
-pub fn positional_encoding<B: Backend>(x: Tensor<B, 2>, levels: usize) -> Tensor<B, 2> {
-    if levels == 0 {
-        return x;
-    }
-    let [n, d] = x.dims();
-    let freqs =
-        Tensor::<B, 1>::from_floats(frequencies(levels).as_slice(), &x.device()).reshape([1, levels, 1]);
-    let scaled = x.clone().reshape([n, 1, d]) * freqs; // [N, L, 3]
-    let sin = scaled.clone().sin().reshape([n, levels * d]);
-    let cos = scaled.cos().reshape([n, levels * d]);
-    Tensor::cat(vec![x, sin, cos], 1) // [N, 3 + 6 L]
-}
+/// The positional encoding and its width, shared with the renderer's field network (one
+/// definition: `sslcounter_render::fields`).
+pub use sslcounter_render::fields::{encoded_width, positional_encoding};
 
 /// A 2D convolution (no bias) followed by [`GroupNorm`] and an optional ReLU.
 #[derive(Config, Debug)]
@@ -594,21 +569,6 @@ mod tests {
         let up = upsample2x_nearest(x, [3, 4]);
         assert_eq!(up.dims(), [1, 1, 3, 4]);
         assert_eq!(values(up), vec![1.0, 1.0, 2.0, 2.0, 1.0, 1.0, 2.0, 2.0, 3.0, 3.0, 4.0, 4.0]);
-    }
-
-    #[test]
-    fn positional_encoding_layout() {
-        let d = Default::default();
-        let x = Tensor::<TestBackend, 2>::from_floats([[0.25, -0.5, 1.0]], &d);
-        let e = positional_encoding(x, 6);
-        assert_eq!(e.dims(), [1, encoded_width(6)]);
-        assert_eq!(encoded_width(6), 39);
-        assert_eq!(encoded_width(4), 27);
-        let v = values(e);
-        assert_eq!(&v[..3], &[0.25, -0.5, 1.0]);
-        // sin(2 pi * 0.25) is the second frequency's first entry; cos block starts at 3 + 18.
-        assert!((v[3 + 3] - 1.0).abs() < 1e-6);
-        assert!((v[21] - (std::f32::consts::PI * 0.25).cos()).abs() < 1e-6);
     }
 
     #[test]

@@ -9,7 +9,10 @@
 //! - `d` is the unit viewing direction in world coordinates, encoded with `direction_frequencies`
 //!   octaves (27 values for 4); only the colour depends on it.
 //!
-//! A shared trunk (`trunk_layers` ReLU layers over `[PE(p), f]`) feeds three heads.
+//! A shared trunk (`trunk_layers` ReLU layers over `[PE(p), f]`) feeds three heads. The layers
+//! are burn `Linear` modules (checkpoints keep their layout); a forward pass concatenates their
+//! weights and runs them as one operation, [`sslcounter_render::RenderOps::field_network`]
+//! (a fused kernel on the CPU backends, burn tensor ops elsewhere).
 //!
 //! **SDF and its geometric initialisation.** `s(p) = (p_z - ground_z) + h_SDF(p, f)`: a fixed
 //! plane term plus a learned residual whose output layer starts with weights in
@@ -36,12 +39,14 @@
 use burn::config::Config;
 use burn::module::{Initializer, Module, Param};
 use burn::nn::{Linear, LinearConfig};
-use burn::tensor::activation::{relu, sigmoid};
+use burn::tensor::activation::sigmoid;
 use burn::tensor::backend::Backend;
 use burn::tensor::Tensor;
+use sslcounter_render::fields::{field_network, FieldMethod, FieldNetShape, HeadShape};
+use sslcounter_render::RenderOps;
 
-use crate::blocks::{encoded_width, inverse_softplus, positional_encoding, softplus, Mlp, MlpConfig};
-use crate::error::{invalid, ModelResult};
+use crate::blocks::{encoded_width, inverse_softplus, softplus, Mlp, MlpConfig};
+use crate::error::{invalid, ModelError, ModelResult};
 
 /// The three fields and their shared trunk.
 #[derive(Config, Debug)]
@@ -71,6 +76,9 @@ pub struct FieldsConfig {
     /// Density (people per voxel) the density head predicts at initialisation.
     #[config(default = 1e-4)]
     pub init_density: f64,
+    /// Implementation of the network's forward and backward (the same values to rounding).
+    #[config(default = "FieldMethod::Fused")]
+    pub method: FieldMethod,
 }
 
 /// See [`FieldsConfig`].
@@ -90,6 +98,9 @@ pub struct Fields<B: Backend> {
     pub direction_frequencies: usize,
     /// Ground-plane height of the SDF's plane term, normalised units.
     pub ground_z: f64,
+    /// Implementation of the network ([`FieldMethod`]).
+    #[module(skip)]
+    pub method: FieldMethod,
 }
 
 /// Per-point outputs of the fields.
@@ -179,6 +190,7 @@ impl FieldsConfig {
             position_frequencies: self.position_frequencies,
             direction_frequencies: self.direction_frequencies,
             ground_z: self.ground_z,
+            method: self.method,
         }
     }
 
@@ -215,21 +227,80 @@ impl FieldsConfig {
     }
 }
 
-impl<B: Backend> Fields<B> {
-    /// Trunk features `[N, W]` from normalised points `[N, 3]` and volume features `[N, C]`.
-    pub fn trunk(&self, points: Tensor<B, 2>, features: Tensor<B, 2>) -> Tensor<B, 2> {
-        let pe = positional_encoding(points, self.position_frequencies); // [N, 3 + 6 L]
-        let mut h = Tensor::cat(vec![pe, features], 1); // [N, 3 + 6 L + C]
+/// Which heads a forward pass evaluates (the output columns, in this order).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Heads {
+    /// SDF, density, colour: `[N, 5]`.
+    All,
+    /// SDF alone: `[N, 1]`.
+    Sdf,
+    /// Density alone: `[N, 1]`.
+    Density,
+}
+
+/// A linear layer's weight `[in, out]` and bias `[out]`, flattened, for the flat parameters.
+fn flat_layer<B: Backend>(layer: &Linear<B>, parts: &mut Vec<Tensor<B, 1>>) {
+    let weight = layer.weight.val();
+    let [_, outputs] = weight.dims();
+    parts.push(weight.flatten(0, 1));
+    parts.push(match &layer.bias {
+        Some(b) => b.val(),
+        None => Tensor::zeros([outputs], &layer.weight.device()),
+    });
+}
+
+/// The output widths of a head's hidden layers.
+fn hidden_widths<B: Backend>(mlp: &Mlp<B>) -> Vec<usize> {
+    mlp.hidden.iter().map(|l| l.weight.dims()[1]).collect()
+}
+
+impl<B: RenderOps> Fields<B> {
+    /// The network's shape for `heads`, and its parameters in that shape's flat layout.
+    fn network(&self, features: usize, heads: Heads) -> (FieldNetShape, Tensor<B, 1>) {
+        let mut parts = Vec::new();
         for layer in &self.trunk {
-            h = relu(layer.forward(h));
+            flat_layer(layer, &mut parts);
         }
-        h
+        let picked: &[(&Mlp<B>, bool)] = match heads {
+            Heads::All => &[(&self.sdf, false), (&self.density, false), (&self.rgb, true)],
+            Heads::Sdf => &[(&self.sdf, false)],
+            Heads::Density => &[(&self.density, false)],
+        };
+        let mut shapes = Vec::with_capacity(picked.len());
+        for &(mlp, direction) in picked {
+            for layer in &mlp.hidden {
+                flat_layer(layer, &mut parts);
+            }
+            flat_layer(&mlp.output, &mut parts);
+            let outputs = mlp.output.weight.dims()[1];
+            shapes.push(HeadShape { hidden: hidden_widths(mlp), outputs, direction });
+        }
+        let shape = FieldNetShape {
+            position_levels: self.position_frequencies,
+            direction_levels: self.direction_frequencies,
+            feature_channels: features,
+            trunk: self.trunk.iter().map(|l| l.weight.dims()[1]).collect(),
+            heads: shapes,
+        };
+        (shape, Tensor::cat(parts, 0))
     }
 
-    /// The SDF from trunk features `h [N, W]` and the points `[N, 3]` that produced them; `[N, 1]`.
-    fn sdf_from_trunk(&self, h: Tensor<B, 2>, points: Tensor<B, 2>) -> Tensor<B, 2> {
-        let plane = points.narrow(1, 2, 1) - self.ground_z; // [N, 1]
-        plane + self.sdf.forward(h)
+    /// The picked heads' raw outputs at normalised points `[N, 3]` with features `[N, C]` (and
+    /// directions `[N, 3]` for the colour).
+    fn raw(
+        &self,
+        heads: Heads,
+        points: Tensor<B, 2>,
+        features: Tensor<B, 2>,
+        directions: Option<Tensor<B, 2>>,
+    ) -> ModelResult<Tensor<B, 2>> {
+        let (shape, params) = self.network(features.dims()[1], heads);
+        field_network(self.method, &shape, params, points, features, directions).map_err(ModelError::from)
+    }
+
+    /// The SDF's plane term `p_z - ground_z` `[N, 1]` of points `[N, 3]`.
+    fn plane(&self, points: Tensor<B, 2>) -> Tensor<B, 2> {
+        points.narrow(1, 2, 1) - self.ground_z
     }
 
     /// All three fields at normalised points `[N, 3]` with volume features `[N, C]` and unit
@@ -239,25 +310,25 @@ impl<B: Backend> Fields<B> {
         points: Tensor<B, 2>,
         features: Tensor<B, 2>,
         directions: Tensor<B, 2>,
-    ) -> FieldOutputs<B> {
-        let h = self.trunk(points.clone(), features); // [N, W]
-        let sdf = self.sdf_from_trunk(h.clone(), points); // [N, 1]
-        let density = softplus(self.density.forward(h.clone())); // [N, 1]
-        let pe_d = positional_encoding(directions, self.direction_frequencies); // [N, 3 + 6 L_d]
-        let rgb = sigmoid(self.rgb.forward(Tensor::cat(vec![h, pe_d], 1))); // [N, 3]
-        FieldOutputs { sdf, rgb, density }
+    ) -> ModelResult<FieldOutputs<B>> {
+        let out = self.raw(Heads::All, points.clone(), features, Some(directions))?; // [N, 5]
+        Ok(FieldOutputs {
+            sdf: self.plane(points) + out.clone().narrow(1, 0, 1),
+            density: softplus(out.clone().narrow(1, 1, 1)),
+            rgb: sigmoid(out.narrow(1, 2, 3)),
+        })
     }
 
     /// The SDF alone at normalised points `[N, 3]` with features `[N, C]`; `[N, 1]`.
-    pub fn sdf(&self, points: Tensor<B, 2>, features: Tensor<B, 2>) -> Tensor<B, 2> {
-        let h = self.trunk(points.clone(), features);
-        self.sdf_from_trunk(h, points)
+    pub fn sdf(&self, points: Tensor<B, 2>, features: Tensor<B, 2>) -> ModelResult<Tensor<B, 2>> {
+        let raw = self.raw(Heads::Sdf, points.clone(), features, None)?;
+        Ok(self.plane(points) + raw)
     }
 
     /// The density alone at normalised points `[N, 3]` with features `[N, C]`; `[N, 1]`,
     /// non-negative.
-    pub fn density(&self, points: Tensor<B, 2>, features: Tensor<B, 2>) -> Tensor<B, 2> {
-        softplus(self.density.forward(self.trunk(points, features)))
+    pub fn density(&self, points: Tensor<B, 2>, features: Tensor<B, 2>) -> ModelResult<Tensor<B, 2>> {
+        Ok(softplus(self.raw(Heads::Density, points, features, None)?))
     }
 }
 
@@ -283,15 +354,56 @@ mod tests {
             let p = Tensor::<TestBackend, 2>::random([50, 3], Distribution::Uniform(-1.0, 1.0), &d);
             let f = Tensor::<TestBackend, 2>::random([50, 8], Distribution::Normal(0.0, 3.0), &d);
             let dir = Tensor::<TestBackend, 2>::random([50, 3], Distribution::Uniform(-1.0, 1.0), &d);
-            let out = fields.forward(p.clone(), f.clone(), dir);
+            let out = fields.forward(p.clone(), f.clone(), dir).unwrap();
             assert_eq!(out.sdf.dims(), [50, 1]);
             assert_eq!(out.rgb.dims(), [50, 3]);
             assert_eq!(out.density.dims(), [50, 1]);
             assert!(values(out.rgb).iter().all(|c| (0.0..=1.0).contains(c)));
             let density = values(out.density.clone());
             assert!(density.iter().all(|x| *x >= 0.0));
-            assert_eq!(values(fields.density(p.clone(), f.clone())), density);
-            assert_eq!(values(fields.sdf(p, f)), values(out.sdf));
+            assert_eq!(values(fields.density(p.clone(), f.clone()).unwrap()), density);
+            assert_eq!(values(fields.sdf(p, f).unwrap()), values(out.sdf));
         }
+    }
+
+    /// The fused network (the test backend, ndarray f32, has the kernel) and the burn reference
+    /// give the same fields and the same parameter and feature gradients.
+    #[test]
+    fn fused_and_reference_methods_agree() {
+        use burn::backend::Autodiff;
+        type Ad = Autodiff<TestBackend>;
+        let d = Default::default();
+        let cfg = FieldsConfig::new(6, 12).with_position_frequencies(3).with_direction_frequencies(2);
+        let fused = cfg.init::<Ad>(&d);
+        let p = Tensor::<Ad, 2>::random([70, 3], Distribution::Uniform(-1.0, 1.0), &d);
+        let f = Tensor::<Ad, 2>::random([70, 6], Distribution::Normal(0.0, 1.0), &d);
+        let dir = Tensor::<Ad, 2>::random([70, 3], Distribution::Uniform(-1.0, 1.0), &d);
+        // burn draws parameters on first access: a forward pass draws them all, so that the
+        // copy below shares them.
+        let _ = fused.forward(p.clone(), f.clone(), dir.clone()).unwrap();
+        let reference = Fields { method: FieldMethod::Reference, ..fused.clone() };
+        let run = |fields: &Fields<Ad>| {
+            let f = f.clone().require_grad();
+            let out = fields.forward(p.clone(), f.clone(), dir.clone()).unwrap();
+            let loss = out.sdf.clone().sum() * 0.3
+                + out.rgb.clone().powi_scalar(2).sum()
+                + out.density.clone().sum();
+            let grads = loss.backward();
+            let trunk = fields.trunk[0].weight.grad(&grads).unwrap();
+            let rgb = fields.rgb.output.weight.grad(&grads).unwrap();
+            (out.sdf.inner(), out.rgb.inner(), out.density.inner(), f.grad(&grads).unwrap(), trunk, rgb)
+        };
+        let close = |a: Vec<f32>, b: Vec<f32>, what: &str| {
+            let scale = b.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+            let diff = a.iter().zip(&b).fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
+            assert!(diff <= 1e-5 * scale, "{what}: {diff}");
+        };
+        let (a, b) = (run(&fused), run(&reference));
+        close(values(a.0), values(b.0), "sdf");
+        close(values(a.1), values(b.1), "rgb");
+        close(values(a.2), values(b.2), "density");
+        close(values(a.3), values(b.3), "feature gradient");
+        close(values(a.4), values(b.4), "trunk weight gradient");
+        close(values(a.5), values(b.5), "colour head weight gradient");
     }
 }

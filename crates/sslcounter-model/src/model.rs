@@ -350,7 +350,7 @@ impl<B: RenderOps> SslCounter<B> {
         }
         let n = z * y * x;
         let features = volume.reshape([c, n]).swap_dims(0, 1); // [N, C]
-        let density = self.fields.density(plan.centres_normalised.clone(), features); // [N, 1]
+        let density = self.fields.density(plan.centres_normalised.clone(), features)?; // [N, 1]
         Ok(density.reshape([1, 1, z, y, x]))
     }
 
@@ -386,21 +386,21 @@ impl<B: RenderOps> SslCounter<B> {
             });
         }
         let features = self.sample_volume(volume, points.clone())?;
-        Ok(self.fields.forward(points, features, directions))
+        self.fields.forward(points, features, directions)
     }
 
     /// The SDF alone at normalised points `[N, 3]`: `[N, 1]` (for finite-difference eikonal
     /// terms, which need no colour).
     pub fn query_sdf(&self, volume: Tensor<B, 5>, points: Tensor<B, 2>) -> ModelResult<Tensor<B, 2>> {
         let features = self.sample_volume(volume, points.clone())?;
-        Ok(self.fields.sdf(points, features))
+        self.fields.sdf(points, features)
     }
 
     /// The density alone at normalised points `[N, 3]`: `[N, 1]`, people per voxel of the
     /// model's grid.
     pub fn query_density(&self, volume: Tensor<B, 5>, points: Tensor<B, 2>) -> ModelResult<Tensor<B, 2>> {
         let features = self.sample_volume(volume, points.clone())?;
-        Ok(self.fields.density(points, features))
+        self.fields.density(points, features)
     }
 
     /// Replaces the backbone's weights with a record (the pretrained-weights seam): for example

@@ -11,7 +11,8 @@
 //!    [`sampling::upsample`] adds weight-guided samples (inverse-CDF, no gradient).
 //! 3. [`trilinear::trilinear`] reads features `[B, N, C]` from a volume `[B, C, Z, Y, X]` at
 //!    normalised points (border-clamped, `align_corners = false`).
-//! 4. The model predicts SDF, colour and density per point; [`composite::composite`] turns them
+//! 4. The model predicts SDF, colour and density per point with the field network of [`fields`]
+//!    (one operation over the flat parameters of its layers); [`composite::composite`] turns them
 //!    into a [`composite::Composited`] with the NeuS opacity of [`neus`] and a learnable
 //!    [`neus::Sharpness`].
 //!
@@ -22,6 +23,7 @@
 
 pub mod composite;
 pub mod error;
+pub mod fields;
 pub mod neus;
 pub mod ops;
 pub mod pixels;

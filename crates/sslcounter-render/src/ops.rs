@@ -8,11 +8,11 @@
 //!
 //! What runs where:
 //!
-//! | backend | [`RenderOps::trilinear_lookup`] | [`RenderOps::neus_composite`] |
-//! | --- | --- | --- |
-//! | burn-ndarray (f32), burn-flex | the fused CPU kernel of `sslcounter-kernels`, forward and backward | the same |
-//! | `Autodiff<B>` | B's fused kernel as one autodiff node with a hand-written backward, if B has one; else the reference under burn's autodiff | the same |
-//! | burn-ndarray (f64), burn-wgpu | the reference ([`crate::trilinear::trilinear_gather`]) | the reference ([`crate::composite::composite_reference`]) |
+//! | backend | [`RenderOps::trilinear_lookup`] | [`RenderOps::neus_composite`] | [`RenderOps::field_network`] |
+//! | --- | --- | --- | --- |
+//! | burn-ndarray (f32), burn-flex | the fused CPU kernel of `sslcounter-kernels`, forward and backward | the same | the same |
+//! | `Autodiff<B>` | B's fused kernel as one autodiff node with a hand-written backward, if B has one; else the reference under burn's autodiff | the same | the same |
+//! | burn-ndarray (f64), burn-wgpu | the reference ([`crate::trilinear::trilinear_gather`]) | the reference ([`crate::composite::composite_reference`]) | the reference ([`crate::fields::field_network_reference`]) |
 //!
 //! burn's autodiff nodes have one output each, so the compositing node's output packs every
 //! per-ray result into `[K, 6 + M]` (depth, colour, density, opacity, then the weights); the
@@ -49,12 +49,13 @@ use burn::tensor::{
     Tensor, TensorData, TensorPrimitive,
 };
 use sslcounter_kernels::{
-    composite_backward, composite_forward, trilinear_backward, trilinear_forward, CompositeInputs,
-    CompositeOutputGrads, VolumeShape,
+    composite_backward, composite_forward, fields_backward, fields_forward, trilinear_backward,
+    trilinear_forward, CompositeInputs, CompositeOutputGrads, FieldInputs, FieldNetShape, VolumeShape,
 };
 
 use crate::composite::{check_composite_shapes, composite_reference, Composited};
 use crate::error::{RenderError, Result};
+use crate::fields::{check_field_shapes, field_network_reference};
 use crate::trilinear::{check_lookup_shapes, trilinear_gather};
 
 /// A burn backend with the renderer's operations; every method has the reference as its default.
@@ -99,6 +100,30 @@ pub trait RenderOps: Backend {
             Ok(unpack(host.forward(), host.m))
         } else {
             composite_reference(t, sdf, colours, densities, beta)
+        }
+    }
+
+    /// Whether [`RenderOps::field_network`] runs the fused kernel (for an `Autodiff<B>`: whether
+    /// B does).
+    const FUSED_FIELDS: bool = false;
+
+    /// The field network (semantics of [`crate::fields::field_network_reference`]),
+    /// differentiable in every input.
+    ///
+    /// - `params`: `[P]`, the layers' weights and biases in the flat layout of `shape`.
+    /// - `points`: `[N, 3]`; `features`: `[N, C]`; `directions`: `[N, 3]` (heads that read it).
+    /// - returns the heads' raw outputs `[N, shape.outputs()]`.
+    fn field_network(
+        shape: &FieldNetShape,
+        params: Tensor<Self, 1>,
+        points: Tensor<Self, 2>,
+        features: Tensor<Self, 2>,
+        directions: Option<Tensor<Self, 2>>,
+    ) -> Result<Tensor<Self, 2>> {
+        if Self::FUSED_FIELDS {
+            Ok(HostFields::read(shape, params, points, features, directions)?.forward())
+        } else {
+            field_network_reference(shape, params, points, features, directions)
         }
     }
 }
@@ -154,7 +179,7 @@ impl<B: Backend> HostLookup<B> {
         let mut out = Vec::with_capacity(self.batch * self.n * c);
         for e in 0..self.batch {
             let (volume, points) = self.entry(e);
-            out.extend(kernel_result(trilinear_forward(volume, self.shape, points)));
+            out.extend(kernel_result("trilinear", trilinear_forward(volume, self.shape, points)));
         }
         Tensor::from_data(TensorData::new(out, [self.batch, self.n, c]), &self.device)
     }
@@ -169,7 +194,8 @@ impl<B: Backend> HostLookup<B> {
         for e in 0..self.batch {
             let (volume, points) = self.entry(e);
             let g = &grad_out[e * per_entry..(e + 1) * per_entry];
-            let grads = kernel_result(trilinear_backward(volume, self.shape, points, g, want_points));
+            let grads =
+                kernel_result("trilinear", trilinear_backward(volume, self.shape, points, g, want_points));
             d_volume.extend(grads.volume);
             if let (Some(all), Some(p)) = (d_points.as_mut(), grads.points) {
                 all.extend(p);
@@ -192,11 +218,13 @@ fn host_f32(what: &'static str, data: TensorData) -> Result<Vec<f32>> {
     })
 }
 
-/// A kernel's result on inputs this module has checked: the shapes were validated by
-/// [`check_lookup_shapes`] and the buffers built from them, so an error is a defect here.
-#[allow(clippy::expect_used)]
-fn kernel_result<T>(result: sslcounter_kernels::Result<T>) -> T {
-    result.expect("sslcounter-render: the fused trilinear kernel rejected inputs whose shapes were checked")
+/// A kernel's result on inputs this module has checked: the shapes were validated (by
+/// [`check_lookup_shapes`], [`check_composite_shapes`], [`check_field_shapes`]) and the buffers
+/// built from them, so an error is a defect here. `kernel` names it in the panic message.
+fn kernel_result<T>(kernel: &str, result: sslcounter_kernels::Result<T>) -> T {
+    result.unwrap_or_else(|e| {
+        panic!("sslcounter-render: the fused {kernel} kernel rejected inputs whose shapes were checked: {e}")
+    })
 }
 
 /// The upstream gradient on the host: burn hands the node a float tensor of its output's shape.
@@ -289,7 +317,7 @@ impl<B: Backend> HostComposite<B> {
 
     /// The packed outputs `[K, 6 + M]` (see [`PACKED_HEAD`]).
     fn forward(&self) -> Tensor<B, 2> {
-        let out = composite_kernel_result(composite_forward(&self.inputs()));
+        let out = kernel_result("compositing", composite_forward(&self.inputs()));
         let (k, m) = (self.k, self.m);
         let width = PACKED_HEAD + m;
         let mut packed = vec![0.0f32; k * width];
@@ -329,7 +357,7 @@ impl<B: Backend> HostComposite<B> {
             opacity: Some(&opacity),
             weights: Some(&weights),
         };
-        let g = composite_kernel_result(composite_backward(&self.inputs(), &upstream));
+        let g = kernel_result("compositing", composite_backward(&self.inputs(), &upstream));
         let d = &self.device;
         (
             Tensor::from_data(TensorData::new(g.t, [k, m]), d),
@@ -353,12 +381,6 @@ fn unpack<B: Backend>(packed: Tensor<B, 2>, m: usize) -> Composited<B> {
     }
 }
 
-/// A compositing kernel's result on inputs this module has checked (see [`kernel_result`]).
-#[allow(clippy::expect_used)]
-fn composite_kernel_result<T>(result: sslcounter_kernels::Result<T>) -> T {
-    result.expect("sslcounter-render: the fused compositing kernel rejected inputs whose shapes were checked")
-}
-
 /// The autodiff node of the fused compositing: parents `[t, sdf, colours, densities, beta]`, one
 /// packed output (burn's nodes have one output each), state the host inputs.
 #[derive(Debug)]
@@ -380,6 +402,103 @@ impl<B: Backend> Backward<B, 5> for CompositeBackward {
             if let Some(node) = node {
                 grads.register::<B>(node.id, g);
             }
+        }
+    }
+}
+
+/// A field-network call's inputs copied to the host (row-major).
+#[derive(Debug)]
+struct HostFields<B: Backend> {
+    shape: FieldNetShape,
+    /// `[P]`.
+    params: Vec<f32>,
+    /// `[N, 3]`.
+    points: Vec<f32>,
+    /// `[N, C]`.
+    features: Vec<f32>,
+    /// `[N, 3]`, when a head reads them.
+    directions: Option<Vec<f32>>,
+    device: B::Device,
+}
+
+impl<B: Backend> HostFields<B> {
+    /// Checks the shapes and copies the inputs (the directions only when a head reads them).
+    fn read(
+        shape: &FieldNetShape,
+        params: Tensor<B, 1>,
+        points: Tensor<B, 2>,
+        features: Tensor<B, 2>,
+        directions: Option<Tensor<B, 2>>,
+    ) -> Result<Self> {
+        check_field_shapes(shape, &params, &points, &features, directions.as_ref())?;
+        let device = points.device();
+        let directions = match directions.filter(|_| shape.needs_directions()) {
+            Some(d) => Some(host_f32("directions", d.into_data())?),
+            None => None,
+        };
+        Ok(Self {
+            shape: shape.clone(),
+            params: host_f32("params", params.into_data())?,
+            points: host_f32("points", points.into_data())?,
+            features: host_f32("features", features.into_data())?,
+            directions,
+            device,
+        })
+    }
+
+    fn inputs(&self) -> FieldInputs<'_> {
+        FieldInputs {
+            points: &self.points,
+            features: &self.features,
+            directions: self.directions.as_deref(),
+            params: &self.params,
+        }
+    }
+
+    fn n(&self) -> usize {
+        self.points.len() / 3
+    }
+
+    /// The heads' raw outputs `[N, outputs]`.
+    fn forward(&self) -> Tensor<B, 2> {
+        let out = kernel_result("field network", fields_forward(&self.shape, &self.inputs()));
+        Tensor::from_data(TensorData::new(out, [self.n(), self.shape.outputs()]), &self.device)
+    }
+}
+
+/// The autodiff node of the fused field network: parents `[params, points, features,
+/// directions]` (the last an untracked placeholder when no head reads directions), state the
+/// host inputs.
+#[derive(Debug)]
+struct FieldsBackward;
+
+impl<B: Backend> Backward<B, 4> for FieldsBackward {
+    type State = Arc<HostFields<B>>;
+
+    fn backward(self, ops: Ops<Self::State, 4>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let grad = Tensor::<B, 2>::from_primitive(TensorPrimitive::Float(grads.consume::<B>(&ops.node)));
+        let grad = host_gradient(grad.into_data());
+        let host = ops.state;
+        let [params, points, features, directions] = ops.parents;
+        let want_directions = directions.is_some() && host.directions.is_some();
+        let g = kernel_result(
+            "field network",
+            fields_backward(&host.shape, &host.inputs(), &grad, points.is_some(), want_directions),
+        );
+        let (n, c, d) = (host.n(), host.shape.feature_channels, &host.device);
+        let upload =
+            |values: Vec<f32>, shape: Vec<usize>| B::float_from_data(TensorData::new(values, shape), d);
+        if let Some(node) = params {
+            grads.register::<B>(node.id, upload(g.params, vec![host.params.len()]));
+        }
+        if let (Some(node), Some(p)) = (points, g.points) {
+            grads.register::<B>(node.id, upload(p, vec![n, 3]));
+        }
+        if let Some(node) = features {
+            grads.register::<B>(node.id, upload(g.features, vec![n, c]));
+        }
+        if let (Some(node), Some(dir)) = (directions, g.directions) {
+            grads.register::<B>(node.id, upload(dir, vec![n, 3]));
         }
     }
 }
@@ -444,12 +563,54 @@ impl<B: RenderOps, C: CheckpointStrategy> RenderOps for Autodiff<B, C> {
         };
         Ok(unpack(Tensor::from_primitive(TensorPrimitive::Float(out)), m))
     }
+
+    const FUSED_FIELDS: bool = B::FUSED_FIELDS;
+
+    fn field_network(
+        shape: &FieldNetShape,
+        params: Tensor<Self, 1>,
+        points: Tensor<Self, 2>,
+        features: Tensor<Self, 2>,
+        directions: Option<Tensor<Self, 2>>,
+    ) -> Result<Tensor<Self, 2>> {
+        if !B::FUSED_FIELDS {
+            return field_network_reference(shape, params, points, features, directions);
+        }
+        check_field_shapes(shape, &params, &points, &features, directions.as_ref())?;
+        // A placeholder parent when no head reads directions (untracked: no gradient).
+        let directions = match directions.filter(|_| shape.needs_directions()) {
+            Some(d) => d,
+            None => Tensor::zeros([0, 3], &points.device()),
+        };
+        let params = params.into_primitive().tensor();
+        let points = points.into_primitive().tensor();
+        let features = features.into_primitive().tensor();
+        let directions = directions.into_primitive().tensor();
+        let read_directions = shape
+            .needs_directions()
+            .then(|| Tensor::<B, 2>::from_primitive(TensorPrimitive::Float(directions.primitive.clone())));
+        let host = HostFields::<B>::read(
+            shape,
+            Tensor::from_primitive(TensorPrimitive::Float(params.primitive.clone())),
+            Tensor::from_primitive(TensorPrimitive::Float(points.primitive.clone())),
+            Tensor::from_primitive(TensorPrimitive::Float(features.primitive.clone())),
+            read_directions,
+        )?;
+        let out = host.forward().into_primitive().tensor();
+        let nodes = [params.node, points.node, features.node, directions.node];
+        let out = match FieldsBackward.prepare::<C>(nodes).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish(Arc::new(host), out),
+            OpsKind::UnTracked(prep) => prep.finish(out),
+        };
+        Ok(Tensor::from_primitive(TensorPrimitive::Float(out)))
+    }
 }
 
 #[cfg(any(feature = "ndarray", test))]
 impl RenderOps for burn::backend::NdArray<f32> {
     const FUSED_TRILINEAR: bool = true;
     const FUSED_COMPOSITE: bool = true;
+    const FUSED_FIELDS: bool = true;
 }
 
 /// The reference: the f64 finite-difference tests check it, and the kernels are f32.
@@ -460,6 +621,7 @@ impl RenderOps for burn::backend::NdArray<f64> {}
 impl RenderOps for burn::backend::Flex {
     const FUSED_TRILINEAR: bool = true;
     const FUSED_COMPOSITE: bool = true;
+    const FUSED_FIELDS: bool = true;
 }
 
 /// The reference (no GPU kernel yet).
@@ -698,6 +860,106 @@ mod tests {
         assert!(matches!(
             Cpu::neus_composite(empty.clone(), empty.clone(), Tensor::zeros([k, 0, 3], &d), empty, beta),
             Err(RenderError::Invalid { name: "samples per ray", .. })
+        ));
+    }
+
+    /// A shrunk version of the model's fields: a trunk layer and SDF, density and colour heads.
+    fn field_shape(trunk: usize) -> FieldNetShape {
+        use crate::fields::HeadShape;
+        let head = |outputs, direction| HeadShape { hidden: vec![6], outputs, direction };
+        FieldNetShape {
+            position_levels: 3,
+            direction_levels: 2,
+            feature_channels: 4,
+            trunk: vec![8; trunk],
+            heads: vec![head(1, false), head(1, false), head(3, true)],
+        }
+    }
+
+    /// The fused field network against the reference, both f32, forward and every gradient
+    /// (params, points, features, directions), over more points than one kernel block.
+    #[test]
+    fn fused_field_network_equals_the_reference() {
+        let device = Default::default();
+        for trunk in [1, 0, 2] {
+            let shape = field_shape(trunk);
+            let n = sslcounter_kernels::fields::POINTS_PER_BLOCK + 300;
+            Cpu::seed(&device, 21);
+            let params =
+                Tensor::<Cpu, 1>::random([shape.param_count()], Distribution::Uniform(-0.5, 0.5), &device);
+            let points = Tensor::<Cpu, 2>::random([n, 3], Distribution::Uniform(-1.0, 1.0), &device);
+            let features = Tensor::<Cpu, 2>::random([n, 4], Distribution::Normal(0.0, 1.0), &device);
+            let dirs = Tensor::<Cpu, 2>::random([n, 3], Distribution::Uniform(-1.0, 1.0), &device);
+            let fused = Cpu::field_network(
+                &shape,
+                params.clone(),
+                points.clone(),
+                features.clone(),
+                Some(dirs.clone()),
+            )
+            .unwrap();
+            let reference = field_network_reference(
+                &shape,
+                params.clone(),
+                points.clone(),
+                features.clone(),
+                Some(dirs.clone()),
+            )
+            .unwrap();
+            assert!(rel_diff(fused, reference) < 1e-5, "forward, trunk {trunk}");
+
+            let probe =
+                Tensor::<Ad, 2>::from_inner(Tensor::random([n, 5], Distribution::Normal(0.0, 1.0), &device));
+            let grads = |fused: bool| {
+                let w = Tensor::<Ad, 1>::from_inner(params.clone()).require_grad();
+                let p = Tensor::<Ad, 2>::from_inner(points.clone()).require_grad();
+                let f = Tensor::<Ad, 2>::from_inner(features.clone()).require_grad();
+                let d = Tensor::<Ad, 2>::from_inner(dirs.clone()).require_grad();
+                let out = if fused {
+                    Ad::field_network(&shape, w.clone(), p.clone(), f.clone(), Some(d.clone()))
+                } else {
+                    field_network_reference(&shape, w.clone(), p.clone(), f.clone(), Some(d.clone()))
+                }
+                .unwrap();
+                let g = (out * probe.clone()).sum().backward();
+                (w.grad(&g).unwrap(), p.grad(&g).unwrap(), f.grad(&g).unwrap(), d.grad(&g).unwrap())
+            };
+            let (fw, fp, ff, fd) = grads(true);
+            let (rw, rp, rf, rd) = grads(false);
+            assert!(rel_diff(fw, rw) < 1e-5, "params gradient, trunk {trunk}");
+            assert!(rel_diff(fp, rp) < 1e-5, "points gradient, trunk {trunk}");
+            assert!(rel_diff(ff, rf) < 1e-5, "features gradient, trunk {trunk}");
+            assert!(rel_diff(fd, rd) < 1e-5, "directions gradient, trunk {trunk}");
+        }
+    }
+
+    #[test]
+    fn fused_field_network_without_directions_tracks_what_requires_grad() {
+        use crate::fields::HeadShape;
+        let device = Default::default();
+        // Density alone: no head reads directions, none given.
+        let shape = FieldNetShape {
+            heads: vec![HeadShape { hidden: vec![6], outputs: 1, direction: false }],
+            ..field_shape(1)
+        };
+        let params =
+            Tensor::<Cpu, 1>::random([shape.param_count()], Distribution::Uniform(-0.5, 0.5), &device);
+        let points = Tensor::<Cpu, 2>::random([50, 3], Distribution::Uniform(-1.0, 1.0), &device);
+        let features = Tensor::<Cpu, 2>::random([50, 4], Distribution::Normal(0.0, 1.0), &device);
+        let w = Tensor::<Ad, 1>::from_inner(params.clone()).require_grad();
+        let f = Tensor::<Ad, 2>::from_inner(features.clone()).require_grad();
+        let p = Tensor::<Ad, 2>::from_inner(points.clone());
+        let out = Ad::field_network(&shape, w.clone(), p.clone(), f.clone(), None).unwrap();
+        assert_eq!(out.dims(), [50, 1]);
+        let g = out.sum().backward();
+        assert!(w.grad(&g).is_some() && f.grad(&g).is_some() && p.grad(&g).is_none());
+        let a = Cpu::field_network(&shape, params.clone(), points.clone(), features.clone(), None).unwrap();
+        let b = Cpu::field_network(&shape, params, points, features.clone(), None).unwrap();
+        assert_eq!(a.into_data().to_vec::<f32>().unwrap(), b.into_data().to_vec::<f32>().unwrap());
+        let wrong = Tensor::<Cpu, 1>::zeros([3], &device);
+        assert!(matches!(
+            Cpu::field_network(&shape, wrong, Tensor::zeros([50, 3], &device), features, None),
+            Err(RenderError::Shape { what: "params", .. })
         ));
     }
 }

@@ -163,8 +163,15 @@ pub fn init_system<B: burn::tensor::backend::Backend>(
     B::seed(device, seed);
     let system = System::new(model, device)?;
     // burn initialises parameters lazily, on first access; draw them all now, under the lock.
-    system.visit(&mut Materialise);
+    materialise(&system);
     Ok(system)
+}
+
+/// Draws every lazily initialised parameter of `module` now. burn initialises a parameter on its
+/// first access, so a module cloned before that gives each copy its own random draw; after this
+/// call clones share the values.
+pub fn materialise<B: burn::tensor::backend::Backend, M: burn::module::Module<B>>(module: &M) {
+    module.visit(&mut Materialise);
 }
 
 /// Touches every parameter so that lazily initialised ones are drawn.
