@@ -330,7 +330,7 @@ fn report(decoder_json: &Path) -> Result<String> {
         }
         for d in run["decoder_chunked"].as_array().into_iter().flatten() {
             out.push_str(&format!(
-                "| {backend} | gather, chunks of {} rays | {:.1} | {:.0} |\n",
+                "| {backend} | fused, chunks of {} rays | {:.1} | {:.0} |\n",
                 d["chunk_rays"],
                 d["median_ms"].as_f64().unwrap_or(f64::NAN),
                 d["samples_per_s"].as_f64().unwrap_or(f64::NAN)
