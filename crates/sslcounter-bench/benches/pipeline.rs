@@ -228,9 +228,9 @@ fn small_setup<B: RenderAutodiff>(
     cfg.height = ((f64::from(cfg.height) * scale) as u32).max(16);
     let dataset = generate(&cfg)?;
     let config = TrainConfig::small().resolved_for(dataset.depth_prior)?;
-    let mut network = model_config(&config, &dataset)?;
-    network.fields.method = fields;
-    let system = init_system::<B>(&network, 0, device)?;
+    let network = model_config(&config, &dataset)?;
+    let mut system = init_system::<B>(&network, 0, device)?;
+    system.network.fields.method = fields;
     Ok(StepSetup { dataset, config, system })
 }
 

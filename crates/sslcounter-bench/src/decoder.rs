@@ -115,9 +115,10 @@ impl<B: RenderOps> BenchDecoder<B> {
     pub fn new(shape: &DecoderShape, method: FieldMethod, device: &B::Device) -> Self {
         let fields = FieldsConfig::new(shape.channels, shape.hidden)
             .with_position_frequencies(shape.point_frequencies)
-            .with_direction_frequencies(shape.direction_frequencies)
-            .with_method(method);
-        let decoder = Self { fields: fields.init(device), sharpness: SharpnessConfig::new().init(device) };
+            .with_direction_frequencies(shape.direction_frequencies);
+        let mut fields = fields.init(device);
+        fields.method = method;
+        let decoder = Self { fields, sharpness: SharpnessConfig::new().init(device) };
         // Draw the lazily initialised weights now, so that `with_method` copies share them.
         sslcounter_train::trainer::materialise(&decoder);
         decoder

@@ -76,9 +76,6 @@ pub struct FieldsConfig {
     /// Density (people per voxel) the density head predicts at initialisation.
     #[config(default = 1e-4)]
     pub init_density: f64,
-    /// Implementation of the network's forward and backward (the same values to rounding).
-    #[config(default = "FieldMethod::Fused")]
-    pub method: FieldMethod,
 }
 
 /// See [`FieldsConfig`].
@@ -98,7 +95,9 @@ pub struct Fields<B: Backend> {
     pub direction_frequencies: usize,
     /// Ground-plane height of the SDF's plane term, normalised units.
     pub ground_z: f64,
-    /// Implementation of the network ([`FieldMethod`]).
+    /// Implementation of the network ([`FieldMethod`]; the same values to rounding). A run-time
+    /// choice, not part of the config or the record: [`FieldsConfig::init`] picks the default
+    /// (fused where the backend has the kernel); set it on the module to compare.
     #[module(skip)]
     pub method: FieldMethod,
 }
@@ -190,7 +189,7 @@ impl FieldsConfig {
             position_frequencies: self.position_frequencies,
             direction_frequencies: self.direction_frequencies,
             ground_z: self.ground_z,
-            method: self.method,
+            method: FieldMethod::default(),
         }
     }
 
