@@ -213,8 +213,9 @@ impl FieldInputs<'_> {
     }
 }
 
-/// `2^k pi`, `k = 0 .. L - 1`, as f32 (the reference converts the f64 value once).
-fn frequencies(levels: usize) -> Vec<f32> {
+/// The positional encoding's frequencies `2^k pi`, `k = 0 .. L - 1`, as f32 (each f64 value
+/// converted once; `sslcounter_render::fields::positional_encoding` uses the same).
+pub fn frequencies(levels: usize) -> Vec<f32> {
     (0..levels).map(|k| (2.0f64.powi(k as i32) * std::f64::consts::PI) as f32).collect()
 }
 
@@ -234,10 +235,12 @@ fn encode(x: &[f32], freqs: &[f32], out: &mut [f32], stride: usize, at: usize) {
     }
 }
 
-/// Adds to `dx [R, 3]` the gradient through `PE` of `g`, columns `0 .. 3 + 6 L` of `[R, stride]`.
-fn encode_backward(x: &[f32], freqs: &[f32], g: &[f32], stride: usize, dx: &mut [f32]) {
+/// Adds to `dx [R, 3]` the gradient through `PE` of `g`, columns `at .. at + 3 + 6 L` of
+/// `[R, stride]`.
+fn encode_backward(x: &[f32], freqs: &[f32], g: &[f32], stride: usize, at: usize, dx: &mut [f32]) {
     let l = freqs.len();
     for ((out, p), row) in dx.chunks_exact_mut(3).zip(x.chunks_exact(3)).zip(g.chunks_exact(stride)) {
+        let row = &row[at..];
         for d in 0..3 {
             let mut acc = row[d];
             for (k, &f) in freqs.iter().enumerate() {
@@ -531,10 +534,9 @@ fn backward_block(
                 if let (Some(dd), Some(dirs)) = (d_dirs.as_mut(), inputs.directions) {
                     if head.direction {
                         let dir = &dirs[3 * start..3 * (start + rows)];
-                        encode_backward(dir, &dir_freqs, &dx_tail(&dx, width, w), width - w, dd);
+                        encode_backward(dir, &dir_freqs, &dx, width, w, dd);
                     }
                 }
-                break;
             }
         }
     }
@@ -556,15 +558,10 @@ fn backward_block(
     let points = want_points.then(|| {
         let mut dp = vec![0.0f32; rows * 3];
         let p = &inputs.points[3 * start..3 * (start + rows)];
-        encode_backward(p, &frequencies(shape.position_levels), &d, width0, &mut dp);
+        encode_backward(p, &frequencies(shape.position_levels), &d, width0, 0, &mut dp);
         dp
     });
     BlockGrads { params: grad, features, points, directions: d_dirs }
-}
-
-/// Columns `w ..` of each row of `dx [rows, width]`, as `[rows, width - w]`.
-fn dx_tail(dx: &[f32], width: usize, w: usize) -> Vec<f32> {
-    dx.chunks_exact(width).flat_map(|row| row[w..].iter().copied()).collect()
 }
 
 /// Gradients of every input from `grad_out` `[N, outputs]`, the gradient of

@@ -39,14 +39,16 @@
 //! Every result is a function of the inputs alone: two runs give the same bits, and so do runs
 //! under any number of rayon threads (the tests compare pools of 1, 2 and 3 threads). Work is
 //! split into chunks of fixed sizes ([`trilinear::POINTS_PER_CHUNK`],
-//! [`trilinear::ROWS_PER_TASK`], [`composite::RAYS_PER_CHUNK`]) that never depend on the
-//! number of threads, and no sum's order depends on the scheduling:
+//! [`trilinear::ROWS_PER_TASK`], [`composite::RAYS_PER_CHUNK`], [`fields::POINTS_PER_BLOCK`])
+//! that never depend on the number of threads, and no sum's order depends on the scheduling:
 //! - per-point and per-ray outputs are computed independently, each in a fixed order;
 //! - the trilinear volume gradient, where many points add into one voxel, is computed by owner
 //!   rows rather than by scattering: points are sorted (by a unique key) by the `(z, y)` row of
 //!   their lower corner, and every gradient row sums the contributions of the point rows that
 //!   reach it in a fixed order (see [`trilinear_backward`]). This needs no per-thread copy of
 //!   the volume gradient;
+//! - the field network's parameter gradient is accumulated per block of points and the blocks'
+//!   gradients are summed in block order;
 //! - `d beta` is summed in f64 ray by ray within each chunk of [`composite::RAYS_PER_CHUNK`]
 //!   rays, and then over the chunks in order.
 //!

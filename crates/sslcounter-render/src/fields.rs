@@ -14,6 +14,7 @@ use burn::tensor::backend::Backend;
 use burn::tensor::Tensor;
 use serde::{Deserialize, Serialize};
 pub use sslcounter_kernels::fields::encoded_width;
+use sslcounter_kernels::fields::frequencies;
 pub use sslcounter_kernels::{FieldNetShape, HeadShape};
 
 use crate::error::{check_shape, RenderError, Result};
@@ -44,11 +45,6 @@ pub fn field_network<B: RenderOps>(
         FieldMethod::Fused => B::field_network(shape, params, points, features, directions),
         FieldMethod::Reference => field_network_reference(shape, params, points, features, directions),
     }
-}
-
-/// Frequencies `2^k pi`, `k = 0 .. L - 1`, of the positional encoding (f64 converted once).
-fn frequencies(levels: usize) -> Vec<f32> {
-    (0..levels).map(|k| (2.0f64.powi(k as i32) * std::f64::consts::PI) as f32).collect()
 }
 
 /// NeRF positional encoding of 3-vectors.

@@ -576,26 +576,23 @@ impl<B: RenderOps, C: CheckpointStrategy> RenderOps for Autodiff<B, C> {
         if !B::FUSED_FIELDS {
             return field_network_reference(shape, params, points, features, directions);
         }
-        check_field_shapes(shape, &params, &points, &features, directions.as_ref())?;
-        // A placeholder parent when no head reads directions (untracked: no gradient).
-        let directions = match directions.filter(|_| shape.needs_directions()) {
-            Some(d) => d,
-            None => Tensor::zeros([0, 3], &points.device()),
-        };
-        let params = params.into_primitive().tensor();
-        let points = points.into_primitive().tensor();
-        let features = features.into_primitive().tensor();
-        let directions = directions.into_primitive().tensor();
-        let read_directions = shape
-            .needs_directions()
-            .then(|| Tensor::<B, 2>::from_primitive(TensorPrimitive::Float(directions.primitive.clone())));
+        // `HostFields::read` checks the shapes before anything is copied.
+        let directions = directions.filter(|_| shape.needs_directions());
         let host = HostFields::<B>::read(
             shape,
-            Tensor::from_primitive(TensorPrimitive::Float(params.primitive.clone())),
-            Tensor::from_primitive(TensorPrimitive::Float(points.primitive.clone())),
-            Tensor::from_primitive(TensorPrimitive::Float(features.primitive.clone())),
-            read_directions,
+            params.clone().inner(),
+            points.clone().inner(),
+            features.clone().inner(),
+            directions.clone().map(Tensor::inner),
         )?;
+        // A placeholder parent when no head reads directions (untracked: no gradient).
+        let directions = directions.unwrap_or_else(|| Tensor::zeros([0, 3], &points.device()));
+        let [params, points, features, directions] = [
+            params.into_primitive().tensor(),
+            points.into_primitive().tensor(),
+            features.into_primitive().tensor(),
+            directions.into_primitive().tensor(),
+        ];
         let out = host.forward().into_primitive().tensor();
         let nodes = [params.node, points.node, features.node, directions.node];
         let out = match FieldsBackward.prepare::<C>(nodes).compute_bound().stateful() {
