@@ -6,10 +6,12 @@
 //! - the lifting step at a fixed shape: 3 views, 32-channel features at strides 4, 8 and 16 of
 //!   96 x 128 images, 48 x 48 x 8 voxel centres, bilinear sampling per level, masked mean and
 //!   variance over the views that see each voxel, forward plus backward (voxel-views per second),
-//!   and its sweep over voxels x views;
+//!   fused and with burn's tensor ops (and with `grid_sample_2d`), and its sweep over voxels x
+//!   views;
 //! - a full training step (forward, backward, AdamW) and an inference pass per multi-view frame
 //!   for the `small` configuration on the synthetic CityStreet preset (the step also with the
-//!   fields run by burn's tensor ops instead of the fused kernel, same weights), with the achieved FLOP/s
+//!   fields, then the lifting, run by burn's tensor ops instead of the fused kernels, same
+//!   weights), with the achieved FLOP/s
 //!   of the training step from the analytic cost model (`SslCounterConfig::cost_for`: forward
 //!   FLOPs of the frame plus the decoded ray samples, times 3 for forward and backward);
 //! - the training step against image size (the sweep's log-log slope in pixels).
@@ -30,6 +32,7 @@ use sslcounter_geometry::{Camera, VoxelGrid};
 use sslcounter_model::encoder::pyramid_sizes;
 use sslcounter_model::{FeatureSampler, LiftingConfig, LiftingPlan};
 use sslcounter_render::fields::FieldMethod;
+use sslcounter_render::lifting::LiftMethod;
 use sslcounter_render::RenderAutodiff;
 use sslcounter_train::batch::frame_inputs;
 use sslcounter_train::step::{frame_losses, StepKind};
@@ -47,6 +50,9 @@ const LIFT_GRID: [usize; 3] = [48, 48, 8];
 #[derive(Serialize)]
 struct LiftingTiming {
     sampler: FeatureSampler,
+    /// The implementation of a level with the `Trilinear` sampler (`None` for `GridSample`,
+    /// which always runs burn ops).
+    method: Option<LiftMethod>,
     views: usize,
     channels: usize,
     image: [usize; 2],
@@ -111,6 +117,9 @@ struct BackendRun {
     /// The same training step with the fields run by burn's tensor ops
     /// (`FieldMethod::Reference`) instead of the fused kernel.
     train_step_reference_fields: Timing,
+    /// The same training step with the lifting run by burn's tensor ops
+    /// (`LiftMethod::Reference`) instead of the fused kernel (fields fused).
+    train_step_reference_lifting: Timing,
     inference: InferenceTiming,
     image_sweep: Vec<ImagePoint>,
     image_sweep_loglog_slope: Option<f64>,
@@ -183,6 +192,7 @@ fn rig(views: usize) -> Result<(Vec<Camera>, sslcounter_geometry::Aabb), Error> 
 
 fn lifting_step<B: RenderAutodiff>(
     sampler: FeatureSampler,
+    method: LiftMethod,
     views: usize,
     grid_dims: [usize; 3],
     plan: &Plan,
@@ -192,7 +202,8 @@ fn lifting_step<B: RenderAutodiff>(
     let (cameras, aabb) = rig(views)?;
     let grid = VoxelGrid::new(aabb, grid_dims)?;
     let lift_plan = LiftingPlan::<B>::new(&cameras, &grid, LIFT_IMAGE, device)?;
-    let lifting = LiftingConfig { channels: LIFT_CHANNELS, sampler }.init::<B>(device);
+    let mut lifting = LiftingConfig { channels: LIFT_CHANNELS, sampler }.init::<B>(device);
+    lifting.method = method;
     let features: Vec<Tensor<B, 4>> = pyramid_sizes(LIFT_IMAGE)
         .iter()
         .map(|&[h, w]| Tensor::random([views, LIFT_CHANNELS, h, w], Distribution::Uniform(-1.0, 1.0), device))
@@ -215,11 +226,21 @@ struct StepSetup<B: AutodiffBackend> {
     system: System<B>,
 }
 
+/// Which implementation the fused operations of the `small` model run with.
+#[derive(Clone, Copy)]
+struct Methods {
+    fields: FieldMethod,
+    lifting: LiftMethod,
+}
+
+/// Every operation fused (the defaults).
+const FUSED: Methods = Methods { fields: FieldMethod::Fused, lifting: LiftMethod::Fused };
+
 /// The `small` training setup on two synthetic CityStreet frames, images scaled by `scale`, the
-/// fields run with `fields`.
+/// fields and the lifting run with `methods`.
 fn small_setup<B: RenderAutodiff>(
     scale: f64,
-    fields: FieldMethod,
+    methods: Methods,
     device: &B::Device,
 ) -> Result<StepSetup<B>, Error> {
     let mut cfg = SynthConfig::preset(Preset::CityStreet, Size::Small, 0);
@@ -230,7 +251,8 @@ fn small_setup<B: RenderAutodiff>(
     let config = TrainConfig::small().resolved_for(dataset.depth_prior)?;
     let network = model_config(&config, &dataset)?;
     let mut system = init_system::<B>(&network, 0, device)?;
-    system.network.fields.method = fields;
+    system.network.fields.method = methods.fields;
+    system.network.lifting.method = methods.lifting;
     Ok(StepSetup { dataset, config, system })
 }
 
@@ -279,13 +301,30 @@ fn run<B: RenderAutodiff>(
     let measured = utc_now();
     // Lifting at the fixed shape.
     let mut lifting = Vec::new();
-    for sampler in [FeatureSampler::Trilinear, FeatureSampler::GridSample] {
-        let timing = lifting_step::<B>(sampler, LIFT_VIEWS, LIFT_GRID, plan, plan.repetitions, &device)?;
+    let variants = [
+        (FeatureSampler::Trilinear, Some(LiftMethod::Fused)),
+        (FeatureSampler::Trilinear, Some(LiftMethod::Reference)),
+        (FeatureSampler::GridSample, None),
+    ];
+    for (sampler, method) in variants {
+        let timing = lifting_step::<B>(
+            sampler,
+            method.unwrap_or_default(),
+            LIFT_VIEWS,
+            LIFT_GRID,
+            plan,
+            plan.repetitions,
+            &device,
+        )?;
         let voxels = LIFT_GRID.iter().product::<usize>();
         let voxel_views_per_s = (voxels * LIFT_VIEWS) as f64 / (timing.median_ms * 1e-3);
-        eprintln!("lifting {sampler:?}: {:.2} ms, {:.3e} voxel-views/s", timing.median_ms, voxel_views_per_s);
+        eprintln!(
+            "lifting {sampler:?} {method:?}: {:.2} ms, {:.3e} voxel-views/s",
+            timing.median_ms, voxel_views_per_s
+        );
         lifting.push(LiftingTiming {
             sampler,
+            method,
             views: LIFT_VIEWS,
             channels: LIFT_CHANNELS,
             image: LIFT_IMAGE,
@@ -300,6 +339,7 @@ fn run<B: RenderAutodiff>(
         for views in 1..=LIFT_VIEWS {
             let t = lifting_step::<B>(
                 FeatureSampler::default(),
+                LiftMethod::default(),
                 views,
                 grid,
                 plan,
@@ -315,7 +355,7 @@ fn run<B: RenderAutodiff>(
     let lifting_sweep_loglog_slope = loglog_slope(&fit);
 
     // Training step and inference for the small config.
-    let setup = small_setup::<B>(1.0, FieldMethod::Fused, &device)?;
+    let setup = small_setup::<B>(1.0, FUSED, &device)?;
     let (frame, _) = first_frame(&setup.dataset)?;
     let views = frame.views.len();
     let image = [frame.views[0].image.height as usize, frame.views[0].image.width as usize];
@@ -339,10 +379,14 @@ fn run<B: RenderAutodiff>(
         flops_per_step,
         achieved_gflops,
     };
-    // The same step with the fields as burn tensor ops (the reference), same weights.
-    let reference = small_setup::<B>(1.0, FieldMethod::Reference, &device)?;
+    // The same step with the fields, then the lifting, as burn tensor ops (the reference), same
+    // weights.
+    let reference = small_setup::<B>(1.0, Methods { fields: FieldMethod::Reference, ..FUSED }, &device)?;
     let (train_step_reference_fields, _) = train_steps(reference, plan.warmup, plan.repetitions, &device)?;
     eprintln!("train step, reference fields: {:.1} ms", train_step_reference_fields.median_ms);
+    let reference = small_setup::<B>(1.0, Methods { lifting: LiftMethod::Reference, ..FUSED }, &device)?;
+    let (train_step_reference_lifting, _) = train_steps(reference, plan.warmup, plan.repetitions, &device)?;
+    eprintln!("train step, reference lifting: {:.1} ms", train_step_reference_lifting.median_ms);
     let inference = {
         let (frame, _) = first_frame(&setup.dataset)?;
         let model = setup.system.valid();
@@ -368,7 +412,7 @@ fn run<B: RenderAutodiff>(
     // Training step against image size.
     let mut image_sweep = Vec::new();
     for &scale in plan.image_scales {
-        let setup = small_setup::<B>(scale, FieldMethod::Fused, &device)?;
+        let setup = small_setup::<B>(scale, FUSED, &device)?;
         let (frame, _) = first_frame(&setup.dataset)?;
         let image = [frame.views[0].image.height as usize, frame.views[0].image.width as usize];
         let (t, _) = train_steps(setup, 1, plan.sweep_repetitions, &device)?;
@@ -385,6 +429,7 @@ fn run<B: RenderAutodiff>(
         lifting_sweep_loglog_slope,
         train_step,
         train_step_reference_fields,
+        train_step_reference_lifting,
         inference,
         image_sweep_loglog_slope: loglog_slope(&fit),
         image_sweep,
@@ -503,7 +548,7 @@ fn main() -> Result<(), Error> {
         runs.extend(fresh.or(kept).cloned());
     }
     let report = Report {
-        schema: "sslcounter-train/pipeline-bench/v1",
+        schema: "sslcounter-train/pipeline-bench/v2",
         optimised: !cfg!(debug_assertions),
         available_parallelism: std::thread::available_parallelism().map_or(1, |n| n.get()),
         cpu_peak: cpu_peak(),

@@ -10,6 +10,9 @@
 //! - [`fields`]: the decoder's field network (positional encodings, trunk, heads) over blocks of
 //!   points ([`fields_forward`], [`fields_backward`]), the semantics of
 //!   `sslcounter_render::fields::field_network_reference`.
+//! - [`lifting`]: one pyramid level of the lifting (bilinear samples of every view, masked mean
+//!   and variance over the views, the empty feature where none sees a voxel; [`lift_forward`],
+//!   [`lift_backward`]), the semantics of `sslcounter_render::lifting::lift_views_reference`.
 //!
 //! Why hand-written: with burn's CPU backends each of these is a long chain of small tensor
 //! operations (the trilinear lookup alone is 8 row selects, the weight products and sums, each
@@ -107,6 +110,7 @@
 pub mod composite;
 pub mod error;
 pub mod fields;
+pub mod lifting;
 pub mod trilinear;
 
 pub use composite::{
@@ -114,4 +118,5 @@ pub use composite::{
 };
 pub use error::{KernelError, Result};
 pub use fields::{fields_backward, fields_forward, FieldGrads, FieldInputs, FieldNetShape, HeadShape};
+pub use lifting::{lift_backward, lift_forward, LiftGrads, LiftInputs, LiftShape};
 pub use trilinear::{trilinear_backward, trilinear_forward, TrilinearGrads, VolumeShape};

@@ -12,7 +12,9 @@
 //! 2. [`Lifting::forward`] samples every level bilinearly at the projected centres (with the
 //!    [`FeatureSampler`] of its config) and fuses the
 //!    views that see a voxel with a masked mean and a masked variance (the variance tells the
-//!    network where the views disagree). Both statistics are symmetric in the views, so the result
+//!    network where the views disagree); with the default sampler a level is one
+//!    [`RenderOps::lift_views`] operation (a fused kernel on the CPU backends), else the
+//!    renderer's [`view_statistics`] after the sampling. Both statistics are symmetric in the views, so the result
 //!    does not depend on their order or count (1 to any number). Voxels that no view sees at a
 //!    level get a learned empty feature for that level instead of zeros from the padding.
 //!
@@ -27,6 +29,7 @@ use nalgebra::Point2;
 use sslcounter_geometry::{Camera, Rejection, VoxelGrid};
 
 use serde::{Deserialize, Serialize};
+use sslcounter_render::lifting::{lift_views, view_statistics, LiftMethod};
 use sslcounter_render::{trilinear, RenderOps, TrilinearMethod};
 
 use crate::encoder::{pixel_to_feature, pyramid_sizes, LEVELS, STRIDES};
@@ -214,6 +217,12 @@ pub struct Lifting<B: Backend> {
     /// How features are sampled.
     #[module(skip)]
     pub sampler: FeatureSampler,
+    /// Implementation of a level with the [`FeatureSampler::Trilinear`] sampler ([`LiftMethod`];
+    /// the same values to rounding). A run-time choice, not part of the config or the record:
+    /// [`LiftingConfig::init`] picks the default (fused where the backend has the kernel); set
+    /// it on the module to compare.
+    #[module(skip)]
+    pub method: LiftMethod,
 }
 
 impl LiftingConfig {
@@ -222,6 +231,7 @@ impl LiftingConfig {
         Lifting {
             empty: Param::from_tensor(Tensor::zeros([LEVELS, 2 * self.channels], device)),
             sampler: self.sampler,
+            method: LiftMethod::default(),
         }
     }
 
@@ -267,26 +277,6 @@ pub fn sample_level<B: RenderOps>(
     }
 }
 
-/// Masked mean and variance over the views of samples `[V, N, F]` with mask `[V, N, 1]`; returns
-/// `([1, N, 2 F], seen [1, N, 1])`, `seen` being 1 where at least one view sees the voxel.
-///
-/// The sums over views and the centring run on `[V, N F]` views of the samples: a tensor
-/// broadcast along its first axis only is a shared row there, which burn-flex adds and
-/// multiplies with SIMD, while `[1, N, F]` against `[V, N, F]` (and the backward of a sum over
-/// the first of three axes, a product with such a broadcast) falls to its element-by-element
-/// strided loop, which was 45 % of the samples of flex's lifting step in a `perf` profile.
-fn fuse_views<B: Backend>(samples: Tensor<B, 3>, mask: Tensor<B, 3>) -> (Tensor<B, 3>, Tensor<B, 3>) {
-    let [v, n, f] = samples.dims();
-    let count = mask.clone().sum_dim(0); // [1, N, 1]
-    let denom = count.clone().clamp_min(1.0);
-    let sum_views = |t: Tensor<B, 3>| t.reshape([v, n * f]).sum_dim(0).reshape([1, n, f]);
-    let mean = sum_views(samples.clone() * mask.clone()) / denom.clone(); // [1, N, F]
-    let centred = (samples.reshape([v, n * f]) - mean.clone().reshape([1, n * f])).reshape([v, n, f]);
-    let var = sum_views(centred.clone() * centred * mask) / denom; // [1, N, F]
-    let seen = count.greater_elem(0.5).float();
-    (Tensor::cat(vec![mean, var], 2), seen)
-}
-
 impl<B: RenderOps> Lifting<B> {
     /// Pyramid features `[V, F, H_l, W_l]` (finest first) and a plan for the same views to fused
     /// voxel features `[1, 2 F L, N]`, `N = Z Y X` in `[Z, Y, X]` row-major order.
@@ -312,10 +302,18 @@ impl<B: RenderOps> Lifting<B> {
                     got: vec![v, f, h, w],
                 });
             }
-            let samples = sample_level(features.clone(), lp, self.sampler)?; // [V, N, F]
-            let (stats, seen) = fuse_views(samples, lp.mask.clone()); // [1, N, 2F], [1, N, 1]
-            let e = empty.clone().narrow(0, level, 1).reshape([1, 1, 2 * f]);
-            fused.push(stats * seen.clone() + e * (seen.neg() + 1.0));
+            let e = empty.clone().narrow(0, level, 1).reshape([2 * f]);
+            let stats = match self.sampler {
+                // One fused operation where the backend has it: lookups, statistics, blend.
+                FeatureSampler::Trilinear => {
+                    lift_views(self.method, features.clone(), lp.sample_points.clone(), lp.mask.clone(), e)?
+                }
+                FeatureSampler::GridSample => {
+                    let samples = sample_level(features.clone(), lp, self.sampler)?; // [V, N, F]
+                    view_statistics(samples, lp.mask.clone(), e)?
+                }
+            }; // [N, 2 F]
+            fused.push(stats.unsqueeze_dim::<3>(0));
         }
         if fused.len() != LEVELS {
             return Err(invalid("plan", "the plan does not cover every pyramid level"));
@@ -336,20 +334,6 @@ mod tests {
 
     fn values<const D: usize>(t: Tensor<TestBackend, D>) -> Vec<f32> {
         t.into_data().convert::<f32>().to_vec().unwrap()
-    }
-
-    #[test]
-    fn fusion_is_masked_mean_and_variance() {
-        let d = Default::default();
-        // Two views, one channel, three voxels: seen by both, by the first only, by none.
-        let samples =
-            Tensor::<TestBackend, 1>::from_floats([1.0, 5.0, 7.0, 3.0, 9.0, 11.0], &d).reshape([2, 3, 1]);
-        let mask =
-            Tensor::<TestBackend, 1>::from_floats([1.0, 1.0, 0.0, 1.0, 0.0, 0.0], &d).reshape([2, 3, 1]);
-        let (stats, seen) = fuse_views(samples, mask);
-        // Per voxel: (mean, variance).
-        assert_eq!(values(stats), vec![2.0, 1.0, 5.0, 0.0, 0.0, 0.0]);
-        assert_eq!(values(seen), vec![1.0, 1.0, 0.0]);
     }
 
     #[test]
@@ -528,5 +512,59 @@ mod tests {
         assert_eq!(b.dims(), [v, n, f]);
         let worst = values(a).iter().zip(values(b)).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
         assert!(worst < 1e-5, "samplers differ by {worst}");
+    }
+
+    /// The fused lifting (the test backend, ndarray f32, has the kernel) and the burn reference
+    /// give the same volume features and the same gradients for the pyramid and the empty rows,
+    /// on a plan where some voxels are seen by no view.
+    #[test]
+    fn fused_and_reference_methods_agree() {
+        use burn::backend::Autodiff;
+        use burn::tensor::Distribution;
+        type Ad = Autodiff<TestBackend>;
+        let d = Default::default();
+        let aabb = Aabb::new(Point3::new(-6.0, -6.0, 0.0), Point3::new(6.0, 6.0, 2.0)).unwrap();
+        let grid = VoxelGrid::new(aabb, [10, 9, 3]).unwrap();
+        let k = Intrinsics::new(60.0, 60.0, 39.5, 29.5).unwrap();
+        let cams: Vec<Camera> = [Point3::new(0.0, -9.0, 5.0), Point3::new(8.0, 2.0, 4.0)]
+            .into_iter()
+            .map(|eye| {
+                let pose = Pose::look_at(eye, Point3::new(1.0, 1.0, 0.0), Vector3::z()).unwrap();
+                Camera::new(k, Distortion::None, pose, 80, 60).unwrap()
+            })
+            .collect();
+        let plan = LiftingPlan::<Ad>::new(&cams, &grid, [60, 80], &d).unwrap();
+        let counts: Vec<f32> = plan.view_counts().unwrap().into_data().to_vec().unwrap();
+        assert!(
+            counts.contains(&0.0) && counts.contains(&2.0),
+            "the plan needs unseen and twice-seen voxels"
+        );
+        let f = 3;
+        let mut fused = LiftingConfig::new(f).init::<Ad>(&d);
+        fused.empty = Param::from_tensor(Tensor::random([LEVELS, 2 * f], Distribution::Normal(0.0, 1.0), &d));
+        let reference = Lifting { method: LiftMethod::Reference, ..fused.clone() };
+        let maps: Vec<Tensor<Ad, 4>> = pyramid_sizes([60, 80])
+            .iter()
+            .map(|&[h, w]| Tensor::random([2, f, h, w], Distribution::Normal(0.0, 1.0), &d))
+            .collect();
+        let probe =
+            Tensor::<Ad, 3>::random([1, 2 * f * LEVELS, grid.len()], Distribution::Normal(0.0, 1.0), &d);
+        let run = |lifting: &Lifting<Ad>| {
+            let levels: Vec<Tensor<Ad, 4>> = maps.iter().map(|m| m.clone().require_grad()).collect();
+            let pyramid = [levels[0].clone(), levels[1].clone(), levels[2].clone()];
+            let out = lifting.forward(&pyramid, &plan).unwrap();
+            let grads = (out.clone() * probe.clone()).sum().backward();
+            let mut all = values(out.inner());
+            for level in &levels {
+                all.extend(values(level.grad(&grads).unwrap()));
+            }
+            all.extend(values(lifting.empty.grad(&grads).unwrap()));
+            all
+        };
+        let (a, b) = (run(&fused), run(&reference));
+        assert_eq!(a.len(), b.len());
+        let scale = b.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+        let diff = a.iter().zip(&b).fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
+        assert!(diff <= 1e-5 * scale, "fused and reference lifting differ by {diff} (scale {scale})");
     }
 }

@@ -16,6 +16,10 @@
 //!    into a [`composite::Composited`] with the NeuS opacity of [`neus`] and a learnable
 //!    [`neus::Sharpness`].
 //!
+//! The model's lifting of the views' feature pyramid into the scene volume runs one
+//! [`lifting::lift_views`] per level (an operation of the same backend extension, so that it
+//! can be fused with the lookups it is made of).
+//!
 //! Everything is generic over `B: Backend`, except what reads the volume, which is generic over
 //! [`ops::RenderOps`], the crate's backend extension (fused kernels where a backend has them).
 //! Randomness (pixels, sample offsets) comes from seeded host streams uploaded with `from_data`,
@@ -24,6 +28,7 @@
 pub mod composite;
 pub mod error;
 pub mod fields;
+pub mod lifting;
 pub mod neus;
 pub mod ops;
 pub mod pixels;

@@ -8,11 +8,11 @@
 //!
 //! What runs where:
 //!
-//! | backend | [`RenderOps::trilinear_lookup`] | [`RenderOps::neus_composite`] | [`RenderOps::field_network`] |
-//! | --- | --- | --- | --- |
-//! | burn-ndarray (f32), burn-flex | the fused CPU kernel of `sslcounter-kernels`, forward and backward | the same | the same |
-//! | `Autodiff<B>` | B's fused kernel as one autodiff node with a hand-written backward, if B has one; else the reference under burn's autodiff | the same | the same |
-//! | burn-ndarray (f64), burn-wgpu | the reference ([`crate::trilinear::trilinear_gather`]) | the reference ([`crate::composite::composite_reference`]) | the reference ([`crate::fields::field_network_reference`]) |
+//! | backend | [`RenderOps::trilinear_lookup`] | [`RenderOps::neus_composite`] | [`RenderOps::field_network`] | [`RenderOps::lift_views`] |
+//! | --- | --- | --- | --- | --- |
+//! | burn-ndarray (f32), burn-flex | the fused CPU kernel of `sslcounter-kernels`, forward and backward | the same | the same | the same |
+//! | `Autodiff<B>` | B's fused kernel as one autodiff node with a hand-written backward, if B has one; else the reference under burn's autodiff | the same | the same | the same |
+//! | burn-ndarray (f64), burn-wgpu | the reference ([`crate::trilinear::trilinear_gather`]) | the reference ([`crate::composite::composite_reference`]) | the reference ([`crate::fields::field_network_reference`]) | the reference ([`crate::lifting::lift_views_reference`]) |
 //!
 //! burn's autodiff nodes have one output each, so the compositing node's output packs every
 //! per-ray result into `[K, 6 + M]` (depth, colour, density, opacity, then the weights); the
@@ -49,13 +49,15 @@ use burn::tensor::{
     Tensor, TensorData, TensorPrimitive,
 };
 use sslcounter_kernels::{
-    composite_backward, composite_forward, fields_backward, fields_forward, trilinear_backward,
-    trilinear_forward, CompositeInputs, CompositeOutputGrads, FieldInputs, FieldNetShape, VolumeShape,
+    composite_backward, composite_forward, fields_backward, fields_forward, lift_backward, lift_forward,
+    trilinear_backward, trilinear_forward, CompositeInputs, CompositeOutputGrads, FieldInputs, FieldNetShape,
+    LiftInputs, LiftShape, VolumeShape,
 };
 
 use crate::composite::{check_composite_shapes, composite_reference, Composited};
 use crate::error::{RenderError, Result};
 use crate::fields::{check_field_shapes, field_network_reference};
+use crate::lifting::{check_lift_shapes, lift_views_reference};
 use crate::trilinear::{check_lookup_shapes, trilinear_gather};
 
 /// A burn backend with the renderer's operations; every method has the reference as its default.
@@ -124,6 +126,30 @@ pub trait RenderOps: Backend {
             Ok(HostFields::read(shape, params, points, features, directions)?.forward())
         } else {
             field_network_reference(shape, params, points, features, directions)
+        }
+    }
+
+    /// Whether [`RenderOps::lift_views`] runs the fused kernel (for an `Autodiff<B>`: whether B
+    /// does).
+    const FUSED_LIFT: bool = false;
+
+    /// One pyramid level of the lifting (semantics of
+    /// [`crate::lifting::lift_views_reference`]), differentiable in `features` and `empty`. The
+    /// points and the mask are the lifting plan's constant data: the fused path gives them no
+    /// gradient.
+    ///
+    /// - `features`: `[V, F, H, W]`; `points`: `[V, N, 3]`; `mask`: `[V, N, 1]`; `empty`: `[2 F]`.
+    /// - returns `[N, 2 F]`.
+    fn lift_views(
+        features: Tensor<Self, 4>,
+        points: Tensor<Self, 3>,
+        mask: Tensor<Self, 3>,
+        empty: Tensor<Self, 1>,
+    ) -> Result<Tensor<Self, 2>> {
+        if Self::FUSED_LIFT {
+            Ok(HostLift::read(features, points, mask, empty)?.forward())
+        } else {
+            lift_views_reference(features, points, mask, empty)
         }
     }
 }
@@ -503,6 +529,88 @@ impl<B: Backend> Backward<B, 4> for FieldsBackward {
     }
 }
 
+/// A lifting call's inputs copied to the host: the maps channels last, points, mask, empty row.
+#[derive(Debug)]
+struct HostLift<B: Backend> {
+    shape: LiftShape,
+    /// `[V, H, W, F]`.
+    features: Vec<f32>,
+    /// `[V, N, 3]`.
+    points: Vec<f32>,
+    /// `[V, N]`.
+    mask: Vec<f32>,
+    /// `[2 F]`.
+    empty: Vec<f32>,
+    device: B::Device,
+}
+
+impl<B: Backend> HostLift<B> {
+    /// Checks the shapes and copies the inputs (the maps permuted to channels last).
+    fn read(
+        features: Tensor<B, 4>,
+        points: Tensor<B, 3>,
+        mask: Tensor<B, 3>,
+        empty: Tensor<B, 1>,
+    ) -> Result<Self> {
+        check_lift_shapes(&features, &points, &mask, &empty)?;
+        let [views, channels, height, width] = features.dims();
+        let shape = LiftShape { views, points: points.dims()[1], channels, height, width };
+        let device = points.device();
+        Ok(Self {
+            shape,
+            features: host_f32("features", features.permute([0, 2, 3, 1]).into_data())?,
+            points: host_f32("points", points.into_data())?,
+            mask: host_f32("mask", mask.into_data())?,
+            empty: host_f32("empty", empty.into_data())?,
+            device,
+        })
+    }
+
+    fn inputs(&self) -> LiftInputs<'_> {
+        LiftInputs { features: &self.features, points: &self.points, mask: &self.mask, empty: &self.empty }
+    }
+
+    /// The fused statistics `[N, 2 F]`.
+    fn forward(&self) -> Tensor<B, 2> {
+        let out = kernel_result("lifting", lift_forward(&self.shape, &self.inputs()));
+        Tensor::from_data(TensorData::new(out, [self.shape.points, 2 * self.shape.channels]), &self.device)
+    }
+
+    /// `(d features [V, F, H, W], d empty [2 F])` from `grad` `[N, 2 F]` (host, row-major).
+    fn backward(&self, grad: &[f32]) -> (Tensor<B, 4>, Tensor<B, 1>) {
+        let g = kernel_result("lifting", lift_backward(&self.shape, &self.inputs(), grad));
+        let LiftShape { views, channels, height, width, .. } = self.shape;
+        let d_features = Tensor::<B, 4>::from_data(
+            TensorData::new(g.features, [views, height, width, channels]),
+            &self.device,
+        )
+        .permute([0, 3, 1, 2]);
+        (d_features, Tensor::from_data(TensorData::new(g.empty, [2 * channels]), &self.device))
+    }
+}
+
+/// The autodiff node of the fused lifting: parents `[features, empty]` (points and mask are
+/// constant), state the host inputs.
+#[derive(Debug)]
+struct LiftBackward;
+
+impl<B: Backend> Backward<B, 2> for LiftBackward {
+    type State = Arc<HostLift<B>>;
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let grad = Tensor::<B, 2>::from_primitive(TensorPrimitive::Float(grads.consume::<B>(&ops.node)));
+        let grad = host_gradient(grad.into_data());
+        let (d_features, d_empty) = ops.state.backward(&grad);
+        let [features, empty] = ops.parents;
+        if let Some(node) = features {
+            grads.register::<B>(node.id, d_features.into_primitive().tensor());
+        }
+        if let Some(node) = empty {
+            grads.register::<B>(node.id, d_empty.into_primitive().tensor());
+        }
+    }
+}
+
 impl<B: RenderOps, C: CheckpointStrategy> RenderOps for Autodiff<B, C> {
     const FUSED_TRILINEAR: bool = B::FUSED_TRILINEAR;
 
@@ -601,6 +709,34 @@ impl<B: RenderOps, C: CheckpointStrategy> RenderOps for Autodiff<B, C> {
         };
         Ok(Tensor::from_primitive(TensorPrimitive::Float(out)))
     }
+
+    const FUSED_LIFT: bool = B::FUSED_LIFT;
+
+    fn lift_views(
+        features: Tensor<Self, 4>,
+        points: Tensor<Self, 3>,
+        mask: Tensor<Self, 3>,
+        empty: Tensor<Self, 1>,
+    ) -> Result<Tensor<Self, 2>> {
+        if !B::FUSED_LIFT {
+            return lift_views_reference(features, points, mask, empty);
+        }
+        // `HostLift::read` checks the shapes before anything is copied; the points and the mask
+        // are read untracked (constant plan data).
+        let host = HostLift::<B>::read(
+            features.clone().inner(),
+            points.inner(),
+            mask.inner(),
+            empty.clone().inner(),
+        )?;
+        let [features, empty] = [features.into_primitive().tensor(), empty.into_primitive().tensor()];
+        let out = host.forward().into_primitive().tensor();
+        let out = match LiftBackward.prepare::<C>([features.node, empty.node]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish(Arc::new(host), out),
+            OpsKind::UnTracked(prep) => prep.finish(out),
+        };
+        Ok(Tensor::from_primitive(TensorPrimitive::Float(out)))
+    }
 }
 
 #[cfg(any(feature = "ndarray", test))]
@@ -608,6 +744,7 @@ impl RenderOps for burn::backend::NdArray<f32> {
     const FUSED_TRILINEAR: bool = true;
     const FUSED_COMPOSITE: bool = true;
     const FUSED_FIELDS: bool = true;
+    const FUSED_LIFT: bool = true;
 }
 
 /// The reference: the f64 finite-difference tests check it, and the kernels are f32.
@@ -619,6 +756,7 @@ impl RenderOps for burn::backend::Flex {
     const FUSED_TRILINEAR: bool = true;
     const FUSED_COMPOSITE: bool = true;
     const FUSED_FIELDS: bool = true;
+    const FUSED_LIFT: bool = true;
 }
 
 /// The reference (no GPU kernel yet).
@@ -957,6 +1095,90 @@ mod tests {
         assert!(matches!(
             Cpu::field_network(&shape, wrong, Tensor::zeros([50, 3], &device), features, None),
             Err(RenderError::Shape { what: "params", .. })
+        ));
+    }
+
+    /// Random lifting inputs: maps `[V, F, H, W]`, points `[V, N, 3]` (some outside the map),
+    /// a 0/1 mask with some voxels seen by no view, an empty row `[2 F]`.
+    fn lift_inputs(
+        [v, f, h, w]: [usize; 4],
+        n: usize,
+        seed: u64,
+    ) -> (Tensor<Cpu, 4>, Tensor<Cpu, 3>, Tensor<Cpu, 3>, Tensor<Cpu, 1>) {
+        let device = Default::default();
+        Cpu::seed(&device, seed);
+        let features = Tensor::random([v, f, h, w], Distribution::Normal(0.0, 1.0), &device);
+        let points = Tensor::random([v, n, 3], Distribution::Uniform(-1.2, 1.2), &device);
+        let mask = Tensor::<Cpu, 3>::random([v, n, 1], Distribution::Uniform(0.0, 1.0), &device)
+            .greater_elem(0.6)
+            .float();
+        let empty = Tensor::random([2 * f], Distribution::Normal(0.0, 1.0), &device);
+        (features, points, mask, empty)
+    }
+
+    /// The fused lifting against the reference, both f32, forward and both gradients (the
+    /// kernel's own tests compare it with an f64 transcription and finite differences).
+    #[test]
+    fn fused_lift_equals_the_reference() {
+        let device = Default::default();
+        for (dims, n, seed) in [([3, 5, 6, 7], 1100, 1), ([1, 4, 3, 9], 300, 2), ([4, 2, 1, 5], 80, 3)] {
+            let (features, points, mask, empty) = lift_inputs(dims, n, seed);
+            let fused =
+                Cpu::lift_views(features.clone(), points.clone(), mask.clone(), empty.clone()).unwrap();
+            let reference =
+                lift_views_reference(features.clone(), points.clone(), mask.clone(), empty.clone()).unwrap();
+            assert!(rel_diff(fused, reference) < 1e-5, "forward, {dims:?}");
+            let probe = Tensor::<Ad, 2>::from_inner(Tensor::random(
+                [n, 2 * dims[1]],
+                Distribution::Normal(0.0, 1.0),
+                &device,
+            ));
+            let grads = |fused: bool| {
+                let f = Tensor::<Ad, 4>::from_inner(features.clone()).require_grad();
+                let e = Tensor::<Ad, 1>::from_inner(empty.clone()).require_grad();
+                let (p, m) = (Tensor::from_inner(points.clone()), Tensor::from_inner(mask.clone()));
+                let out = if fused {
+                    Ad::lift_views(f.clone(), p, m, e.clone())
+                } else {
+                    lift_views_reference(f.clone(), p, m, e.clone())
+                }
+                .unwrap();
+                let g = (out * probe.clone()).sum().backward();
+                (f.grad(&g).unwrap(), e.grad(&g).unwrap())
+            };
+            let (ff, fe) = grads(true);
+            let (rf, re) = grads(false);
+            assert!(rel_diff(ff, rf) < 1e-5, "features gradient, {dims:?}");
+            assert!(rel_diff(fe, re) < 1e-5, "empty gradient, {dims:?}");
+        }
+    }
+
+    #[test]
+    fn fused_lift_tracks_only_what_requires_grad_and_is_deterministic() {
+        let (features, points, mask, empty) = lift_inputs([2, 3, 4, 5], 200, 4);
+        let f = Tensor::<Ad, 4>::from_inner(features.clone()).require_grad();
+        let e = Tensor::<Ad, 1>::from_inner(empty.clone());
+        let out = Ad::lift_views(
+            f.clone(),
+            Tensor::from_inner(points.clone()),
+            Tensor::from_inner(mask.clone()),
+            e.clone(),
+        )
+        .unwrap();
+        let g = out.sum().backward();
+        assert!(f.grad(&g).is_some() && e.grad(&g).is_none());
+        let run = || {
+            Cpu::lift_views(features.clone(), points.clone(), mask.clone(), empty.clone())
+                .unwrap()
+                .into_data()
+                .to_vec::<f32>()
+                .unwrap()
+        };
+        assert_eq!(run(), run());
+        let wrong = Tensor::<Cpu, 3>::zeros([2, 199, 1], &Default::default());
+        assert!(matches!(
+            Cpu::lift_views(features, points, wrong, empty),
+            Err(RenderError::Shape { what: "mask", .. })
         ));
     }
 }
