@@ -53,6 +53,11 @@ enum Task {
         /// generator harnesses are not run. Implies --flex / --wgpu for the backends named.
         #[arg(long, value_delimiter = ',', value_name = "LIST")]
         backends: Vec<String>,
+        /// Also run the PyTorch peer (bench/torch_peer.py: the decoder and lifting steps at the
+        /// same shapes) after the Rust harnesses, writing bench/peer.json. Runs the Python named
+        /// by SSLCOUNTER_PYTHON (default python3), which needs torch (`pip install torch`).
+        #[arg(long)]
+        peer: bool,
     },
     /// Regenerate the paper's tables and figures under results/<profile>/ (cached per cell,
     /// resumable).
@@ -122,8 +127,8 @@ enum Task {
 
 fn main() -> Result<()> {
     match Cli::parse().task {
-        Task::Bench { quick, flex, wgpu, report_only, backends } => {
-            bench(&BenchPlan { quick, flex, wgpu, report_only, backends })
+        Task::Bench { quick, flex, wgpu, report_only, backends, peer } => {
+            bench(&BenchPlan { quick, flex, wgpu, report_only, backends, peer })
         }
         Task::ReproduceTables { profile, only, report_only, check, binary, data_roots, jobs, seeds } => {
             if check && !report_only {
@@ -219,6 +224,38 @@ struct BenchPlan {
     report_only: bool,
     /// Pipeline backends to re-measure alone; empty: every harness, every backend compiled in.
     backends: Vec<String>,
+    /// Run the PyTorch peer too.
+    peer: bool,
+}
+
+/// The Python that runs the PyTorch peer: `SSLCOUNTER_PYTHON`, else `python3`.
+fn peer_python() -> String {
+    std::env::var("SSLCOUNTER_PYTHON").unwrap_or_else(|_| "python3".into())
+}
+
+/// Runs `bench/torch_peer.py`, writing `out`; a Python without torch is an error that says how
+/// to get one, before anything is timed.
+fn run_peer_script(root: &Path, out: &Path, quick: bool) -> Result<()> {
+    let python = peer_python();
+    let probe = Command::new(&python).args(["-c", "import torch"]).output();
+    match probe {
+        Ok(o) if o.status.success() => {}
+        Ok(_) => bail!(
+            "--peer: `{python} -c \"import torch\"` failed: install torch for that Python (`pip install \
+             torch`) or set SSLCOUNTER_PYTHON to a Python that has it"
+        ),
+        Err(e) => bail!("--peer: cannot run `{python}` ({e}); set SSLCOUNTER_PYTHON to a Python with torch"),
+    }
+    let mut cmd = Command::new(&python);
+    cmd.current_dir(root).arg(root.join("bench").join("torch_peer.py")).arg(out);
+    if quick {
+        cmd.arg("--quick");
+    }
+    let status = cmd.status().context("running bench/torch_peer.py")?;
+    if !status.success() {
+        bail!("bench/torch_peer.py failed ({status})");
+    }
+    Ok(())
 }
 
 /// The pipeline harness's backends.
@@ -263,6 +300,10 @@ fn bench(plan: &BenchPlan) -> Result<()> {
             // (pipeline runs also carry their own date, as a partial re-run keeps older ones).
             std::fs::write(dir.join("machine.txt"), machine())?;
         }
+        // Last, so that it runs in the same sitting as the harnesses, on a quiet machine.
+        if plan.peer {
+            run_peer_script(&root, &dir.join("peer.json"), plan.quick)?;
+        }
     }
     let merged = merged_results(&dir)?;
     std::fs::write(dir.join("results.json"), format!("{}\n", serde_json::to_string_pretty(&merged)?))?;
@@ -277,7 +318,7 @@ fn merged_results(dir: &Path) -> Result<Value> {
     let mut out = serde_json::Map::new();
     let machine = std::fs::read_to_string(dir.join("machine.txt")).unwrap_or_else(|_| "not recorded".into());
     out.insert("machine".into(), Value::String(machine.trim().to_string()));
-    for name in ["decoder", "pipeline", "generator"] {
+    for name in ["decoder", "pipeline", "generator", "peer"] {
         let path = dir.join(format!("{name}.json"));
         if let Ok(text) = std::fs::read_to_string(&path) {
             let v: Value =
@@ -351,6 +392,16 @@ fn report(decoder_json: &Path) -> Result<String> {
             serde_json::from_str(&text).with_context(|| format!("parsing {}", pipeline_json.display()))?;
         out.push_str(&pipeline_report(&p));
     }
+    let peer_json = decoder_json.with_file_name("peer.json");
+    if let Ok(text) = std::fs::read_to_string(&peer_json) {
+        let peer: Value =
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", peer_json.display()))?;
+        let pipeline = std::fs::read_to_string(&pipeline_json)
+            .ok()
+            .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+            .unwrap_or(Value::Null);
+        out.push_str(&peer_report(&peer, &v, &pipeline));
+    }
     let generator_json = decoder_json.with_file_name("generator.json");
     if let Ok(text) = std::fs::read_to_string(&generator_json) {
         let g: Value =
@@ -369,6 +420,52 @@ fn report(decoder_json: &Path) -> Result<String> {
         }
     }
     Ok(out)
+}
+
+/// The fastest CPU run of a variant: `(median ms, backend)` over `runs` (wgpu excluded), where
+/// `pick` returns the variant's median in a run.
+fn best_cpu(runs: &[Value], pick: impl Fn(&Value) -> Option<f64>) -> Option<(f64, String)> {
+    runs.iter()
+        .filter(|r| !r["backend"].as_str().unwrap_or("").contains("Wgpu"))
+        .filter_map(|r| pick(r).map(|ms| (ms, r["backend"].as_str().unwrap_or("?").to_string())))
+        .min_by(|a, b| a.0.total_cmp(&b.0))
+}
+
+/// The PyTorch peer beside our fastest CPU backend: decoder and lifting, forward + backward.
+fn peer_report(peer: &Value, decoder: &Value, pipeline: &Value) -> String {
+    let runs = |v: &Value| v["runs"].as_array().cloned().unwrap_or_default();
+    let fused_decoder = best_cpu(&runs(decoder), |r| {
+        r["decoder"].as_array()?.iter().find_map(|d| {
+            (d["fields"] == "Fused" && d["method"] == "Fused").then(|| d["median_ms"].as_f64()).flatten()
+        })
+    });
+    let fused_lifting = best_cpu(&runs(pipeline), |r| {
+        r["lifting"].as_array()?.iter().find_map(|l| {
+            (l["sampler"] == "Trilinear" && l["method"] == "Fused").then(|| l["median_ms"].as_f64()).flatten()
+        })
+    });
+    let mut out = format!(
+        "\n## PyTorch peer (`bench/peer.json`)\n\n`bench/torch_peer.py`: the decoder and lifting steps above \
+         at the same shapes in PyTorch {} ({} threads), measured {}. Ratio = our fastest CPU backend's \
+         fused step / PyTorch's (below 1: ours is faster).\n\n\
+         | step | PyTorch ms | ours ms | our backend | ratio |\n|---|---|---|---|---|\n",
+        peer["torch"].as_str().unwrap_or("?"),
+        peer["threads"],
+        peer["measured"].as_str().unwrap_or("?"),
+    );
+    for (what, torch, ours) in [
+        ("decoder (forward + backward)", peer["decoder"]["median_ms"].as_f64(), fused_decoder),
+        ("lifting (forward + backward)", peer["lifting"]["median_ms"].as_f64(), fused_lifting),
+    ] {
+        let (ours_ms, backend) = ours.map_or((None, "n/a".to_string()), |(ms, b)| (Some(ms), b));
+        let cell = |x: Option<f64>| x.map_or("n/a".into(), |x| format!("{x:.1}"));
+        let ratio = match (ours_ms, torch) {
+            (Some(a), Some(b)) if b > 0.0 => format!("{:.2}", a / b),
+            _ => "n/a".into(),
+        };
+        out.push_str(&format!("| {what} | {} | {} | {backend} | {ratio} |\n", cell(torch), cell(ours_ms)));
+    }
+    out
 }
 
 /// The sections of `bench/pipeline.json`: lifting, training step and inference, sweeps.
@@ -391,14 +488,16 @@ fn pipeline_report(p: &Value) -> String {
     out.push_str(
         "\n## Lifting (forward + backward)\n\n3 views, 32-channel features at strides 4, 8, 16 of 96 x 128 \
          images, 48 x 48 x 8 voxel centres, bilinear sampling per level, masked mean and variance.\n\n\
-         | backend | sampler | median ms | voxel-views / s |\n|---|---|---|---|\n",
+         Fused = the CPU kernel, reference = burn tensor ops.\n\n\
+         | backend | sampler | method | median ms | voxel-views / s |\n|---|---|---|---|---|\n",
     );
     for run in &runs {
         for l in run["lifting"].as_array().into_iter().flatten() {
             out.push_str(&format!(
-                "| {} | {} | {} | {:.3e} |\n",
+                "| {} | {} | {} | {} | {:.3e} |\n",
                 run["backend"].as_str().unwrap_or("?"),
                 l["sampler"].as_str().unwrap_or("?"),
+                l["method"].as_str().unwrap_or(if l["sampler"] == "GridSample" { "burn ops" } else { "n/a" }),
                 f(&l["median_ms"], 1),
                 l["voxel_views_per_s"].as_f64().unwrap_or(f64::NAN)
             ));
@@ -414,8 +513,8 @@ fn pipeline_report(p: &Value) -> String {
         _ => out.push_str(" Nominal CPU peak: not known.\n\n"),
     }
     out.push_str(
-        "| backend | train step ms | the same, reference fields | frames / s | GFLOP/s | % of CPU peak | inference ms | inference GFLOP/s |\n\
-         |---|---|---|---|---|---|---|---|\n",
+        "| backend | train step ms | the same, reference fields | the same, reference lifting | frames / s | GFLOP/s | % of CPU peak | inference ms | inference GFLOP/s |\n\
+         |---|---|---|---|---|---|---|---|---|\n",
     );
     for run in &runs {
         let t = &run["train_step"];
@@ -424,10 +523,11 @@ fn pipeline_report(p: &Value) -> String {
             _ => "n/a".into(),
         };
         out.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {share} | {} | {} |\n",
+            "| {} | {} | {} | {} | {} | {} | {share} | {} | {} |\n",
             run["backend"].as_str().unwrap_or("?"),
             f(&t["median_ms"], 1),
             f(&run["train_step_reference_fields"]["median_ms"], 1),
+            f(&run["train_step_reference_lifting"]["median_ms"], 1),
             f(&t["frames_per_s"], 2),
             f(&t["achieved_gflops"], 2),
             f(&run["inference"]["median_ms"], 1),
@@ -447,4 +547,38 @@ fn pipeline_report(p: &Value) -> String {
         ));
     }
     out
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    /// The peer table compares PyTorch with the fastest CPU run of the fused variants only: the
+    /// reference variants and the wgpu run are ignored even when they are faster.
+    #[test]
+    fn peer_report_compares_the_fastest_fused_cpu_run() {
+        let decoder = json!({"runs": [
+            {"backend": "ndarray", "decoder": [
+                {"fields": "Fused", "method": "Fused", "median_ms": 120.0},
+                {"fields": "Reference", "method": "Gather", "median_ms": 1.0}]},
+            {"backend": "flex", "decoder": [{"fields": "Fused", "method": "Fused", "median_ms": 90.0}]},
+        ]});
+        let pipeline = json!({"runs": [
+            {"backend": "flex", "lifting": [
+                {"sampler": "Trilinear", "method": "Fused", "median_ms": 60.0},
+                {"sampler": "Trilinear", "method": "Reference", "median_ms": 5.0}]},
+            {"backend": "Autodiff<Wgpu<f32>>", "lifting": [
+                {"sampler": "Trilinear", "method": "Fused", "median_ms": 1.0}]},
+        ]});
+        let peer = json!({"torch": "2.x", "threads": 2, "measured": "today",
+            "decoder": {"median_ms": 45.0}, "lifting": {"median_ms": 120.0}});
+        let table = peer_report(&peer, &decoder, &pipeline);
+        assert!(table.contains("| decoder (forward + backward) | 45.0 | 90.0 | flex | 2.00 |"), "{table}");
+        assert!(table.contains("| lifting (forward + backward) | 120.0 | 60.0 | flex | 0.50 |"), "{table}");
+        // No pipeline file: the lifting row says so instead of failing.
+        let table = peer_report(&peer, &decoder, &Value::Null);
+        assert!(table.contains("| lifting (forward + backward) | 120.0 | n/a | n/a | n/a |"), "{table}");
+    }
 }
