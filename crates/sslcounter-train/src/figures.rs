@@ -302,6 +302,7 @@ mod tests {
                 loss: 1.0 / s as f64,
                 terms: vec![("image_density".into(), 0.6 / s as f64), ("ssl_depth".into(), 0.4 / s as f64)],
                 kind: PoolKind::Labeled,
+                density_scales: Vec::new(),
             })
             .collect();
         let path = dir.path().join("loss.png");

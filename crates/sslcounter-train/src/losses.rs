@@ -127,22 +127,30 @@ pub fn density_consistency<B: Backend>(
 /// (`DensityConsistency::ScaledComposite`): the composited `sum_i w_i d_i` `[K]` aligned to the
 /// target `[K]` by one closed-form least-squares scale per view (detached, no shift), then the
 /// masked MSE, averaged over views; `per_view` rays per view in view order, `mask` `[K]`.
+///
+/// Returns the term `[1]` and the scales `[V]` it used, one per whole view in view order
+/// (`max(0, sum r t m / max(sum r^2 m, 1e-6))`, detached; empty without a whole view), which the
+/// trainer logs per step.
 pub fn scaled_density_consistency<B: Backend>(
     rendered: Tensor<B, 1>,
     target: Tensor<B, 1>,
     mask: Tensor<B, 1>,
     per_view: usize,
-) -> Tensor<B, 1> {
+) -> (Tensor<B, 1>, Vec<Tensor<B, 1>>) {
     let zero = rendered.clone().sum() * 0.0;
-    mean_over_views(rendered.dims()[0], per_view, zero, |rays| {
+    let mut scales = Vec::new();
+    let term = mean_over_views(rendered.dims()[0], per_view, zero, |rays| {
         let r = rendered.clone().slice([rays.clone()]);
         let t = target.clone().slice([rays.clone()]);
         let m = mask.clone().slice([rays]);
         let rd = r.clone().detach();
-        let scale =
-            (rd.clone() * t.clone() * m.clone()).sum() / (rd.clone() * rd * m.clone()).sum().clamp_min(1e-6);
-        masked_mse(r * scale.clamp_min(0.0), t, m)
-    })
+        let scale = ((rd.clone() * t.clone() * m.clone()).sum()
+            / (rd.clone() * rd * m.clone()).sum().clamp_min(1e-6))
+        .clamp_min(0.0);
+        scales.push(scale.clone());
+        masked_mse(r * scale, t, m)
+    });
+    (term, scales)
 }
 
 /// The paper's depth term `MSE(Z_r, Z_bar_r)`, per view (a relative prior's unknown scale and
@@ -244,6 +252,22 @@ pub(crate) mod tests {
         let flat = t(&[5.0, 5.0, 5.0, 5.0]);
         let loss = scalar(ssi_mse(flat, y, m));
         assert!(loss.is_finite());
+    }
+
+    /// Two views of two rays each: the first renders twice its target (scale 0.5, term 0), the
+    /// second the negative of its target (the least-squares scale -1 is clamped to 0, so the
+    /// term is the target's mean square, 2.5); the term is the mean over the views.
+    #[test]
+    fn scaled_density_consistency_returns_its_per_view_scales() {
+        let rendered = t(&[2.0, 4.0, -1.0, -2.0]);
+        let target = t(&[1.0, 2.0, 1.0, 2.0]);
+        let (term, scales) = scaled_density_consistency(rendered, target, t(&[1.0; 4]), 2);
+        let scales: Vec<f32> = scales.into_iter().map(scalar).collect();
+        assert_eq!(scales, vec![0.5, 0.0]);
+        assert!((scalar(term) - 1.25).abs() < 1e-6);
+        // No whole view: no scales, a zero term.
+        let (term, scales) = scaled_density_consistency(t(&[1.0]), t(&[1.0]), t(&[1.0]), 2);
+        assert!(scales.is_empty() && scalar(term) == 0.0);
     }
 
     #[test]

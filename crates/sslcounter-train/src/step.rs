@@ -23,6 +23,9 @@ use crate::terms::LossTerm;
 pub struct LossTerms<B: Backend> {
     /// `(term, weighted value)` of every computed term, in [`LossTerm::ALL`] order.
     pub terms: Vec<(LossTerm, Tensor<B, 1>)>,
+    /// The per-view scales `[1]` each, in view order, of the density consistency in its
+    /// [`DensityConsistency::ScaledComposite`] form (detached), when that form ran; else empty.
+    pub density_scales: Vec<Tensor<B, 1>>,
 }
 
 impl<B: Backend> LossTerms<B> {
@@ -114,7 +117,7 @@ pub fn frame_losses<B: RenderOps>(
             && config.density_consistency == DensityConsistency::ScaledComposite);
     if !need_rays {
         terms.extend(count_term);
-        return Ok(LossTerms { terms });
+        return Ok(LossTerms { terms, density_scales: Vec::new() });
     }
     let [_, _, mh, mw] = out.image_density.dims();
     let spec = RaySpec {
@@ -182,6 +185,7 @@ pub fn frame_losses<B: RenderOps>(
             terms.push((LossTerm::SslDepth, term * w.ssl_depth));
         }
     }
+    let mut density_scales = Vec::new();
     if ssl_on(LossTerm::SslDensity) {
         // The encoder's density at each ray's cell is the target (detached, see losses.rs).
         let [v, _, _, _] = out.image_density.dims();
@@ -202,10 +206,17 @@ pub fn frame_losses<B: RenderOps>(
             (DensityConsistency::ScaledComposite, comp) => {
                 // `need_composite` holds for this form, so the composite exists.
                 let comp = comp.ok_or_else(|| TrainError::config("ssl_density", "no composite"))?;
-                scaled_density_consistency(comp.density, target, rays.valid.clone(), config.rays_per_view)
+                let (term, scales) = scaled_density_consistency(
+                    comp.density,
+                    target,
+                    rays.valid.clone(),
+                    config.rays_per_view,
+                );
+                density_scales = scales;
+                term
             }
         };
         terms.push((LossTerm::SslDensity, term * w.ssl_density));
     }
-    Ok(LossTerms { terms })
+    Ok(LossTerms { terms, density_scales })
 }

@@ -61,6 +61,11 @@ pub struct StepLog {
     pub terms: Vec<(String, f64)>,
     /// The kind of frame the step used.
     pub kind: PoolKind,
+    /// The per-view scales of the density consistency in its `ScaledComposite` form, in view
+    /// order, from the first frame of the step that computed them on the first peer (not
+    /// averaged over frames or peers); empty (and left out of the log) otherwise.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub density_scales: Vec<f64>,
 }
 
 /// One step's loss statistics on a peer, before and after the peers average them.
@@ -535,6 +540,7 @@ pub(crate) fn run_peer<B: RenderAutodiff>(
         let lr = schedule.at(step);
         let mut stats = StepStats::default();
         let mut totals: Vec<Tensor<B, 1>> = Vec::new();
+        let mut density_scales = Vec::new();
         for slot in peer.rank * per_peer..(peer.rank + 1) * per_peer {
             let (index, ray_sample) = samples.sample(step * global + slot);
             let step_seed = config.seed.wrapping_mul(0x9e37_79b9).wrapping_add(ray_sample);
@@ -545,6 +551,13 @@ pub(crate) fn run_peer<B: RenderAutodiff>(
             for (term, t) in &losses.terms {
                 stats.sums[*term] += f64::from(t.clone().into_scalar().to_f32_lossy());
                 stats.frames[*term] += 1.0;
+            }
+            if density_scales.is_empty() {
+                density_scales = losses
+                    .density_scales
+                    .iter()
+                    .map(|s| f64::from(s.clone().into_scalar().to_f32_lossy()))
+                    .collect();
             }
             totals.extend(losses.total());
         }
@@ -581,7 +594,8 @@ pub(crate) fn run_peer<B: RenderAutodiff>(
         model = optim.step(lr, model, grads);
         let first = samples.sample(step * global).0;
         let pool_kind = entry_step(&pool[first], config, 0).3;
-        let log = StepLog { step: step + 1, lr, loss: loss_value, terms: values, kind: pool_kind };
+        let log =
+            StepLog { step: step + 1, lr, loss: loss_value, terms: values, kind: pool_kind, density_scales };
         if let Some(run) = writer {
             if (step + 1) % config.log_every == 0 || step + 1 == total_steps {
                 run.append_metrics(&log)?;
