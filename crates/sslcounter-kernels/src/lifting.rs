@@ -125,11 +125,10 @@ fn view_count(mask: &[f32], views: usize, points: usize, n: usize) -> (f32, f32)
     (count, count.max(1.0))
 }
 
-/// Writes voxel `n`'s `[mean, var]` into `row` (`[2 F]`, zeroed) from the views' samples.
+/// Writes voxel `n`'s masked mean over the views into `mean` (`[F]`, zeroed).
 #[inline]
-fn statistics(samples: &[Vec<f32>], mask: &[f32], points: usize, n: usize, denom: f32, row: &mut [f32]) {
-    let f = row.len() / 2;
-    let (mean, var) = row.split_at_mut(f);
+fn masked_mean(samples: &[Vec<f32>], mask: &[f32], points: usize, n: usize, denom: f32, mean: &mut [f32]) {
+    let f = mean.len();
     for (v, s) in samples.iter().enumerate() {
         let m = mask[v * points + n];
         for (acc, x) in mean.iter_mut().zip(&s[n * f..(n + 1) * f]) {
@@ -139,6 +138,14 @@ fn statistics(samples: &[Vec<f32>], mask: &[f32], points: usize, n: usize, denom
     for acc in mean.iter_mut() {
         *acc /= denom;
     }
+}
+
+/// Writes voxel `n`'s `[mean, var]` into `row` (`[2 F]`, zeroed) from the views' samples.
+#[inline]
+fn statistics(samples: &[Vec<f32>], mask: &[f32], points: usize, n: usize, denom: f32, row: &mut [f32]) {
+    let f = row.len() / 2;
+    let (mean, var) = row.split_at_mut(f);
+    masked_mean(samples, mask, points, n, denom, mean);
     for (v, s) in samples.iter().enumerate() {
         let m = mask[v * points + n];
         for ((acc, x), mu) in var.iter_mut().zip(&s[n * f..(n + 1) * f]).zip(mean.iter()) {
@@ -199,7 +206,7 @@ pub fn lift_backward(shape: &LiftShape, inputs: &LiftInputs<'_>, grad_out: &[f32
             let len = grads.len() / (2 * f);
             let mut d_samples = vec![0.0f32; v_count * len * f];
             let mut d_empty = vec![0.0f64; 2 * f];
-            let mut row = vec![0.0f32; 2 * f];
+            let mut mean = vec![0.0f32; f];
             let mut a = vec![0.0f32; f];
             for (i, g) in grads.chunks_exact(2 * f).enumerate() {
                 let p = first + i;
@@ -210,20 +217,21 @@ pub fn lift_backward(shape: &LiftShape, inputs: &LiftInputs<'_>, grad_out: &[f32
                     }
                     continue;
                 }
-                row.fill(0.0);
-                statistics(&samples, inputs.mask, n, p, denom, &mut row);
-                let (mean, (g_mean, g_var)) = (&row[..f], g.split_at(f));
+                // The backward needs the mean only (the variance's gradient is in closed form).
+                mean.fill(0.0);
+                masked_mean(&samples, inputs.mask, n, p, denom, &mut mean);
+                let (g_mean, g_var) = g.split_at(f);
                 a.fill(0.0);
                 for (v, s) in samples.iter().enumerate() {
                     let m = inputs.mask[v * n + p];
-                    for ((acc, x), mu) in a.iter_mut().zip(&s[p * f..(p + 1) * f]).zip(mean) {
+                    for ((acc, x), mu) in a.iter_mut().zip(&s[p * f..(p + 1) * f]).zip(&mean) {
                         *acc += (x - mu) * m;
                     }
                 }
                 for (v, s) in samples.iter().enumerate() {
                     let m = inputs.mask[v * n + p];
                     let out = &mut d_samples[(v * len + i) * f..(v * len + i + 1) * f];
-                    let terms = out.iter_mut().zip(&s[p * f..(p + 1) * f]).zip(mean).zip(g_mean).zip(g_var);
+                    let terms = out.iter_mut().zip(&s[p * f..(p + 1) * f]).zip(&mean).zip(g_mean).zip(g_var);
                     for (((((d, x), mu), gm), gv), av) in terms.zip(&a) {
                         let (gm, gv) = (gm / denom, gv / denom);
                         *d = m * gm + 2.0 * m * (x - mu) * gv - 2.0 * av * gv * m / denom;
