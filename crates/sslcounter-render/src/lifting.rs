@@ -36,11 +36,15 @@ pub fn view_statistics<B: Backend>(
     check_shape("mask", &mask.dims(), &[Some(v), Some(n), Some(1)])?;
     check_shape("empty", &empty.dims(), &[Some(2 * f)])?;
     let count = mask.clone().sum_dim(0).reshape([n, 1]); // [N, 1]
-    let denom = count.clone().clamp_min(1.0);
+    // A product with the reciprocal, taken by a division: the backward of a division by a tensor
+    // multiplies by burn's `recip`, which burn-ndarray computes with the CPU's approximate
+    // reciprocal (relative error up to 3.7e-4 with AVX2's `rcpps`, 6e-5 with AVX-512's `rcp14`),
+    // while a division's forward and a product's backward are exact.
+    let inv = count.ones_like() / count.clone().clamp_min(1.0); // [N, 1]
     let sum_views = |t: Tensor<B, 3>| t.reshape([v, n * f]).sum_dim(0).reshape([n, f]);
-    let mean = sum_views(samples.clone() * mask.clone()) / denom.clone(); // [N, F]
+    let mean = sum_views(samples.clone() * mask.clone()) * inv.clone(); // [N, F]
     let centred = (samples.reshape([v, n * f]) - mean.clone().reshape([1, n * f])).reshape([v, n, f]);
-    let var = sum_views(centred.clone() * centred * mask) / denom; // [N, F]
+    let var = sum_views(centred.clone() * centred * mask) * inv; // [N, F]
     let seen = count.greater_elem(0.5).float(); // [N, 1]
     let stats = Tensor::cat(vec![mean, var], 1); // [N, 2 F]
     Ok(stats * seen.clone() + empty.reshape([1, 2 * f]) * (seen.neg() + 1.0))
