@@ -18,7 +18,7 @@ use anyhow::{bail, Result};
 use serde::{Deserialize, Serialize};
 use sslcounter_train::Evaluation;
 
-use crate::tables::{self, Context_, Variant};
+use crate::reproduce::{self, Context_, Variant};
 
 /// One evaluated checkpoint.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -42,7 +42,7 @@ pub fn learning_curve(
     if every == 0 || steps == 0 || !steps.is_multiple_of(every) {
         bail!("--steps ({steps}) must be a positive multiple of --every ({every})");
     }
-    let mut profile = tables::Profile::named(profile)?;
+    let mut profile = reproduce::Profile::named(profile)?;
     profile.base.steps = steps;
     profile.base.checkpoint_every = every;
     let ctx = Context_::new(root, profile, Some(binary));
@@ -145,18 +145,18 @@ fn write_curve(
     steps: usize,
     every: usize,
     seed: u64,
-    data: &tables::DataSet,
+    data: &reproduce::DataSet,
     constant: &Evaluation,
     points: &[Point],
 ) -> Result<()> {
     let dir = ctx.dir();
     let name = format!("learning-curve-{benchmark}");
     let config = Variant::no_ssl(1.0).config(&ctx.profile.base, seed);
-    tables::write_file(
+    reproduce::write_file(
         &dir.join(format!("{name}.json")),
         &serde_json::to_string_pretty(&serde_json::json!({
             "benchmark": benchmark, "profile": ctx.profile.name, "size": ctx.profile.size,
-            "seed": seed, "config": config, "data_hash": data.hash, "machine": tables::machine(),
+            "seed": seed, "config": config, "data_hash": data.hash, "machine": reproduce::machine(),
             "written": sslcounter_bench::utc_now(),
             "constant_val": constant, "points": points,
         }))?,
@@ -178,7 +178,7 @@ fn write_curve(
         steps / every,
         constant.scene.mae,
         constant.view_mean.mae,
-        tables::machine()
+        reproduce::machine()
     );
     let ratio = |a: f64, b: f64| if b > 0.0 { format!("{:.2}", a / b) } else { "-".into() };
     for p in points {
@@ -195,7 +195,7 @@ fn write_curve(
             p.train_seconds
         ));
     }
-    tables::write_file(&dir.join(format!("{name}.md")), &md)
+    reproduce::write_file(&dir.join(format!("{name}.md")), &md)
 }
 
 #[cfg(test)]

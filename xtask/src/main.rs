@@ -6,7 +6,7 @@
 //!   `bench/results.json`, and `bench/results.md`, the tables of the numbers.
 //!
 //! - `reproduce-tables`: the paper's six tables and two figures from the project's own code
-//!   (see [`tables`]), under `results/<profile>/`; the `cpu` profile's report also goes into the
+//!   (see [`reproduce`]), under `results/<profile>/`; the `cpu` profile's report also goes into the
 //!   generated region of `docs/reproduction.md`, which `--report-only --check` verifies.
 //!
 //! - `learning-curve`: validation error against training steps of a supervised-only run (see
@@ -16,7 +16,7 @@
 
 mod curve;
 mod jobs;
-mod tables;
+mod reproduce;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -134,22 +134,22 @@ fn main() -> Result<()> {
             if check && !report_only {
                 bail!("--check needs --report-only (a check trains nothing and writes nothing)");
             }
-            let real_roots = tables::parse_data_roots(&data_roots)?;
+            let real_roots = reproduce::parse_data_roots(&data_roots)?;
             // A report-only run trains nothing, so it builds nothing unless given a binary.
             let binary = match binary {
                 Some(path) if path.is_file() => Some(path),
                 Some(path) => bail!("--binary {}: no such file", path.display()),
                 None if report_only => None,
-                None => Some(build_cli(&tables::Profile::named(&profile)?)?),
+                None => Some(build_cli(&reproduce::Profile::named(&profile)?)?),
             };
-            let options = tables::Options { only, binary, report_only, check, real_roots, jobs, seeds };
-            tables::reproduce(&root(), &profile, options)
+            let options = reproduce::Options { only, binary, report_only, check, real_roots, jobs, seeds };
+            reproduce::reproduce(&root(), &profile, options)
         }
         Task::LearningCurve { profile, benchmark, steps, every, seed, binary } => {
             let binary = match binary {
                 Some(path) if path.is_file() => path,
                 Some(path) => bail!("--binary {}: no such file", path.display()),
-                None => build_cli(&tables::Profile::named(&profile)?)?,
+                None => build_cli(&reproduce::Profile::named(&profile)?)?,
             };
             curve::learning_curve(&root(), &profile, &benchmark, steps, every, seed, binary)
         }
@@ -157,7 +157,7 @@ fn main() -> Result<()> {
 }
 
 /// Builds the `sslcounter` binary for a profile and returns its path.
-fn build_cli(profile: &tables::Profile) -> Result<PathBuf> {
+fn build_cli(profile: &reproduce::Profile) -> Result<PathBuf> {
     let root = root();
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     let mut cmd = Command::new(cargo);
@@ -332,7 +332,7 @@ fn merged_results(dir: &Path) -> Result<Value> {
 /// The machine a report describes: CPU model, logical cores, date.
 fn machine() -> String {
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0);
-    format!("{}, {cores} logical cores, {}", tables::cpu_model(), sslcounter_bench::utc_now())
+    format!("{}, {cores} logical cores, {}", reproduce::cpu_model(), sslcounter_bench::utc_now())
 }
 
 fn report(decoder_json: &Path) -> Result<String> {
