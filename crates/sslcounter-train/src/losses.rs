@@ -49,6 +49,42 @@ pub fn masked_mse<B: Backend, const D: usize>(
     ((prediction - target).powi_scalar(2) * weights).sum() / denom
 }
 
+/// The paper's image-density term of `L_FSL`, `MSE(D_bar, D_hat)`: the encoder's per-view
+/// density maps `prediction` against the ground-truth maps `target`, both `[V, 1, H, W]`
+/// (scaled people per map cell). Returns `[1]`.
+pub fn image_density_term<B: Backend>(prediction: Tensor<B, 4>, target: Tensor<B, 4>) -> Tensor<B, 1> {
+    mse(prediction, target)
+}
+
+/// The scene-volume density term (the volume network's output supervised voxel by voxel, the
+/// paper's 3D ground truth `D_hat` on the scene grid): `MSE` of the predicted scene density
+/// `prediction` against `target`, both `[1, 1, Z, Y, X]`. Returns `[1]`.
+pub fn volume_density_term<B: Backend>(prediction: Tensor<B, 5>, target: Tensor<B, 5>) -> Tensor<B, 1> {
+    mse(prediction, target)
+}
+
+/// The paper's point term of `L_FSL`, `sum_r sum_i MSE(d_i, d_bar_i)`: the density field `d_i`
+/// at every ray sample `[K, M]` against the ground-truth volume sampled there `[K, M]`, over the
+/// samples of valid rays inside the box (`mask` `[K, M]`, 0 or 1). Returns `[1]`.
+pub fn point_density_term<B: Backend>(
+    density: Tensor<B, 2>,
+    target: Tensor<B, 2>,
+    mask: Tensor<B, 2>,
+) -> Tensor<B, 1> {
+    masked_mse(density, target, mask)
+}
+
+/// The paper's colour term of `L_SSL`, `sum_r MSE(C_r, C_bar_r)`: each ray's composited colour
+/// `colour` `[K, 3]` against its input pixel `pixels` `[K, 3]`, over the valid rays (`mask`
+/// `[K, 3]`). Returns `[1]`.
+pub fn colour_term<B: Backend>(
+    colour: Tensor<B, 2>,
+    pixels: Tensor<B, 2>,
+    mask: Tensor<B, 2>,
+) -> Tensor<B, 1> {
+    masked_mse(colour, pixels, mask)
+}
+
 /// The closed-form scale and shift `(w, q)` minimising `sum m (w x + q - y)^2` (MiDaS /
 /// MonoSDF `compute_scale_and_shift`), for one image. `x`, `y`, `m` are `[K]`. Returns
 /// `(w, q)` as `[1]` tensors; a degenerate system (fewer than two distinct masked `x`) gives

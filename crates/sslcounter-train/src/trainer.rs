@@ -423,12 +423,19 @@ fn entry_step<'a>(
     }
 }
 
+/// The optimiser of a run: AdamW over the whole system.
+type Optim<B> = burn::optim::adaptor::OptimizerAdaptor<burn::optim::AdamW, System<B>, B>;
+
 /// One peer's training loop: the whole of it for a single device; with others, this peer's
 /// slice of every step's batch and one all-reduce per step (see [`crate::parallel`]).
 ///
 /// Step `s` of a run with `batch_size = G` uses the samples `s * G .. s * G + G` of the seeded
 /// schedule (sample `j`: pool entry `pool_index(j)`, rays seeded by `j`); peer `r` of `P` takes
 /// the `G / P` samples from `s * G + r * G / P`. With `G = 1` this is the single-frame schedule.
+///
+/// In four parts: open the run (config, pool, network), resume its state (weights, optimiser,
+/// first step), agree with the other peers, then per step [`peer_batch`], the optimiser's step,
+/// the log and the checkpoint.
 pub(crate) fn run_peer<B: RenderAutodiff>(
     config: &TrainConfig,
     dataset: &Dataset,
@@ -439,14 +446,7 @@ pub(crate) fn run_peer<B: RenderAutodiff>(
     on_step: &mut dyn FnMut(&StepLog),
 ) -> Result<System<B>, TrainError> {
     config.validate()?;
-    let global = config.batch_size;
-    if !global.is_multiple_of(peer.peers) {
-        return Err(TrainError::config(
-            "batch_size",
-            format!("{global} frames per step cannot be split evenly over {} peers", peer.peers),
-        ));
-    }
-    let per_peer = global / peer.peers;
+    let per_peer = frames_per_peer(config, peer)?;
     let set = dataset.training_set(config.labeled_fraction, config.seed)?;
     let pool = build_pool(&set, config);
     // The depth term's form follows the dataset's declared prior kind (or the config's override).
@@ -455,53 +455,9 @@ pub(crate) fn run_peer<B: RenderAutodiff>(
         return Err(TrainError::config("labeled_fraction", "no training frame is available"));
     }
     let checkpoints = run.root().join("checkpoints");
-    if !options.resume {
-        if let Some((step, _)) = latest_checkpoint_in(&checkpoints)? {
-            return Err(TrainError::invalid(
-                &checkpoints,
-                "checkpoints",
-                format!(
-                    "the run already holds a checkpoint at step {step}; pass --resume to continue it, \
-                     or choose a new output directory"
-                ),
-            ));
-        }
-    }
-    let model_path = run.root().join("model.json");
-    let network = if options.resume && model_path.exists() {
-        read_model_config(run.root())?
-    } else {
-        let network = model_config(config, dataset)?;
-        if let RunAccess::Writer(_) = run {
-            let text = serde_json::to_string_pretty(&network)
-                .map_err(|e| TrainError::invalid(&model_path, "json", e.to_string()))?;
-            crate::run_dir::write_atomic(&model_path, text.as_bytes())?;
-        }
-        network
-    };
-    let mut model: System<B> = init_system::<B>(&network, config.seed, device)?;
-    let mut optim = AdamWConfig::new()
-        .with_weight_decay(config.weight_decay as f32)
-        .with_grad_clipping(
-            (config.grad_clip > 0.0)
-                .then_some(burn::grad_clipping::GradientClippingConfig::Norm(config.grad_clip as f32)),
-        )
-        .init::<B, System<B>>();
-    let mut start = 0;
-    if options.resume {
-        if let Some((step, dir)) = latest_checkpoint_in(&checkpoints)? {
-            model = load_model::<B>(&dir, config, &network, device)?;
-            let record = recorder()
-                .load(dir.join("optim"), device)
-                .map_err(|e| TrainError::Checkpoint { path: dir.join("optim.mpk"), detail: e.to_string() })?;
-            optim = optim.load_record(record);
-            start = step;
-        }
-        if let RunAccess::Writer(run) = run {
-            // Steps logged after the last checkpoint (or before the first) are run again.
-            run.truncate_metrics(start)?;
-        }
-    }
+    let network = open_network(config, dataset, run, &checkpoints, options)?;
+    let (mut model, mut optim, start) =
+        resume_state::<B>(config, &network, run, &checkpoints, options, device)?;
     let samples = schedule_of(&pool, config);
     let plan = samples.plan(config);
     if let RunAccess::Writer(run) = run {
@@ -518,71 +474,20 @@ pub(crate) fn run_peer<B: RenderAutodiff>(
     };
     let end = options.stop_after.map_or(total_steps, |s| s.min(total_steps));
     if let Some(sync) = &peer.sync {
-        sync.join::<B::InnerBackend>(device)?;
-        let (sum, squares) = crate::parallel::weight_checksum(&model.clone().valid());
-        let hash = u64::from_str_radix(&config.hash(), 16).unwrap_or(0);
-        let mut facts = vec![
-            ("peer count", peer.peers as f64),
-            ("batch_size", global as f64),
-            ("first step (checkpoint resumed)", start as f64),
-            ("last step", end as f64),
-            ("initial weights (sum)", sum),
-            ("initial weights (sum of squares)", squares),
-        ];
-        facts.extend((0..4).map(|i| ("config hash", ((hash >> (16 * i)) & 0xffff) as f64)));
-        sync.agree::<B::InnerBackend>(&facts, device)?;
+        agree_on_start(sync, config, &model, peer, start, end, device)?;
     }
     let writer = match run {
         RunAccess::Writer(run) if peer.rank == 0 => Some(run),
         _ => None,
     };
+    let batch =
+        Batch { config, step_config: &step_config, dataset, pool: &pool, samples: &samples, peer, per_peer };
     for step in start..end {
         let lr = schedule.at(step);
-        let mut stats = StepStats::default();
-        let mut totals: Vec<Tensor<B, 1>> = Vec::new();
-        let mut density_scales = Vec::new();
-        for slot in peer.rank * per_peer..(peer.rank + 1) * per_peer {
-            let (index, ray_sample) = samples.sample(step * global + slot);
-            let step_seed = config.seed.wrapping_mul(0x9e37_79b9).wrapping_add(ray_sample);
-            let entry = &pool[index];
-            let (frame, labels, kind, _) = entry_step(entry, config, step_seed);
-            let grid = frame_grid(dataset, frame)?;
-            let losses = frame_losses(&model, &step_config, frame, labels, &grid, kind, device)?;
-            for (term, t) in &losses.terms {
-                stats.sums[*term] += f64::from(t.clone().into_scalar().to_f32_lossy());
-                stats.frames[*term] += 1.0;
-            }
-            if density_scales.is_empty() {
-                density_scales = losses
-                    .density_scales
-                    .iter()
-                    .map(|s| f64::from(s.clone().into_scalar().to_f32_lossy()))
-                    .collect();
-            }
-            totals.extend(losses.total());
-        }
-        stats.frames_with_terms = totals.len() as f64;
-        let grads = match totals.into_iter().reduce(|a, b| a + b) {
-            Some(total) => {
-                // The batch loss is the mean over the peer's frames (a frame without terms adds 0).
-                let total = if per_peer > 1 { total / per_peer as f64 } else { total };
-                GradientsParams::from_grads(total.backward(), &model)
-            }
-            None => GradientsParams::new(),
-        };
-        // Each term's mean over the peer's frames (a frame without it adds 0).
-        stats.sums.0.iter_mut().for_each(|s| *s /= per_peer as f64);
-        let (grads, stats) = match &peer.sync {
-            None => (grads, stats),
-            Some(sync) => {
-                let (grads, mean) = sync.reduce_step(&model, grads, &stats.to_values(), step + 1, device)?;
-                (grads, StepStats::from_values(&mean)?)
-            }
-        };
-        if stats.frames_with_terms <= 0.0 {
+        let Some((grads, stats, density_scales)) = peer_batch(&batch, &model, step, device)? else {
             // No frame of the batch computed any term: nothing to learn from.
             continue;
-        }
+        };
         let values = stats.logged();
         let loss_value: f64 = values.iter().map(|(_, v)| v).sum();
         if !loss_value.is_finite() {
@@ -592,7 +497,7 @@ pub(crate) fn run_peer<B: RenderAutodiff>(
             return Err(non_finite(&checkpoints, step + 1, format!("gradient of {param}"), &values));
         }
         model = optim.step(lr, model, grads);
-        let first = samples.sample(step * global).0;
+        let first = samples.sample(step * config.batch_size).0;
         let pool_kind = entry_step(&pool[first], config, 0).3;
         let log =
             StepLog { step: step + 1, lr, loss: loss_value, terms: values, kind: pool_kind, density_scales };
@@ -614,6 +519,182 @@ pub(crate) fn run_peer<B: RenderAutodiff>(
         sync.leave::<B::InnerBackend>()?;
     }
     Ok(model)
+}
+
+/// Frames each peer computes per step: `batch_size` over the peers, which must divide it.
+fn frames_per_peer(config: &TrainConfig, peer: &Peer) -> Result<usize, TrainError> {
+    let global = config.batch_size;
+    if !global.is_multiple_of(peer.peers) {
+        return Err(TrainError::config(
+            "batch_size",
+            format!("{global} frames per step cannot be split evenly over {} peers", peer.peers),
+        ));
+    }
+    Ok(global / peer.peers)
+}
+
+/// The run's network config: read from `model.json` when resuming a run that has one, else
+/// fitted to the dataset ([`model_config`]) and written there by the writing peer. Refuses a
+/// run that holds checkpoints unless `options.resume`.
+fn open_network(
+    config: &TrainConfig,
+    dataset: &Dataset,
+    run: RunAccess<'_>,
+    checkpoints: &Path,
+    options: &TrainOptions,
+) -> Result<SslCounterConfig, TrainError> {
+    if !options.resume {
+        if let Some((step, _)) = latest_checkpoint_in(checkpoints)? {
+            return Err(TrainError::invalid(
+                checkpoints,
+                "checkpoints",
+                format!(
+                    "the run already holds a checkpoint at step {step}; pass --resume to continue it, \
+                     or choose a new output directory"
+                ),
+            ));
+        }
+    }
+    let model_path = run.root().join("model.json");
+    if options.resume && model_path.exists() {
+        return read_model_config(run.root());
+    }
+    let network = model_config(config, dataset)?;
+    if let RunAccess::Writer(_) = run {
+        let text = serde_json::to_string_pretty(&network)
+            .map_err(|e| TrainError::invalid(&model_path, "json", e.to_string()))?;
+        crate::run_dir::write_atomic(&model_path, text.as_bytes())?;
+    }
+    Ok(network)
+}
+
+/// The initial system and optimiser (seeded by `config.seed`), replaced by the last checkpoint's
+/// when resuming one; and the first step to run. A resumed run's log loses the steps after that
+/// checkpoint (they are run again).
+fn resume_state<B: RenderAutodiff>(
+    config: &TrainConfig,
+    network: &SslCounterConfig,
+    run: RunAccess<'_>,
+    checkpoints: &Path,
+    options: &TrainOptions,
+    device: &B::Device,
+) -> Result<(System<B>, Optim<B>, usize), TrainError> {
+    let mut model: System<B> = init_system::<B>(network, config.seed, device)?;
+    let mut optim = AdamWConfig::new()
+        .with_weight_decay(config.weight_decay as f32)
+        .with_grad_clipping(
+            (config.grad_clip > 0.0)
+                .then_some(burn::grad_clipping::GradientClippingConfig::Norm(config.grad_clip as f32)),
+        )
+        .init::<B, System<B>>();
+    let mut start = 0;
+    if options.resume {
+        if let Some((step, dir)) = latest_checkpoint_in(checkpoints)? {
+            model = load_model::<B>(&dir, config, network, device)?;
+            let record = recorder()
+                .load(dir.join("optim"), device)
+                .map_err(|e| TrainError::Checkpoint { path: dir.join("optim.mpk"), detail: e.to_string() })?;
+            optim = optim.load_record(record);
+            start = step;
+        }
+        if let RunAccess::Writer(run) = run {
+            // Steps logged after the last checkpoint (or before the first) are run again.
+            run.truncate_metrics(start)?;
+        }
+    }
+    Ok((model, optim, start))
+}
+
+/// Joins the other peers and checks that all start alike: peer count, batch, first and last
+/// step, initial weights and config hash (see [`crate::parallel`]).
+fn agree_on_start<B: RenderAutodiff>(
+    sync: &crate::parallel::Collective,
+    config: &TrainConfig,
+    model: &System<B>,
+    peer: &Peer,
+    start: usize,
+    end: usize,
+    device: &B::Device,
+) -> Result<(), TrainError> {
+    sync.join::<B::InnerBackend>(device)?;
+    let (sum, squares) = crate::parallel::weight_checksum(&model.clone().valid());
+    let hash = u64::from_str_radix(&config.hash(), 16).unwrap_or(0);
+    let mut facts = vec![
+        ("peer count", peer.peers as f64),
+        ("batch_size", config.batch_size as f64),
+        ("first step (checkpoint resumed)", start as f64),
+        ("last step", end as f64),
+        ("initial weights (sum)", sum),
+        ("initial weights (sum of squares)", squares),
+    ];
+    facts.extend((0..4).map(|i| ("config hash", ((hash >> (16 * i)) & 0xffff) as f64)));
+    sync.agree::<B::InnerBackend>(&facts, device)
+}
+
+/// What every step of a peer reads: the configs, the data, the pool and its schedule.
+struct Batch<'a> {
+    config: &'a TrainConfig,
+    /// The config with the depth term resolved for the dataset.
+    step_config: &'a TrainConfig,
+    dataset: &'a Dataset,
+    pool: &'a [Entry<'a>],
+    samples: &'a Schedule,
+    peer: &'a Peer,
+    per_peer: usize,
+}
+
+/// This peer's frames of `step`: their losses, the gradients of their mean, and the step's
+/// statistics, all-reduced with the other peers when there are any; with the density scales of
+/// the first frame that logged them. `None` when no frame of the whole batch computed a term.
+#[allow(clippy::type_complexity)]
+fn peer_batch<B: RenderAutodiff>(
+    batch: &Batch<'_>,
+    model: &System<B>,
+    step: usize,
+    device: &B::Device,
+) -> Result<Option<(GradientsParams, StepStats, Vec<f64>)>, TrainError> {
+    let (config, peer, per_peer) = (batch.config, batch.peer, batch.per_peer);
+    let mut stats = StepStats::default();
+    let mut totals: Vec<Tensor<B, 1>> = Vec::new();
+    let mut density_scales = Vec::new();
+    for slot in peer.rank * per_peer..(peer.rank + 1) * per_peer {
+        let (index, ray_sample) = batch.samples.sample(step * config.batch_size + slot);
+        let step_seed = config.seed.wrapping_mul(0x9e37_79b9).wrapping_add(ray_sample);
+        let (frame, labels, kind, _) = entry_step(&batch.pool[index], config, step_seed);
+        let grid = frame_grid(batch.dataset, frame)?;
+        let losses = frame_losses(model, batch.step_config, frame, labels, &grid, kind, device)?;
+        for (term, t) in &losses.terms {
+            stats.sums[*term] += f64::from(t.clone().into_scalar().to_f32_lossy());
+            stats.frames[*term] += 1.0;
+        }
+        if density_scales.is_empty() {
+            density_scales = losses
+                .density_scales
+                .iter()
+                .map(|s| f64::from(s.clone().into_scalar().to_f32_lossy()))
+                .collect();
+        }
+        totals.extend(losses.total());
+    }
+    stats.frames_with_terms = totals.len() as f64;
+    let grads = match totals.into_iter().reduce(|a, b| a + b) {
+        Some(total) => {
+            // The batch loss is the mean over the peer's frames (a frame without terms adds 0).
+            let total = if per_peer > 1 { total / per_peer as f64 } else { total };
+            GradientsParams::from_grads(total.backward(), model)
+        }
+        None => GradientsParams::new(),
+    };
+    // Each term's mean over the peer's frames (a frame without it adds 0).
+    stats.sums.0.iter_mut().for_each(|s| *s /= per_peer as f64);
+    let (grads, stats) = match &peer.sync {
+        None => (grads, stats),
+        Some(sync) => {
+            let (grads, mean) = sync.reduce_step(model, grads, &stats.to_values(), step + 1, device)?;
+            (grads, StepStats::from_values(&mean)?)
+        }
+    };
+    Ok((stats.frames_with_terms > 0.0).then_some((grads, stats, density_scales)))
 }
 
 /// The error for a non-finite loss or gradient at `step`, naming every loss term and the
