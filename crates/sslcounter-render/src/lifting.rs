@@ -36,6 +36,7 @@ pub fn view_statistics<B: Backend>(
     check_shape("mask", &mask.dims(), &[Some(v), Some(n), Some(1)])?;
     check_shape("empty", &empty.dims(), &[Some(2 * f)])?;
     let count = mask.clone().sum_dim(0).reshape([n, 1]); // [N, 1]
+
     // A product with the reciprocal, taken by a division: the backward of a division by a tensor
     // multiplies by burn's `recip`, which burn-ndarray computes with the CPU's approximate
     // reciprocal (relative error up to 3.7e-4 with AVX2's `rcpps`, 6e-5 with AVX-512's `rcp14`),
