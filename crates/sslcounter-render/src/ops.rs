@@ -939,10 +939,12 @@ mod tests {
                 let (rt, rs, rc, rd, rb) = grads(false);
                 // The reference's gradients are good to a few 1e-5 only on burn-ndarray's SIMD
                 // build (the workspace's): burn's division backward multiplies by `recip`, the
-                // CPU's approximate reciprocal there (see `neus::stable_sigmoid`); measured 4.7e-5
-                // of the largest SDF gradient at seed 5. The kernel's own tests hold it to an f64
-                // transcription and finite differences.
-                let tol = 2e-4;
+                // CPU's approximate reciprocal there (see `neus::stable_sigmoid`): relative error up
+                // to 6e-5 with AVX-512's `rcp14` (measured 4.7e-5 of the largest SDF gradient at
+                // seed 5 on an Intel Xeon) and 3.7e-4 with AVX2's `rcpps` (the SDF gradient at seed
+                // 5 failed a 2e-4 tolerance on an AMD EPYC). The kernel's own tests hold it to an
+                // f64 transcription and finite differences.
+                let tol = 1e-3;
                 assert!(rel_diff(ft, rt) < tol, "t gradient, {case}");
                 assert!(rel_diff(fs, rs) < tol, "sdf gradient, {case}");
                 assert!(rel_diff(fc, rc) < tol, "colour gradient, {case}");
