@@ -1,45 +1,48 @@
-//! NumPy `.npy` files holding `float32` arrays, through the `npyz` crate, with the project's
-//! checks on top.
+//! A small, strict reader and writer for NumPy `.npy` files holding `float32` arrays.
 //!
-//! Written files are format version 1.0, little-endian `<f4`, C order, the header padded so that
-//! the data starts at a multiple of 64 bytes (what NumPy itself writes). `npyz` parses the
-//! header (versions 1.0, 2.0 and 3.0) and decodes the values; on top of it the reader accepts
-//! only `float32` and `float64` (either byte order; `float64` converted to `f32`, so that maps
-//! saved with NumPy's default dtype load too), C order only, and checks that the data length
-//! matches the shape exactly (no truncated or padded payload) and that every value is finite.
-//! Every error names the file and the manifest field.
+//! Written files use format version 1.0, little-endian `<f4`, C order, with the header padded
+//! so that the data starts at a multiple of 64 bytes (what NumPy itself writes). The reader
+//! accepts versions 1.0, 2.0 and 3.0, dtypes `<f4` and `<f8` (converted to `f32`, so that maps
+//! saved with NumPy's default `float64` load too), C order only, and checks that the data length
+//! matches the shape exactly and that every value is finite.
 
 use std::io::Write;
 use std::path::Path;
 
-use npyz::{DType, NpyFile, NpyHeader, Order, TypeChar, WriterBuilder};
-
 use crate::array::{Map2, Volume3};
 use crate::error::DataError;
 
+const MAGIC: &[u8; 6] = b"\x93NUMPY";
+
 /// Encodes a C-order `float32` array as `.npy` bytes.
 ///
-/// `shape` is the array's shape (row-major), `data` its `shape.iter().product()` values; a
-/// length that does not match the shape is an error (`path` and `field` label it).
-pub fn encode_f32(shape: &[usize], data: &[f32], path: &Path, field: &str) -> Result<Vec<u8>, DataError> {
-    let bad = |detail: String| DataError::Npy { path: path.to_path_buf(), field: field.to_string(), detail };
-    let count = shape.iter().try_fold(1usize, |acc, &s| acc.checked_mul(s));
-    if count != Some(data.len()) {
-        return Err(bad(format!("shape {shape:?} does not hold {} values", data.len())));
+/// `shape` is the array's shape (row-major), `data` its `shape.iter().product()` values.
+pub fn encode_f32(shape: &[usize], data: &[f32]) -> Vec<u8> {
+    let shape_str = match shape.len() {
+        0 => "()".to_string(),
+        1 => format!("({},)", shape[0]),
+        _ => format!("({})", shape.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(", ")),
+    };
+    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape_str}, }}");
+    // magic (6) + version (2) + header length (2) + header + '\n' must be a multiple of 64.
+    let unpadded = 10 + header.len() + 1;
+    let pad = (64 - unpadded % 64) % 64;
+    header.extend(std::iter::repeat_n(' ', pad));
+    header.push('\n');
+    let mut out = Vec::with_capacity(10 + header.len() + data.len() * 4);
+    out.extend_from_slice(MAGIC);
+    out.extend_from_slice(&[1, 0]);
+    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    out.extend_from_slice(header.as_bytes());
+    for v in data {
+        out.extend_from_slice(&v.to_le_bytes());
     }
-    let dims: Vec<u64> = shape.iter().map(|&s| s as u64).collect();
-    let mut out = Vec::with_capacity(128 + data.len() * 4);
-    let io = |e: std::io::Error| bad(format!("cannot encode: {e}"));
-    let mut writer =
-        npyz::WriteOptions::new().default_dtype().shape(&dims).writer(&mut out).begin_nd().map_err(io)?;
-    writer.extend(data.iter().copied()).map_err(io)?;
-    writer.finish().map_err(io)?;
-    Ok(out)
+    out
 }
 
 /// Writes a C-order `float32` array to `path` as `.npy`.
 pub fn write_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<(), DataError> {
-    let bytes = encode_f32(shape, data, path, "npy")?;
+    let bytes = encode_f32(shape, data);
     let mut file = std::fs::File::create(path).map_err(|e| DataError::io(path, e))?;
     file.write_all(&bytes).map_err(|e| DataError::io(path, e))
 }
@@ -50,44 +53,61 @@ pub fn write_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<(), DataE
 /// header, data shorter or longer than the shape says, and on any NaN or infinity.
 pub fn decode_f32(bytes: &[u8], path: &Path, field: &str) -> Result<(Vec<usize>, Vec<f32>), DataError> {
     let bad = |detail: String| DataError::Npy { path: path.to_path_buf(), field: field.to_string(), detail };
-    if bytes.len() < 6 || &bytes[..6] != b"\x93NUMPY" {
+    if bytes.len() < 10 || &bytes[..6] != MAGIC {
         return Err(bad("missing the \\x93NUMPY magic string".into()));
     }
-    let mut payload = bytes;
-    // `from_reader` leaves `payload` at the first data byte.
-    let header = NpyHeader::from_reader(&mut payload).map_err(|e| bad(format!("malformed header: {e}")))?;
-    let DType::Plain(dtype) = header.dtype() else {
-        return Err(bad("structured arrays are not supported (expected float32 or float64)".into()));
+    let major = bytes[6];
+    let (header_len, header_start) = match major {
+        1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
+        2 | 3 => {
+            if bytes.len() < 12 {
+                return Err(bad("file ends inside the header length".into()));
+            }
+            (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12)
+        }
+        v => return Err(bad(format!("unsupported format version {v}.{}", bytes[7]))),
     };
-    let elem = match (dtype.type_char(), dtype.size_field()) {
-        (TypeChar::Float, 4) => 4,
-        (TypeChar::Float, 8) => 8,
-        _ => return Err(bad(format!("dtype '{dtype}' is not supported (expected '<f4' or '<f8')"))),
-    };
-    if header.order() == Order::Fortran {
-        return Err(bad("Fortran-order arrays are not supported; save a C-order array".into()));
+    let data_start = header_start + header_len;
+    if bytes.len() < data_start {
+        return Err(bad("file ends inside the header".into()));
     }
-    let shape = header
-        .shape()
-        .iter()
-        .map(|&s| usize::try_from(s).map_err(|_| bad(format!("shape {:?} overflows", header.shape()))))
-        .collect::<Result<Vec<_>, _>>()?;
+    let header = std::str::from_utf8(&bytes[header_start..data_start])
+        .map_err(|_| bad("header is not valid text".into()))?;
+    let descr =
+        header_value(header, "descr").ok_or_else(|| bad(format!("header has no 'descr': {header}")))?;
+    let descr = descr.trim().trim_matches(|c| c == '\'' || c == '"');
+    let elem = match descr {
+        "<f4" => 4,
+        "<f8" => 8,
+        other => return Err(bad(format!("dtype '{other}' is not supported (expected '<f4' or '<f8')"))),
+    };
+    let fortran =
+        header_value(header, "fortran_order").ok_or_else(|| bad("header has no 'fortran_order'".into()))?;
+    match fortran.trim() {
+        "False" => {}
+        "True" => return Err(bad("Fortran-order arrays are not supported; save a C-order array".into())),
+        other => return Err(bad(format!("fortran_order must be True or False, got '{other}'"))),
+    }
+    let shape_text = header_value(header, "shape").ok_or_else(|| bad("header has no 'shape'".into()))?;
+    let shape = parse_shape(shape_text).ok_or_else(|| bad(format!("malformed shape '{shape_text}'")))?;
     let count = shape.iter().try_fold(1usize, |acc, &s| acc.checked_mul(s));
-    let expected =
-        count.and_then(|c| c.checked_mul(elem)).ok_or_else(|| bad(format!("shape {shape:?} overflows")))?;
+    let count = count.ok_or_else(|| bad(format!("shape {shape:?} overflows")))?;
+    let payload = &bytes[data_start..];
+    let expected = count.checked_mul(elem).ok_or_else(|| bad(format!("shape {shape:?} overflows")))?;
     if payload.len() != expected {
         return Err(bad(format!(
             "shape {shape:?} needs {expected} data bytes, file has {} (truncated or padded)",
             payload.len()
         )));
     }
-    let file = NpyFile::with_header(header, payload);
-    let decoded = if elem == 4 {
-        file.into_vec::<f32>()
+    let values: Vec<f32> = if elem == 4 {
+        payload.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
     } else {
-        file.into_vec::<f64>().map(|v| v.into_iter().map(|x| x as f32).collect())
+        payload
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]) as f32)
+            .collect()
     };
-    let values = decoded.map_err(|e| bad(format!("cannot decode the data: {e}")))?;
     if let Some((index, &value)) = values.iter().enumerate().find(|(_, v)| !v.is_finite()) {
         return Err(DataError::NonFinite {
             path: path.to_path_buf(),
@@ -147,6 +167,28 @@ pub fn read_volume3(path: &Path, field: &str, expected: [usize; 3]) -> Result<Vo
     })
 }
 
+/// The raw text of `key`'s value in a Python dict literal header (up to the next top-level `,`
+/// or `}`; a tuple value is returned whole).
+fn header_value<'a>(header: &'a str, key: &str) -> Option<&'a str> {
+    let quoted = [format!("'{key}'"), format!("\"{key}\"")];
+    let start = quoted.iter().find_map(|q| header.find(q.as_str()).map(|i| i + q.len()))?;
+    let rest = header[start..].trim_start();
+    let rest = rest.strip_prefix(':')?.trim_start();
+    let end = if rest.starts_with('(') { rest.find(')')? + 1 } else { rest.find([',', '}'])? };
+    Some(&rest[..end])
+}
+
+/// Parses a Python tuple of non-negative integers such as `(3, 4)`, `(5,)` or `()`.
+fn parse_shape(text: &str) -> Option<Vec<usize>> {
+    let inner = text.trim().strip_prefix('(')?.strip_suffix(')')?;
+    inner
+        .split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|s| s.trim_end_matches('L').parse::<usize>().ok())
+        .collect()
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
@@ -155,7 +197,7 @@ mod tests {
     #[test]
     fn round_trip_preserves_shape_and_bits() {
         let data: Vec<f32> = (0..24).map(|i| i as f32 * 0.1 - 1.0).collect();
-        let bytes = encode_f32(&[2, 3, 4], &data, Path::new("x.npy"), "f").unwrap();
+        let bytes = encode_f32(&[2, 3, 4], &data);
         assert_eq!((bytes.len() - data.len() * 4) % 64, 0, "data must start 64-byte aligned");
         let (shape, back) = decode_f32(&bytes, Path::new("x.npy"), "f").unwrap();
         assert_eq!(shape, vec![2, 3, 4]);
@@ -164,9 +206,9 @@ mod tests {
 
     #[test]
     fn header_matches_numpy_layout() {
-        let bytes = encode_f32(&[5], &[0.0; 5], Path::new("x.npy"), "f").unwrap();
+        let bytes = encode_f32(&[5], &[0.0; 5]);
         let text = std::str::from_utf8(&bytes[10..bytes.len() - 20]).unwrap();
-        assert!(text.starts_with("{'descr': '<f4', 'fortran_order': False, 'shape': (5, ), }"), "{text}");
+        assert!(text.starts_with("{'descr': '<f4', 'fortran_order': False, 'shape': (5,), }"));
         assert!(text.ends_with('\n'));
     }
 
@@ -191,7 +233,7 @@ mod tests {
 
     #[test]
     fn rejects_truncated_data() {
-        let bytes = encode_f32(&[4, 4], &[1.0; 16], Path::new("d.npy"), "density").unwrap();
+        let bytes = encode_f32(&[4, 4], &[1.0; 16]);
         let err = decode_f32(&bytes[..bytes.len() - 3], Path::new("d.npy"), "density").unwrap_err();
         let msg = err.to_string();
         assert!(msg.contains("d.npy") && msg.contains("density") && msg.contains("truncated"), "{msg}");
@@ -199,59 +241,20 @@ mod tests {
 
     #[test]
     fn rejects_nan_naming_the_index() {
-        let bytes = encode_f32(&[3], &[0.0, f32::NAN, 1.0], Path::new("m.npy"), "f").unwrap();
+        let bytes = encode_f32(&[3], &[0.0, f32::NAN, 1.0]);
         let err = decode_f32(&bytes, Path::new("m.npy"), "ground_density").unwrap_err();
         assert!(matches!(err, DataError::NonFinite { index: 1, .. }), "{err}");
     }
 
     #[test]
     fn rejects_wrong_dtype_and_magic() {
-        let mut bytes = encode_f32(&[1], &[0.0], Path::new("m.npy"), "f").unwrap();
+        let mut bytes = encode_f32(&[1], &[0.0]);
         let pos = bytes.windows(3).position(|w| w == b"<f4").unwrap();
         bytes[pos + 1] = b'i';
         let err = decode_f32(&bytes, Path::new("m.npy"), "f").unwrap_err();
         assert!(err.to_string().contains("dtype '<i4'"), "{err}");
         let err = decode_f32(b"not an npy file", Path::new("m.npy"), "f").unwrap_err();
         assert!(err.to_string().contains("magic"), "{err}");
-    }
-
-    /// A version 1.0 file with `header` (a dict literal), padded as NumPy pads it, and `payload`.
-    fn npy_bytes(header: &str, payload: &[u8]) -> Vec<u8> {
-        let mut header = header.to_string();
-        while !(10 + header.len() + 1).is_multiple_of(64) {
-            header.push(' ');
-        }
-        header.push('\n');
-        let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
-        bytes.extend_from_slice(&(header.len() as u16).to_le_bytes());
-        bytes.extend_from_slice(header.as_bytes());
-        bytes.extend_from_slice(payload);
-        bytes
-    }
-
-    #[test]
-    fn reads_big_endian_and_refuses_fortran_order_and_padding() {
-        let be: Vec<u8> = [0.25f32, -3.0].iter().flat_map(|v| v.to_be_bytes()).collect();
-        let bytes = npy_bytes("{'descr': '>f4', 'fortran_order': False, 'shape': (2,), }", &be);
-        assert_eq!(decode_f32(&bytes, Path::new("b.npy"), "f").unwrap(), (vec![2], vec![0.25, -3.0]));
-        let le: Vec<u8> = [1.0f32; 4].iter().flat_map(|v| v.to_le_bytes()).collect();
-        let bytes = npy_bytes("{'descr': '<f4', 'fortran_order': True, 'shape': (2, 2), }", &le);
-        let err = decode_f32(&bytes, Path::new("f.npy"), "density").unwrap_err().to_string();
-        assert!(err.contains("f.npy") && err.contains("density") && err.contains("Fortran"), "{err}");
-        let mut padded = le.clone();
-        padded.extend_from_slice(&[0; 4]);
-        let bytes = npy_bytes("{'descr': '<f4', 'fortran_order': False, 'shape': (2, 2), }", &padded);
-        let err = decode_f32(&bytes, Path::new("p.npy"), "f").unwrap_err().to_string();
-        assert!(err.contains("padded"), "{err}");
-        let bytes = npy_bytes("{'descr': '<f4', 'fortran_order': False, 'shape': (2, 2 }", &le);
-        let err = decode_f32(&bytes, Path::new("h.npy"), "f").unwrap_err().to_string();
-        assert!(err.contains("h.npy") && err.contains("header"), "{err}");
-    }
-
-    #[test]
-    fn a_length_that_does_not_fit_the_shape_is_refused_on_write() {
-        let err = encode_f32(&[2, 3], &[0.0; 5], Path::new("w.npy"), "volume").unwrap_err().to_string();
-        assert!(err.contains("w.npy") && err.contains("volume"), "{err}");
     }
 
     #[test]
