@@ -9,7 +9,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!("| preset | images | grid | parameters | backbone | views | GFLOP / frame | encoder | lifting | volume | scene density | FLOP / decoded point |");
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     for name in ["tiny", "small", "paper"] {
-        let cfg = SslCounterConfig::preset(name)?;
+        let cfg = SslCounterConfig::preset(name.parse()?);
         for views in [3, 5] {
             let c = cfg.cost(views)?;
             let g = |macs: u64| 2.0 * macs as f64 / 1e9;

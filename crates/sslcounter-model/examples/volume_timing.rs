@@ -52,7 +52,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!("| preset | body | convolution | input | forward ms | forward + backward ms |");
     println!("|---|---|---|---|---|---|");
     for name in ["tiny", "small"] {
-        let cfg = SslCounterConfig::preset(name)?;
+        let cfg = SslCounterConfig::preset(name.parse()?);
         let [nx, ny, nz] = cfg.grid_dims;
         for kind in [VolumeNetKind::HeightStacked, VolumeNetKind::Conv3d] {
             for conv in [ConvKernel::Im2col, ConvKernel::Native] {
@@ -92,7 +92,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     );
     println!("|---|---|---|---|");
     for name in ["tiny", "small"] {
-        let cfg = SslCounterConfig::preset(name)?;
+        let cfg = SslCounterConfig::preset(name.parse()?);
         let aabb = Aabb::new(Point3::new(-5.0, -5.0, 0.0), Point3::new(5.0, 5.0, 2.0))?;
         let grid = VoxelGrid::new(aabb, cfg.grid_dims)?;
         let [h, w] = cfg.image_size;
@@ -122,7 +122,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     );
     println!("|---|---|---|---|");
     for name in ["tiny", "small"] {
-        let cfg = SslCounterConfig::preset(name)?;
+        let cfg = SslCounterConfig::preset(name.parse()?);
         let aabb = Aabb::new(Point3::new(-5.0, -5.0, 0.0), Point3::new(5.0, 5.0, 2.0))?;
         let grid = VoxelGrid::new(aabb, cfg.grid_dims)?;
         let [h, w] = cfg.image_size;

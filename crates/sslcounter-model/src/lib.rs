@@ -64,5 +64,5 @@ pub use encoder::{Backbone, BackboneConfig, BackboneRecord, Encoder, EncoderConf
 pub use error::{ModelError, ModelResult};
 pub use fields::{FieldOutputs, Fields, FieldsConfig};
 pub use lifting::{FeatureSampler, Lifting, LiftingConfig, LiftingPlan};
-pub use model::{SslCounter, SslCounterConfig, SslCounterOutput};
+pub use model::{ModelPreset, SslCounter, SslCounterConfig, SslCounterOutput};
 pub use volume::{VolumeNet, VolumeNetConfig, VolumeNetKind};

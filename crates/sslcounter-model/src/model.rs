@@ -18,6 +18,49 @@ use crate::fields::{FieldOutputs, Fields, FieldsConfig};
 use crate::lifting::{Lifting, LiftingConfig, LiftingPlan};
 use crate::volume::{VolumeNet, VolumeNetConfig, VolumeNetKind};
 
+/// A named network size: what a training config's `model` names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ModelPreset {
+    /// Seconds per run on a CPU: the test suite's size.
+    Tiny,
+    /// The CPU reproduction's size.
+    Small,
+    /// The paper's widths and input size.
+    Paper,
+}
+
+impl ModelPreset {
+    /// Every preset, smallest first.
+    pub const ALL: [ModelPreset; 3] = [ModelPreset::Tiny, ModelPreset::Small, ModelPreset::Paper];
+
+    /// The name in configs and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            ModelPreset::Tiny => "tiny",
+            ModelPreset::Small => "small",
+            ModelPreset::Paper => "paper",
+        }
+    }
+}
+
+impl std::fmt::Display for ModelPreset {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for ModelPreset {
+    type Err = ModelError;
+
+    fn from_str(s: &str) -> ModelResult<Self> {
+        Self::ALL
+            .into_iter()
+            .find(|p| p.name() == s)
+            .ok_or_else(|| invalid("preset", format!("unknown preset {s:?}; expected tiny, small or paper")))
+    }
+}
+
 /// The whole network's configuration.
 ///
 /// The sub-configs must chain: the lifting's `channels` equal the FPN width, the volume
@@ -170,15 +213,12 @@ impl SslCounterConfig {
         .config()
     }
 
-    /// A preset by name: `tiny`, `small` or `paper`.
-    pub fn preset(name: &str) -> ModelResult<Self> {
-        match name {
-            "tiny" => Ok(Self::tiny()),
-            "small" => Ok(Self::small()),
-            "paper" => Ok(Self::paper()),
-            other => {
-                Err(invalid("preset", format!("unknown preset {other:?}; expected tiny, small or paper")))
-            }
+    /// The configuration of a preset.
+    pub fn preset(preset: ModelPreset) -> Self {
+        match preset {
+            ModelPreset::Tiny => Self::tiny(),
+            ModelPreset::Small => Self::small(),
+            ModelPreset::Paper => Self::paper(),
         }
     }
 
@@ -486,8 +526,12 @@ mod tests {
     #[test]
     fn presets_validate_and_their_analytic_parameter_counts_match() {
         let d = Default::default();
-        for name in ["tiny", "small", "paper"] {
-            let cfg = SslCounterConfig::preset(name).unwrap();
+        for preset in ModelPreset::ALL {
+            let name = preset.name();
+            // The name is the config's, on the command line and in JSON.
+            assert_eq!(name.parse::<ModelPreset>().unwrap(), preset);
+            assert_eq!(serde_json::to_string(&preset).unwrap(), format!("\"{name}\""));
+            let cfg = SslCounterConfig::preset(preset);
             cfg.validate().unwrap();
             let model = cfg.init::<TestBackend>(&d).unwrap();
             assert_eq!(model.num_params(), cfg.num_params(), "{name}");
@@ -496,7 +540,7 @@ mod tests {
             let back = SslCounterConfig::load_binary(text.as_bytes()).unwrap();
             assert_eq!(back.to_string(), text);
         }
-        assert!(SslCounterConfig::preset("huge").is_err());
+        assert!("huge".parse::<ModelPreset>().is_err());
         let mut broken = SslCounterConfig::tiny();
         broken.fields.feature_channels += 1;
         assert!(broken.init::<TestBackend>(&d).is_err());

@@ -1,7 +1,9 @@
 //! The training configuration: one serialisable tree, saved once per run.
 
+use clap::ArgAction;
 use serde::{Deserialize, Serialize};
 use sslcounter_data::DepthPriorKind;
+use sslcounter_model::ModelPreset;
 
 use crate::error::TrainError;
 use crate::terms::LossTerm;
@@ -9,8 +11,9 @@ use crate::terms::LossTerm;
 /// How the depth term compares rendered depth with the prior. Chosen from the dataset's
 /// declared prior kind ([`DepthLoss::for_prior`]), never guessed: a relative (affine-invariant)
 /// prior must be compared up to scale and shift, in the space it is affine in.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
+#[value(rename_all = "snake_case")]
 pub enum DepthLoss {
     /// The prior is relative disparity (Depth Anything, the synthetic generator): align
     /// `1 / Z_r` to it per view with a closed-form scale and shift, then MSE.
@@ -47,8 +50,9 @@ impl DepthLoss {
 
 /// How the self-supervised density consistency compares the rendered density with the
 /// encoder's image density (`crate::losses`).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
+#[value(rename_all = "snake_case")]
 pub enum DensityConsistency {
     /// Both in people per map cell: the point density integrated along each ray over the cone of
     /// its map cell (`losses::density_per_cell`), on the rays whose pixel can only show people
@@ -68,29 +72,43 @@ impl DensityConsistency {
 }
 
 /// Weights of every loss term (0 turns a term off).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+///
+/// On the command line each weight is a `--weight-<term>` flag of `train` (see [`TrainConfig`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, clap::Args)]
 #[serde(deny_unknown_fields)]
 pub struct LossWeights {
-    /// Supervised image density: `MSE(D_bar, D_hat)` on labeled frames.
+    /// Weight of the supervised image density, `MSE(D_bar, D_hat)` on labeled frames.
+    #[arg(long = "weight-image-density", value_name = "W")]
     pub image_density: f64,
-    /// Supervised point density: `MSE(d_i, d_bar_i)` at the ray samples, on labeled frames.
+    /// Weight of the supervised point density, `MSE(d_i, d_bar_i)` at the ray samples.
+    #[arg(long = "weight-point-density", value_name = "W")]
     pub point_density: f64,
-    /// Supervised dense volume term at every voxel centre (what the scene count is read from).
+    /// Weight of the supervised density volume at every voxel centre (what the scene count is
+    /// read from).
+    #[arg(long = "weight-volume-density", value_name = "W")]
     pub volume_density: f64,
-    /// Self-supervised density consistency `D_r` vs the encoder's image density. The default,
-    /// 0.01, was chosen for the earlier form of the term ([`DensityConsistency::ScaledComposite`])
-    /// on the validation split of the `small` citystreet demo set of the earlier twins (scene MAE
-    /// 15.4 at 0.1, 0.97 at 0.01, 1.00 at 0; docs/reproduction.md); docs/experiments.md measures
-    /// the present form.
+    /// Weight of the self-supervised density consistency, `D_r` against the encoder's image
+    /// density.
+    ///
+    /// The default, 0.01, was chosen for the earlier form of the term
+    /// ([`DensityConsistency::ScaledComposite`]) on the validation split of the `small`
+    /// citystreet demo set of the earlier twins (scene MAE 15.4 at 0.1, 0.97 at 0.01, 1.00 at 0;
+    /// docs/reproduction.md); docs/experiments.md measures the present form.
+    #[arg(long = "weight-ssl-density", value_name = "W")]
     pub ssl_density: f64,
-    /// Self-supervised depth `Z_r` vs the depth prior.
+    /// Weight of the self-supervised depth, `Z_r` against the depth prior.
+    #[arg(long = "weight-ssl-depth", value_name = "W")]
     pub ssl_depth: f64,
-    /// Self-supervised colour `C_r` vs the input pixel.
+    /// Weight of the self-supervised colour, `C_r` against the input pixel.
+    #[arg(long = "weight-ssl-colour", value_name = "W")]
     pub ssl_colour: f64,
-    /// Supervised scene count ([`LossTerm::SceneCount`], not a term of the paper): the squared
-    /// error of the predicted volume's count in people. 0 (off) by default and then left out of
-    /// the saved config, so that configs without it keep their hash.
+    /// Weight of a supervised scene count, the squared error of the volume's count in people
+    /// (not a term of the paper; 0, off, by default).
+    ///
+    /// [`LossTerm::SceneCount`]. At 0 it is left out of the saved config, so that configs
+    /// without it keep their hash.
     #[serde(default, skip_serializing_if = "is_zero")]
+    #[arg(long = "weight-scene-count", value_name = "W")]
     pub scene_count: f64,
 }
 
@@ -132,65 +150,99 @@ impl Default for LossWeights {
     }
 }
 
-/// Everything that defines a training run.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// Everything that defines a training run: the saved `config.json` of a run directory and the
+/// flags of `sslcounter train`, one tree.
+///
+/// Each field is also a command-line flag (clap's derive; `--weight-<term>` for the loss
+/// weights). The flags carry no defaults of their own: a command line starts from a preset
+/// ([`TrainConfig::preset`]) or a config file and the flags it names override those fields only
+/// (parse with [`clap::Args::augment_args_for_update`] and apply with
+/// [`clap::FromArgMatches::update_from_arg_matches`]). A boolean flag given alone means `true`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, clap::Args)]
 #[serde(deny_unknown_fields)]
 pub struct TrainConfig {
-    /// Model preset: `tiny`, `small` or `paper`.
-    pub model: String,
+    /// Model preset: tiny, small or paper.
+    #[arg(long)]
+    pub model: ModelPreset,
     /// Optimiser steps (each on `batch_size` multi-view frames).
+    #[arg(long)]
     pub steps: usize,
-    /// Frames per optimiser step, over all data-parallel peers together (each peer takes
-    /// `batch_size / peers` of them); the loss is their mean. Default 1, and left out of the JSON
-    /// (and so of [`TrainConfig::hash`]) when 1, so configs written before it keep their hash.
+    /// Frames per optimiser step, over all data-parallel peers together; the loss is their mean.
+    ///
+    /// Each peer takes `batch_size / peers` of them. Default 1, and left out of the JSON (and so
+    /// of [`TrainConfig::hash`]) when 1, so configs written before it keep their hash.
     #[serde(default = "one", skip_serializing_if = "is_one")]
+    #[arg(long)]
     pub batch_size: usize,
     /// Peak learning rate (AdamW).
+    #[arg(long)]
     pub learning_rate: f64,
     /// Linear warm-up steps.
+    #[arg(long)]
     pub warmup_steps: usize,
     /// Final learning rate as a fraction of the peak (cosine decay).
+    #[arg(long)]
     pub final_lr_fraction: f64,
     /// AdamW weight decay.
+    #[arg(long)]
     pub weight_decay: f64,
     /// Per-parameter gradient norm clip (burn's `GradientClipping::Norm`); 0 disables.
+    #[arg(long)]
     pub grad_clip: f64,
-    /// Fraction of training frames that keep their labels, in `(0, 1]`.
+    /// Fraction of training frames that keep their labels, in (0, 1].
+    #[arg(long)]
     pub labeled_fraction: f64,
     /// Self-supervised terms on the (labeled and unlabeled) training frames.
+    #[arg(long, action = ArgAction::Set, num_args = 0..=1, default_missing_value = "true", value_name = "BOOL")]
     pub ssl_on_train: bool,
     /// Self-supervised terms also on the validation frames, without their labels (transductive).
+    #[arg(long, action = ArgAction::Set, num_args = 0..=1, default_missing_value = "true", value_name = "BOOL")]
     pub ssl_on_val: bool,
-    /// Make as many supervised updates as the supervised-only run of the same seed and
-    /// fraction, on the same labeled frames in the same order with the same rays, and add the
-    /// unlabeled frames' steps between them (`steps` then counts the supervised-only run's steps;
-    /// the run makes more). Off: `steps` is the run's length, shared by labeled and unlabeled
-    /// frames. Left out of the JSON (and so of [`TrainConfig::hash`]) when off.
+    /// Make as many supervised updates as the supervised-only run (same labeled frames, order
+    /// and rays) and add the unlabeled frames' steps between them; `steps` then counts the
+    /// supervised-only run's steps.
+    ///
+    /// Off: `steps` is the run's length, shared by labeled and unlabeled frames. Left out of the
+    /// JSON (and so of [`TrainConfig::hash`]) when off.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    #[arg(long, action = ArgAction::Set, num_args = 0..=1, default_missing_value = "true", value_name = "BOOL")]
     pub equal_supervised_updates: bool,
     /// Loss weights.
+    #[command(flatten)]
     pub weights: LossWeights,
-    /// How the depth term compares depth with the prior: absent (the default) follows the
-    /// dataset's declared prior kind ([`DepthLoss::for_prior`]); an explicit value overrides it
-    /// and must fit the kind ([`TrainConfig::depth_loss_for`]).
+    /// How the depth term compares depth with the prior (default: what the dataset's prior kind
+    /// needs).
+    ///
+    /// Absent (the default) follows the dataset's declared prior kind ([`DepthLoss::for_prior`]);
+    /// an explicit value overrides it and must fit the kind ([`TrainConfig::depth_loss_for`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[arg(long, value_enum)]
     pub depth_loss: Option<DepthLoss>,
-    /// How the density consistency compares the two densities. Left out of the JSON (and so of
-    /// [`TrainConfig::hash`]) at its default, [`DensityConsistency::PerCell`].
+    /// How the density consistency compares the two densities (default per_cell).
+    ///
+    /// Left out of the JSON (and so of [`TrainConfig::hash`]) at its default,
+    /// [`DensityConsistency::PerCell`].
     #[serde(default, skip_serializing_if = "DensityConsistency::is_default")]
+    #[arg(long, value_enum)]
     pub density_consistency: DensityConsistency,
     /// Ground-truth density maps and volumes are multiplied by this for training; predictions
     /// are divided by it before counting.
+    #[arg(long)]
     pub density_scale: f64,
     /// Rays per view per step.
+    #[arg(long)]
     pub rays_per_view: usize,
     /// Samples per ray.
+    #[arg(long)]
     pub samples_per_ray: usize,
     /// Write a checkpoint every this many steps (and at the end).
+    #[arg(long)]
     pub checkpoint_every: usize,
     /// Log metrics every this many steps.
+    #[arg(long)]
     pub log_every: usize,
     /// Master seed: model initialisation, labeled subset, data order, rays.
+    #[arg(long)]
     pub seed: u64,
 }
 
@@ -198,7 +250,7 @@ impl TrainConfig {
     /// A configuration for the `tiny` presets: seconds per run, for tests.
     pub fn tiny() -> Self {
         Self {
-            model: "tiny".into(),
+            model: ModelPreset::Tiny,
             steps: 20,
             batch_size: 1,
             learning_rate: 2e-3,
@@ -225,7 +277,7 @@ impl TrainConfig {
     /// A configuration for the `small` presets: a few CPU minutes.
     pub fn small() -> Self {
         Self {
-            model: "small".into(),
+            model: ModelPreset::Small,
             steps: 300,
             learning_rate: 1e-3,
             warmup_steps: 30,
@@ -234,6 +286,15 @@ impl TrainConfig {
             checkpoint_every: 100,
             log_every: 10,
             ..Self::tiny()
+        }
+    }
+
+    /// The preset of a model size: [`TrainConfig::tiny`] for the tiny model, else
+    /// [`TrainConfig::small`]'s training with that model.
+    pub fn preset(model: ModelPreset) -> Self {
+        match model {
+            ModelPreset::Tiny => Self::tiny(),
+            model => Self { model, ..Self::small() },
         }
     }
 
@@ -283,12 +344,6 @@ impl TrainConfig {
         }
         if self.checkpoint_every == 0 || self.log_every == 0 {
             return Err(TrainError::config("checkpoint_every / log_every", "must be at least 1"));
-        }
-        if !["tiny", "small", "paper"].contains(&self.model.as_str()) {
-            return Err(TrainError::config(
-                "model",
-                format!("unknown preset '{}' (tiny, small, paper)", self.model),
-            ));
         }
         Ok(())
     }

@@ -47,6 +47,8 @@ pub use inspect::{predicted_birds_eye, render_view, true_birds_eye, BirdsEye, Re
 pub use metrics::{CountErrors, Evaluation, LayerMass};
 pub use parallel::{train_parallel, ParallelConfig, RunAccess};
 pub use run_dir::RunDir;
+/// The model sizes a [`TrainConfig`] names (`model`), from `sslcounter-model`.
+pub use sslcounter_model::ModelPreset;
 pub use system::System;
 pub use terms::{LossTerm, PerTerm};
 pub use trainer::{

@@ -23,7 +23,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use sslcounter_data::{Dataset, Frame, Labels, TrainingSet, UnlabeledFrame};
 use sslcounter_geometry::VoxelGrid;
-use sslcounter_model::SslCounterConfig;
+use sslcounter_model::{ModelPreset, SslCounterConfig};
 use sslcounter_render::RenderAutodiff;
 
 use crate::system::System;
@@ -120,7 +120,7 @@ pub struct CheckpointState {
     /// Hash of the training config that produced it.
     pub config_hash: String,
     /// The model preset.
-    pub model: String,
+    pub model: ModelPreset,
 }
 
 /// The network config of a run: the named preset, fitted to the dataset.
@@ -132,7 +132,7 @@ pub struct CheckpointState {
 /// where a from-scratch run would otherwise spend thousands of steps just raising a bias.
 /// The result is saved in the run directory (`model.json`) and read back from there.
 pub fn model_config(config: &TrainConfig, dataset: &Dataset) -> Result<SslCounterConfig, TrainError> {
-    let mut model = SslCounterConfig::preset(&config.model).map_err(TrainError::model)?;
+    let mut model = SslCounterConfig::preset(config.model);
     let [nx, ny, nz] = dataset.density.volume_cells;
     model.volume.depth = nz;
     model.grid_dims = [nx, ny, nz];
@@ -740,7 +740,7 @@ fn save_checkpoint<B: AutodiffBackend, O: Optimizer<System<B>, B>>(
     recorder().record(optim.to_record(), tmp.join("optim")).map_err(ck)?;
     write_json_atomic(
         &tmp.join("state.json"),
-        &CheckpointState { step, config_hash: config.hash(), model: config.model.clone() },
+        &CheckpointState { step, config_hash: config.hash(), model: config.model },
     )?;
     let dest = root.join(&name);
     if dest.exists() {

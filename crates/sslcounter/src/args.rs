@@ -225,33 +225,17 @@ pub(crate) struct TrainArgs {
     /// Run directory (created; refused if it holds another run).
     #[arg(long)]
     pub(crate) out: PathBuf,
-    /// A JSON training config (unknown keys are errors). Flags below override its values.
+    /// A JSON training config (unknown keys are errors). The config's flags override its values.
     #[arg(long)]
     pub(crate) config: Option<PathBuf>,
-    /// Model and training preset: tiny, small or paper (default: small with --data, else the
-    /// one matching --size).
-    #[arg(long)]
-    pub(crate) model: Option<String>,
-    /// Optimiser steps.
-    #[arg(long)]
-    pub(crate) steps: Option<usize>,
-    /// Fraction of training frames whose labels are used, in (0, 1].
-    #[arg(long)]
-    pub(crate) labeled_fraction: Option<f64>,
-    /// Train without any self-supervised term (the supervised-only baseline).
+    /// Train without any self-supervised term (the supervised-only baseline): sets
+    /// ssl_on_train and ssl_on_val to false before the other flags apply.
     #[arg(long)]
     pub(crate) no_ssl: bool,
-    /// Also run the self-supervised terms on the validation frames (transductive).
-    #[arg(long)]
-    pub(crate) ssl_on_val: bool,
-    /// Make as many supervised updates as the supervised-only run (same labeled frames, order
-    /// and rays) and add the unlabeled frames' steps between them; --steps then counts the
-    /// supervised-only run's steps.
-    #[arg(long)]
-    pub(crate) equal_supervised_updates: bool,
-    /// Master seed of the run.
-    #[arg(long)]
-    pub(crate) seed: Option<u64>,
+    /// The training config's fields, each a flag (`TrainConfig`); without --config they
+    /// override the --model preset (default: small with --data, else the one matching --size).
+    #[command(flatten, next_help_heading = "Training config (override the preset or --config)")]
+    pub(crate) overrides: ConfigFlags,
     /// Continue from the run's last checkpoint.
     #[arg(long)]
     pub(crate) resume: bool,
@@ -261,9 +245,6 @@ pub(crate) struct TrainArgs {
     /// Backend: ndarray (default build), flex or wgpu (when compiled in).
     #[arg(long, default_value = "ndarray")]
     pub(crate) backend: BackendChoice,
-    /// Frames per optimiser step, over all peers together (the config's batch_size).
-    #[arg(long)]
-    pub(crate) batch_size: Option<usize>,
     /// Data-parallel peers in this process: GPUs 0..N (wgpu), or N threads on the CPU backends.
     #[arg(long, default_value_t = 1)]
     pub(crate) devices: usize,
@@ -299,6 +280,50 @@ impl TrainArgs {
             node_address: self.node_address.clone(),
             timeout: std::time::Duration::from_secs_f64(self.peer_timeout),
         })
+    }
+}
+
+/// The training config's flags as given on a command line: [`TrainConfig`]'s own clap
+/// arguments, without defaults, applied over a preset or a config file by
+/// [`ConfigFlags::apply`] (only the fields that were named change).
+#[derive(Clone, Debug)]
+pub(crate) struct ConfigFlags(clap::ArgMatches);
+
+impl clap::FromArgMatches for ConfigFlags {
+    fn from_arg_matches(matches: &clap::ArgMatches) -> std::result::Result<Self, clap::Error> {
+        Ok(Self(matches.clone()))
+    }
+
+    fn update_from_arg_matches(
+        &mut self,
+        matches: &clap::ArgMatches,
+    ) -> std::result::Result<(), clap::Error> {
+        self.0 = matches.clone();
+        Ok(())
+    }
+}
+
+impl Args for ConfigFlags {
+    fn augment_args(cmd: clap::Command) -> clap::Command {
+        TrainConfig::augment_args_for_update(cmd)
+    }
+
+    fn augment_args_for_update(cmd: clap::Command) -> clap::Command {
+        TrainConfig::augment_args_for_update(cmd)
+    }
+}
+
+impl ConfigFlags {
+    /// The `--model` given, if any.
+    pub(crate) fn model(&self) -> Option<ModelPreset> {
+        self.0.get_one::<ModelPreset>("model").copied()
+    }
+
+    /// Overrides the fields of `config` that the command line named.
+    pub(crate) fn apply(&self, config: &mut TrainConfig) -> Result<()> {
+        use clap::FromArgMatches;
+        config.update_from_arg_matches(&self.0)?;
+        Ok(())
     }
 }
 

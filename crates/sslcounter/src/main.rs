@@ -27,8 +27,8 @@ use sslcounter_data::{
 };
 use sslcounter_render::RenderAutodiff;
 use sslcounter_train::{
-    constant_baseline, evaluate, train, train_parallel, Evaluation, ParallelConfig, RunAccess, RunDir,
-    TrainConfig, TrainOptions,
+    constant_baseline, evaluate, train, train_parallel, Evaluation, ModelPreset, ParallelConfig, RunAccess,
+    RunDir, TrainConfig, TrainOptions,
 };
 
 use backend::{dispatch, BackendChoice, BackendJob};

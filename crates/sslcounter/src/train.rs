@@ -3,44 +3,21 @@
 
 use crate::*;
 
+/// The run's config: the --config file, or the --model preset (default: `small` with a dataset
+/// directory, else the one matching the synthetic --size), then --no-ssl, then the config's own
+/// flags.
 pub(crate) fn train_config(a: &TrainArgs) -> Result<TrainConfig> {
     let mut config = match &a.config {
         Some(path) => TrainConfig::from_json_file(path)?,
-        // With a dataset directory the `small` preset is the default; with a synthetic set, the
-        // preset matching its size.
-        None => match a.model.as_deref().unwrap_or(if a.data.data.is_some() {
-            "small"
-        } else {
-            a.data.size.name()
-        }) {
-            "tiny" => TrainConfig::tiny(),
-            _ => TrainConfig::small(),
-        },
+        None => TrainConfig::preset(a.overrides.model().unwrap_or(match (&a.data.data, a.data.size) {
+            (None, Size::Tiny) => ModelPreset::Tiny,
+            _ => ModelPreset::Small,
+        })),
     };
-    if let Some(m) = &a.model {
-        config.model = m.clone();
-    }
-    if let Some(s) = a.steps {
-        config.steps = s;
-    }
-    if let Some(f) = a.labeled_fraction {
-        config.labeled_fraction = f;
-    }
-    if let Some(s) = a.seed {
-        config.seed = s;
-    }
     if a.no_ssl {
         config = config.without_ssl();
     }
-    if a.ssl_on_val {
-        config.ssl_on_val = true;
-    }
-    if a.equal_supervised_updates {
-        config.equal_supervised_updates = true;
-    }
-    if let Some(b) = a.batch_size {
-        config.batch_size = b;
-    }
+    a.overrides.apply(&mut config)?;
     config.validate()?;
     Ok(config)
 }

@@ -39,6 +39,81 @@ fn synth_train_eval_on_tiny() {
     assert!(eval["scene"]["mae"].as_f64().is_some_and(f64::is_finite));
 }
 
+/// Trains one step on the tiny synthetic set into `run` with `flags` (split at spaces) and
+/// returns the run's saved config.
+fn train_one_step(run: &Path, flags: &str) -> serde_json::Value {
+    let mut args = vec!["train", "--size", "tiny", "--out", path(run), "--steps", "1"];
+    args.extend(flags.split(' '));
+    let o = sslcounter(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap()
+}
+
+/// Every field of the training config is a flag of `train`; a flag overrides that field only, of
+/// the preset or of a --config file, and --no-ssl applies before the flags.
+#[test]
+fn the_training_config_is_the_command_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let help = String::from_utf8_lossy(&sslcounter(&["train", "--help"]).stdout).into_owned();
+    let fields = serde_json::to_value(sslcounter_train::TrainConfig {
+        batch_size: 2,
+        equal_supervised_updates: true,
+        depth_loss: Some(sslcounter_train::DepthLoss::SsiDepth),
+        density_consistency: sslcounter_train::DensityConsistency::ScaledComposite,
+        weights: sslcounter_train::LossWeights { scene_count: 1.0, ..Default::default() },
+        ..sslcounter_train::TrainConfig::tiny()
+    })
+    .unwrap();
+    for (key, value) in fields.as_object().unwrap() {
+        let flags: Vec<String> = match value.as_object() {
+            Some(weights) => weights.keys().map(|k| format!("--weight-{}", k.replace('_', "-"))).collect(),
+            None => vec![format!("--{}", key.replace('_', "-"))],
+        };
+        for flag in flags {
+            assert!(help.contains(&flag), "{key}: no {flag} in\n{help}");
+        }
+    }
+
+    // Flags over the tiny preset: the named fields change, the others keep the preset's values.
+    let c = train_one_step(
+        &dir.path().join("flags"),
+        "--learning-rate 0.005 --weight-ssl-depth 0 --ssl-on-val --density-consistency scaled_composite",
+    );
+    let tiny = serde_json::to_value(sslcounter_train::TrainConfig::tiny()).unwrap();
+    assert_eq!((c["steps"].as_u64(), c["learning_rate"].as_f64()), (Some(1), Some(0.005)));
+    assert_eq!(c["weights"]["ssl_depth"].as_f64(), Some(0.0));
+    assert_eq!(c["ssl_on_val"], true);
+    assert_eq!(c["density_consistency"], "scaled_composite");
+    for key in ["model", "warmup_steps", "rays_per_view", "seed", "ssl_on_train"] {
+        assert_eq!(c[key], tiny[key], "{key} kept from the preset");
+    }
+    assert_eq!(c["weights"]["ssl_colour"], tiny["weights"]["ssl_colour"]);
+
+    // Flags over a config file: the file's values stay where no flag names them.
+    let file = dir.path().join("config.json");
+    let from_file = sslcounter_train::TrainConfig {
+        learning_rate: 0.007,
+        seed: 5,
+        ..sslcounter_train::TrainConfig::tiny()
+    };
+    std::fs::write(&file, serde_json::to_string(&from_file).unwrap()).unwrap();
+    let c =
+        train_one_step(&dir.path().join("file"), &format!("--config {} --ssl-on-train false", path(&file)));
+    assert_eq!((c["learning_rate"].as_f64(), c["seed"].as_u64()), (Some(0.007), Some(5)));
+    assert_eq!((c["steps"].as_u64(), &c["ssl_on_train"]), (Some(1), &serde_json::json!(false)));
+
+    // --no-ssl first, then the flags.
+    let c = train_one_step(&dir.path().join("no-ssl"), "--no-ssl --ssl-on-val");
+    assert_eq!((&c["ssl_on_train"], &c["ssl_on_val"]), (&serde_json::json!(false), &serde_json::json!(true)));
+
+    // A preset that does not exist, and a value of the wrong type, name the flag.
+    for (flag, value) in [("--model", "huge"), ("--rays-per-view", "many")] {
+        let o = sslcounter(&["train", "--size", "tiny", "--out", path(&dir.path().join("x")), flag, value]);
+        let e = stderr(&o);
+        assert!(!o.status.success() && e.contains(flag) && e.contains(value), "{e}");
+    }
+}
+
 #[test]
 fn synth_takes_frames_and_clips_per_split() {
     let dir = tempfile::tempdir().unwrap();

@@ -40,7 +40,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use sslcounter_bench::utc_now;
-use sslcounter_train::{config::fnv1a_hex as fnv1a, Evaluation, TrainConfig};
+use sslcounter_train::{config::fnv1a_hex as fnv1a, Evaluation, ModelPreset, TrainConfig};
 
 use crate::jobs;
 pub(crate) use cells::*;

@@ -63,11 +63,10 @@ impl Profile {
                 name: "gpu",
                 size: "full",
                 base: TrainConfig {
-                    model: "paper".into(),
                     steps: 3000,
                     warmup_steps: 200,
                     checkpoint_every: 250,
-                    ..TrainConfig::small()
+                    ..TrainConfig::preset(ModelPreset::Paper)
                 },
                 seeds: vec![0, 1, 2],
                 release: true,
