@@ -141,6 +141,11 @@ pub(crate) fn check_generated_region(doc: &Path, md: &str, prefix: &str) -> Resu
     Ok(())
 }
 
+/// A table row's aggregate over the seeds whose cells are on disk (`None` when there are none).
+type Lookup<'a> = dyn Fn(&str, &Source) -> Option<Aggregate> + 'a;
+
+/// Writes `tables.md`, `tables.json` and the docs' generated region from the cells on disk (or,
+/// with `--check`, compares that region and writes nothing).
 pub(crate) fn write_report(
     ctx: &Context_,
     tables: &[Table],
@@ -168,120 +173,16 @@ pub(crate) fn write_report(
             }
         }
     };
-    let mut md = String::new();
-    // From +0.0: an empty float sum is -0.0, which would print as "-0 s".
-    let train_total: f64 = cells.values().fold(0.0, |t, c| t + c.train_seconds + c.eval_seconds);
-    let data_text = if ctx.real_roots.is_empty() {
-        format!("Synthetic presets at size `{}`", p.size)
-    } else {
-        let real: Vec<String> = ctx
-            .real_roots
-            .iter()
-            .map(|(b, root)| format!("`{b}` the real dataset at `{}`", root.display()))
-            .collect();
-        format!(
-            "Data: {} (imported with `sslcounter import` at the image width and density grids of \
-             the synthetic size `{}`); other benchmarks: their synthetic presets at that size; \
-             throughout",
-            real.join(", "),
-            p.size
-        )
-    };
-    let paper_text = if ctx.real_roots.is_empty() {
-        "ours come from the synthetic presets that imitate them, so compare directions, not values"
-    } else {
-        "on real data ours differ from them in model size, training length and image resolution"
-    };
-    md.push_str(&format!(
-        "# Reproduction: profile `{}`\n\n{data_text}, model `{}`, {} steps per run, seeds {:?}, \
-         backend `{}`. Every number is the test split's, as mean ± standard deviation over the seeds \
-         (no ± with one seed). Self-supervised runs make the supervised-only run's {} supervised \
-         updates (same labeled frames, order and rays per seed) and their unlabeled steps besides. \
-         Bias is the mean signed error of the scene count (predicted - true), r Pearson's \
-         correlation of predicted and true scene counts over the test frames. Paper columns are the numbers the paper reports **on the real datasets**; \
-         {paper_text}.\n\n",
-        p.name,
-        p.base.model,
-        p.base.steps,
-        p.seeds,
-        p.backend,
-        p.base.steps,
-    ));
+    let mut md = report_intro(ctx);
     // When, how long and on which machine: in tables.md only, so that the generated region of
     // the docs is the same for the same cells (what `--check` compares).
     let stamp_at = md.len();
-    let most_jobs = cells.values().map(|c| c.jobs).max().unwrap_or(1);
-    let overlap = if most_jobs > 1 {
-        format!(" (up to {most_jobs} cells trained at once, so these times overlap)")
-    } else {
-        String::new()
-    };
-    let stamp = format!(
-        "Written {}. This invocation trained {ran} new cells and took {seconds:.0} s; the {} cells \
-         used took {train_total:.0} s of training and evaluation in all{overlap}. Machine: {}.\n\n",
-        utc_now(),
-        cells.len(),
-        machine()
-    );
+    let stamp = report_stamp(cells, ran, seconds);
     let mut json_tables = Vec::new();
     for t in tables {
-        let source =
-            if ctx.real_roots.contains_key(t.benchmark) { " (real data)" } else { " (synthetic stand-in)" };
-        md.push_str(&format!("## {}{source}\n\n", t.title));
-        let views = if t.per_view {
-            t.rows
-                .iter()
-                .filter_map(|r| lookup(t.benchmark, &r.source))
-                .map(|a| a.per_view.len())
-                .max()
-                .unwrap_or(0)
-        } else {
-            0
-        };
-        let mut header = "| method | scene MAE | scene NAE | bias | r |".to_string();
-        for v in 0..views {
-            header.push_str(&format!(" C{} MAE/NAE |", v + 1));
-        }
-        header.push_str(" paper (real data) MAE/NAE |\n");
-        md.push_str(&header);
-        md.push_str(&format!("|---|---:|---:|---:|---:|{}---:|\n", "---:|".repeat(views)));
-        let mut json_rows = Vec::new();
-        for r in &t.rows {
-            let agg = lookup(t.benchmark, &r.source);
-            let paper = match r.paper {
-                Some((mae, Some(nae))) => format!("{mae:.2}/{nae:.3}"),
-                Some((mae, None)) => format!("{mae:.2}/-"),
-                None => "-".into(),
-            };
-            match &agg {
-                Some(a) => {
-                    let r_text = a.scene_r.map_or("-".into(), |r| fmt_pm(r, 2, a.seeds));
-                    let mut line = format!(
-                        "| {} | {} | {} | {} | {r_text} |",
-                        r.name,
-                        fmt_pm(a.scene_mae, 2, a.seeds),
-                        fmt_pm(a.scene_nae, 3, a.seeds),
-                        fmt_pm(a.scene_bias, 2, a.seeds),
-                    );
-                    for v in 0..views {
-                        match a.per_view.get(v) {
-                            Some((mae, nae)) => line.push_str(&format!(" {:.2}/{:.3} |", mae.0, nae.0)),
-                            None => line.push_str(" - |"),
-                        }
-                    }
-                    line.push_str(&format!(" {paper} |\n"));
-                    md.push_str(&line);
-                }
-                None => {
-                    md.push_str(&format!("| {} | not run | | | |{} {paper} |\n", r.name, " |".repeat(views)))
-                }
-            }
-            json_rows.push(serde_json::json!({ "method": r.name, "ours": agg, "paper_real_data": r.paper }));
-        }
-        md.push('\n');
-        json_tables.push(
-            serde_json::json!({ "id": t.id, "title": t.title, "benchmark": t.benchmark, "rows": json_rows }),
-        );
+        let (text, json) = table_section(ctx, t, &lookup);
+        md.push_str(&text);
+        json_tables.push(json);
     }
     md.push_str(&claims(&lookup));
     if !figures.is_empty() {
@@ -319,9 +220,133 @@ pub(crate) fn write_report(
     Ok(())
 }
 
+/// The report's title and the paragraph on what was run (data, model, steps, seeds, backend)
+/// and how to read it.
+fn report_intro(ctx: &Context_) -> String {
+    let p = &ctx.profile;
+    let data_text = if ctx.real_roots.is_empty() {
+        format!("Synthetic presets at size `{}`", p.size)
+    } else {
+        let real: Vec<String> = ctx
+            .real_roots
+            .iter()
+            .map(|(b, root)| format!("`{b}` the real dataset at `{}`", root.display()))
+            .collect();
+        format!(
+            "Data: {} (imported with `sslcounter import` at the image width and density grids of \
+             the synthetic size `{}`); other benchmarks: their synthetic presets at that size; \
+             throughout",
+            real.join(", "),
+            p.size
+        )
+    };
+    let paper_text = if ctx.real_roots.is_empty() {
+        "ours come from the synthetic presets that imitate them, so compare directions, not values"
+    } else {
+        "on real data ours differ from them in model size, training length and image resolution"
+    };
+    format!(
+        "# Reproduction: profile `{}`\n\n{data_text}, model `{}`, {} steps per run, seeds {:?}, \
+         backend `{}`. Every number is the test split's, as mean ± standard deviation over the seeds \
+         (no ± with one seed). Self-supervised runs make the supervised-only run's {} supervised \
+         updates (same labeled frames, order and rays per seed) and their unlabeled steps besides. \
+         Bias is the mean signed error of the scene count (predicted - true), r Pearson's \
+         correlation of predicted and true scene counts over the test frames. Paper columns are the numbers the paper reports **on the real datasets**; \
+         {paper_text}.\n\n",
+        p.name,
+        p.base.model,
+        p.base.steps,
+        p.seeds,
+        p.backend,
+        p.base.steps,
+    )
+}
+
+/// The line of `tables.md` on when, in how long and on which machine it was written.
+fn report_stamp(cells: &BTreeMap<(String, String, u64), CellResult>, ran: usize, seconds: f64) -> String {
+    // From +0.0: an empty float sum is -0.0, which would print as "-0 s".
+    let train_total: f64 = cells.values().fold(0.0, |t, c| t + c.train_seconds + c.eval_seconds);
+    let most_jobs = cells.values().map(|c| c.jobs).max().unwrap_or(1);
+    let overlap = if most_jobs > 1 {
+        format!(" (up to {most_jobs} cells trained at once, so these times overlap)")
+    } else {
+        String::new()
+    };
+    format!(
+        "Written {}. This invocation trained {ran} new cells and took {seconds:.0} s; the {} cells \
+         used took {train_total:.0} s of training and evaluation in all{overlap}. Machine: {}.\n\n",
+        utc_now(),
+        cells.len(),
+        machine()
+    )
+}
+
+/// One table in Markdown (a row per method: scene MAE, NAE, bias, r, per-view columns where the
+/// table has them, the paper's number) and in JSON.
+fn table_section(ctx: &Context_, t: &Table, lookup: &Lookup) -> (String, serde_json::Value) {
+    let source =
+        if ctx.real_roots.contains_key(t.benchmark) { " (real data)" } else { " (synthetic stand-in)" };
+    let mut md = format!("## {}{source}\n\n", t.title);
+    let views = if t.per_view {
+        t.rows
+            .iter()
+            .filter_map(|r| lookup(t.benchmark, &r.source))
+            .map(|a| a.per_view.len())
+            .max()
+            .unwrap_or(0)
+    } else {
+        0
+    };
+    let mut header = "| method | scene MAE | scene NAE | bias | r |".to_string();
+    for v in 0..views {
+        header.push_str(&format!(" C{} MAE/NAE |", v + 1));
+    }
+    header.push_str(" paper (real data) MAE/NAE |\n");
+    md.push_str(&header);
+    md.push_str(&format!("|---|---:|---:|---:|---:|{}---:|\n", "---:|".repeat(views)));
+    let mut json_rows = Vec::new();
+    for r in &t.rows {
+        let agg = lookup(t.benchmark, &r.source);
+        md.push_str(&table_row(r, agg.as_ref(), views));
+        json_rows.push(serde_json::json!({ "method": r.name, "ours": agg, "paper_real_data": r.paper }));
+    }
+    md.push('\n');
+    let json =
+        serde_json::json!({ "id": t.id, "title": t.title, "benchmark": t.benchmark, "rows": json_rows });
+    (md, json)
+}
+
+/// One method's line of a table, `views` per-view columns wide ("not run" without cells).
+fn table_row(r: &Row, agg: Option<&Aggregate>, views: usize) -> String {
+    let paper = match r.paper {
+        Some((mae, Some(nae))) => format!("{mae:.2}/{nae:.3}"),
+        Some((mae, None)) => format!("{mae:.2}/-"),
+        None => "-".into(),
+    };
+    let Some(a) = agg else {
+        return format!("| {} | not run | | | |{} {paper} |\n", r.name, " |".repeat(views));
+    };
+    let r_text = a.scene_r.map_or("-".into(), |r| fmt_pm(r, 2, a.seeds));
+    let mut line = format!(
+        "| {} | {} | {} | {} | {r_text} |",
+        r.name,
+        fmt_pm(a.scene_mae, 2, a.seeds),
+        fmt_pm(a.scene_nae, 3, a.seeds),
+        fmt_pm(a.scene_bias, 2, a.seeds),
+    );
+    for v in 0..views {
+        match a.per_view.get(v) {
+            Some((mae, nae)) => line.push_str(&format!(" {:.2}/{:.3} |", mae.0, nae.0)),
+            None => line.push_str(" - |"),
+        }
+    }
+    line.push_str(&format!(" {paper} |\n"));
+    line
+}
+
 /// The claims section: each qualitative claim of the paper, the measured difference of scene
 /// MAE (positive: the claim's direction) with its standard error, and a verdict.
-pub(crate) fn claims(lookup: &dyn Fn(&str, &Source) -> Option<Aggregate>) -> String {
+pub(crate) fn claims(lookup: &Lookup) -> String {
     use Source::Run;
     let v = Variant::no_ssl;
     let ssl = Variant::ssl;

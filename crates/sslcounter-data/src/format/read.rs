@@ -270,94 +270,16 @@ impl DatasetReader {
             .scenes
             .get(&f.scene)
             .ok_or_else(|| DataError::invalid(mp, format!("{field}.scene"), "unknown scene"))?;
-        let spec = &self.manifest.density;
-        let mut heads_world = Vec::with_capacity(f.heads_world.len());
-        for (hi, h) in f.heads_world.iter().enumerate() {
-            if !h.iter().all(|v| v.is_finite()) {
-                return Err(DataError::invalid(
-                    mp,
-                    format!("{field}.heads_world[{hi}]"),
-                    format!("non-finite {h:?}"),
-                ));
-            }
-            heads_world.push(Point3::from(*h));
-        }
-        let mut views = Vec::with_capacity(f.views.len());
-        let mut view_labels = Vec::with_capacity(f.views.len());
+        let heads_world = self.heads_world(f, &field)?;
+        let (mut views, mut view_labels) =
+            (Vec::with_capacity(f.views.len()), Vec::with_capacity(f.views.len()));
         for (vi, v) in f.views.iter().enumerate() {
-            let vf = format!("{field}.views[{vi}]");
-            let camera = cams
-                .get(&v.camera)
-                .ok_or_else(|| DataError::invalid(mp, format!("{vf}.camera"), "unknown camera"))?
-                .clone();
-            let (w, h) = (camera.width, camera.height);
-            let image_field = format!("{vf}.image");
-            let image = read_rgb(&self.resolve(&v.image, &image_field)?, &image_field, Some((w, h)))?;
-            let density_field = format!("{vf}.density");
-            let density = npy::read_map2(
-                &self.resolve(&v.density, &density_field)?,
-                &density_field,
-                Some(spec.image_map_shape(w, h)),
-            )?;
-            let hw = [h as usize, w as usize];
-            let depth_prior = match (&self.priors, &v.depth_prior) {
-                (PriorSource::Inline, Some(p)) => {
-                    let field = format!("{vf}.depth_prior");
-                    Some(read_prior(&self.resolve(p, &field)?, &field, hw)?)
-                }
-                (PriorSource::Set(set), _) => {
-                    Some(set.read(&f.id, vi, &v.camera, (w, h), &format!("{vf} prior (prior set)"))?)
-                }
-                _ => None,
-            };
-            let depth = match &v.depth {
-                Some(p) => {
-                    let field = format!("{vf}.depth");
-                    Some(npy::read_map2(&self.resolve(p, &field)?, &field, Some(hw))?)
-                }
-                None => None,
-            };
-            let instance_mask = match &v.instance_mask {
-                Some(p) => {
-                    let field = format!("{vf}.instance_mask");
-                    Some(read_mask(&self.resolve(p, &field)?, &field, (w, h))?)
-                }
-                None => None,
-            };
-            let mut heads = Vec::with_capacity(v.heads.len());
-            for (hi, hr) in v.heads.iter().enumerate() {
-                if !(hr.pixel[0].is_finite() && hr.pixel[1].is_finite()) {
-                    return Err(DataError::invalid(
-                        mp,
-                        format!("{vf}.heads[{hi}].pixel"),
-                        "non-finite pixel",
-                    ));
-                }
-                if hr.world_index.is_some_and(|k| k >= heads_world.len()) {
-                    return Err(DataError::invalid(
-                        mp,
-                        format!("{vf}.heads[{hi}].world_index"),
-                        "out of range of heads_world",
-                    ));
-                }
-                heads.push(HeadObservation {
-                    world_index: hr.world_index,
-                    pixel: Point2::from(hr.pixel),
-                    in_image: hr.in_image,
-                    occluded: hr.occluded,
-                });
-            }
-            let in_image = heads.iter().filter(|h| h.in_image).count();
-            if !heads.is_empty() && in_image != v.count {
-                return Err(DataError::invalid(
-                    mp,
-                    format!("{vf}.count"),
-                    format!("{} but {in_image} heads are in_image", v.count),
-                ));
-            }
-            views.push(View { camera_id: v.camera.clone(), camera, image, depth_prior });
-            view_labels.push(ViewLabels { heads, count: v.count, density, depth, instance_mask });
+            let (view, labels) =
+                self.load_view(f, vi, v, cams, heads_world.len(), &format!("{field}.views[{vi}]"))?;
+            views.push(view);
+            view_labels.push(labels);
         }
+        let spec = &self.manifest.density;
         let ground_field = format!("{field}.ground_density");
         let ground_density = npy::read_map2(
             &self.resolve(&f.ground_density, &ground_field)?,
@@ -385,6 +307,116 @@ impl DatasetReader {
             volume_density,
         };
         LabeledFrame::new(frame, labels)
+    }
+
+    /// The frame's heads in world coordinates, each finite (`field`: the frame's, for errors).
+    fn heads_world(&self, f: &FrameRecord, field: &str) -> Result<Vec<Point3<f64>>, DataError> {
+        f.heads_world
+            .iter()
+            .enumerate()
+            .map(|(hi, h)| match h.iter().all(|v| v.is_finite()) {
+                true => Ok(Point3::from(*h)),
+                false => Err(DataError::invalid(
+                    &self.manifest_path,
+                    format!("{field}.heads_world[{hi}]"),
+                    format!("non-finite {h:?}"),
+                )),
+            })
+            .collect()
+    }
+
+    /// View `vi` of frame `f`: its image and prior, and its labels (density map, optional depth
+    /// and instance mask, heads). `world_heads`: how many heads the frame has in world
+    /// coordinates; `vf`: the view's field, for errors.
+    fn load_view(
+        &self,
+        f: &FrameRecord,
+        vi: usize,
+        v: &ViewRecord,
+        cams: &BTreeMap<String, Camera>,
+        world_heads: usize,
+        vf: &str,
+    ) -> Result<(View, ViewLabels), DataError> {
+        let camera = cams
+            .get(&v.camera)
+            .ok_or_else(|| DataError::invalid(&self.manifest_path, format!("{vf}.camera"), "unknown camera"))?
+            .clone();
+        let (w, h) = (camera.width, camera.height);
+        let hw = [h as usize, w as usize];
+        let image_field = format!("{vf}.image");
+        let image = read_rgb(&self.resolve(&v.image, &image_field)?, &image_field, Some((w, h)))?;
+        let density_field = format!("{vf}.density");
+        let density = npy::read_map2(
+            &self.resolve(&v.density, &density_field)?,
+            &density_field,
+            Some(self.manifest.density.image_map_shape(w, h)),
+        )?;
+        let depth_prior = match (&self.priors, &v.depth_prior) {
+            (PriorSource::Inline, Some(p)) => {
+                let field = format!("{vf}.depth_prior");
+                Some(read_prior(&self.resolve(p, &field)?, &field, hw)?)
+            }
+            (PriorSource::Set(set), _) => {
+                Some(set.read(&f.id, vi, &v.camera, (w, h), &format!("{vf} prior (prior set)"))?)
+            }
+            _ => None,
+        };
+        let depth = match &v.depth {
+            Some(p) => {
+                let field = format!("{vf}.depth");
+                Some(npy::read_map2(&self.resolve(p, &field)?, &field, Some(hw))?)
+            }
+            None => None,
+        };
+        let instance_mask = match &v.instance_mask {
+            Some(p) => {
+                let field = format!("{vf}.instance_mask");
+                Some(read_mask(&self.resolve(p, &field)?, &field, (w, h))?)
+            }
+            None => None,
+        };
+        let heads = self.view_heads(v, world_heads, vf)?;
+        let view = View { camera_id: v.camera.clone(), camera, image, depth_prior };
+        Ok((view, ViewLabels { heads, count: v.count, density, depth, instance_mask }))
+    }
+
+    /// A view's head observations, checked: finite pixels, world indices in range, and as many
+    /// heads in the image as the view's `count` says (when it lists heads at all).
+    fn view_heads(
+        &self,
+        v: &ViewRecord,
+        world_heads: usize,
+        vf: &str,
+    ) -> Result<Vec<HeadObservation>, DataError> {
+        let mp = &self.manifest_path;
+        let mut heads = Vec::with_capacity(v.heads.len());
+        for (hi, hr) in v.heads.iter().enumerate() {
+            if !(hr.pixel[0].is_finite() && hr.pixel[1].is_finite()) {
+                return Err(DataError::invalid(mp, format!("{vf}.heads[{hi}].pixel"), "non-finite pixel"));
+            }
+            if hr.world_index.is_some_and(|k| k >= world_heads) {
+                return Err(DataError::invalid(
+                    mp,
+                    format!("{vf}.heads[{hi}].world_index"),
+                    "out of range of heads_world",
+                ));
+            }
+            heads.push(HeadObservation {
+                world_index: hr.world_index,
+                pixel: Point2::from(hr.pixel),
+                in_image: hr.in_image,
+                occluded: hr.occluded,
+            });
+        }
+        let in_image = heads.iter().filter(|h| h.in_image).count();
+        if !heads.is_empty() && in_image != v.count {
+            return Err(DataError::invalid(
+                mp,
+                format!("{vf}.count"),
+                format!("{} but {in_image} heads are in_image", v.count),
+            ));
+        }
+        Ok(heads)
     }
 }
 

@@ -34,13 +34,13 @@ use nalgebra::{Point2, Point3};
 use rand::seq::IndexedRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use sslcounter_geometry::calib;
+use sslcounter_geometry::{calib, Aabb, Camera};
 
 use crate::error::DataError;
 use crate::loaders::{
     assemble, check_cameras, derive_box, load_image, load_prior, read_json, FrameMeta, LoadOptions, RawView,
 };
-use crate::sample::{Dataset, HeadObservation, Splits};
+use crate::sample::{Dataset, HeadObservation, LabeledFrame, Splits};
 use crate::synth::world::sub_seed;
 
 /// Size the CVCS calibration and annotations refer to, `(width, height)`.
@@ -158,95 +158,19 @@ pub fn load_cvcs(root: &Path, options: &LoadOptions) -> Result<Dataset, DataErro
             continue;
         }
         for scene in subdirs(&img_set)? {
-            let scene_dir = img_set.join(&scene);
-            let frames = subdirs(&scene_dir)?;
-            // First pass: cameras of each frame and the scene's heads, for the scene box.
-            let mut per_frame = Vec::with_capacity(frames.len());
-            let mut all_heads = Vec::new();
-            for frame in &frames {
-                let cams = file_stems(&scene_dir.join(frame).join("jpgs"), "jpg")?;
-                let json_dir = labels.join(set).join(&scene).join(frame).join("json_paras");
-                let first = cams.first().ok_or_else(|| DataError::MissingFile {
-                    path: scene_dir.join(frame).join("jpgs"),
-                    field: "camera images".into(),
-                })?;
-                let path = json_dir.join(format!("{first}.json"));
-                let info = parse_info(&read_json(&path)?, &path, options.cvcs_world_unit_m)?;
-                all_heads.extend(info.iter().filter_map(|e| e.world));
-                per_frame.push((frame.clone(), cams, json_dir));
-            }
-            let scene_name = format!("{set}/{scene}");
-            let scene_box = derive_box(&all_heads, options, &labels.join(set).join(&scene))?;
-            for (frame, cams, json_dir) in per_frame {
+            let at = SceneDir {
+                images: img_set.join(&scene),
+                labels: labels.join(set).join(&scene),
+                name: format!("{set}/{scene}"),
+                prior_rel: Path::new(set).join(&scene),
+                id_prefix: format!("{set}-{scene}"),
+            };
+            let (frames, scene_box) = scan_scene(&at, options)?;
+            for frame in frames {
+                // Each item draws its views with its own seed, in load order.
                 let mut rng = ChaCha8Rng::seed_from_u64(sub_seed(options.seed, item));
                 item += 1;
-                let mut chosen: Vec<String> = if cams.len() > options.views_per_item {
-                    cams.choose_multiple(&mut rng, options.views_per_item).cloned().collect()
-                } else {
-                    cams.clone()
-                };
-                chosen.sort();
-                let mut heads_world: Vec<Point3<f64>> = Vec::new();
-                let mut index_of: BTreeMap<i64, usize> = BTreeMap::new();
-                let mut raw = Vec::with_capacity(chosen.len());
-                let mut seen = Vec::new();
-                for cam in &chosen {
-                    let json_path = json_dir.join(format!("{cam}.json"));
-                    let value = read_json(&json_path)?;
-                    let camera = calib::cvcs_json(
-                        &value,
-                        CVCS_SIZE.0,
-                        CVCS_SIZE.1,
-                        options.cvcs_world_unit_m,
-                        &json_path,
-                    )
-                    .map_err(|e| DataError::geometry(&json_path, "camera", e))?;
-                    check_cameras(&[(cam.clone(), camera.clone())], &scene_box, &scene_name, &json_path)?;
-                    let info = parse_info(&value, &json_path, options.cvcs_world_unit_m)?;
-                    let image_path = root
-                        .join("images")
-                        .join(set)
-                        .join(&scene)
-                        .join(&frame)
-                        .join("jpgs")
-                        .join(format!("{cam}.jpg"));
-                    let field = format!("{scene_name} frame {frame} camera {cam} image");
-                    let loaded = load_image(&image_path, &field, &camera, options)?;
-                    let hw = [loaded.camera.height as usize, loaded.camera.width as usize];
-                    let prior_rel = Path::new(set).join(&scene).join(&frame).join(cam);
-                    let prior = load_prior(options, &prior_rel, &format!("{field} depth prior"), hw)?;
-                    let mut heads = Vec::new();
-                    for e in &info {
-                        let k = e.world.map(|w| {
-                            *index_of.entry(e.idx).or_insert_with(|| {
-                                heads_world.push(w);
-                                heads_world.len() - 1
-                            })
-                        });
-                        if let Some(p) = e.pixel {
-                            let pixel = crate::loaders::rescale_pixel(p, loaded.factor);
-                            let in_image = loaded.camera.contains_pixel(&pixel);
-                            if let (true, Some(k)) = (in_image, k) {
-                                seen.push(k);
-                            }
-                            heads.push(HeadObservation { world_index: k, pixel, in_image, occluded: None });
-                        }
-                    }
-                    raw.push(RawView { camera_id: cam.clone(), loaded, prior, heads });
-                }
-                seen.sort_unstable();
-                seen.dedup();
-                let counted: Vec<Point3<f64>> = seen.iter().map(|&k| heads_world[k]).collect();
-                let id = format!("{set}-{scene}-{frame}");
-                let time =
-                    frame.chars().filter(char::is_ascii_digit).collect::<String>().parse().unwrap_or(0);
-                let sample = assemble(
-                    FrameMeta { id, scene: scene_name.clone(), time_index: time, scene_box },
-                    raw,
-                    heads_world,
-                    &counted,
-                    &options.density,
-                )?;
+                let sample = load_frame(&at, &frame, &scene_box, &mut rng, options)?;
                 let i = samples.len();
                 samples.push(sample);
                 if set == "train" {
@@ -263,6 +187,7 @@ pub fn load_cvcs(root: &Path, options: &LoadOptions) -> Result<Dataset, DataErro
             field: "CVCS images (no frame found)".into(),
         });
     }
+    // The last `val_count` training scenes (in name order) are the validation split.
     let mut train_scenes: Vec<String> = train_scene_of.iter().map(|(s, _)| s.clone()).collect();
     train_scenes.dedup();
     let k = options.val_count.min(train_scenes.len());
@@ -282,6 +207,139 @@ pub fn load_cvcs(root: &Path, options: &LoadOptions) -> Result<Dataset, DataErro
         samples,
         splits,
     })
+}
+
+/// Where one scene of a CVCS set lives.
+struct SceneDir {
+    /// `images/<set>/<scene>`: a directory per frame, each with `jpgs/<camera>.jpg`.
+    images: PathBuf,
+    /// `labels/<set>/<scene>` of the label root: per frame, `json_paras/<camera>.json`.
+    labels: PathBuf,
+    /// The scene's name in the dataset, `<set>/<scene>`.
+    name: String,
+    /// `<set>/<scene>`, where the scene's depth priors are under the prior directory.
+    prior_rel: PathBuf,
+    /// The frames' ids start with it: `<set>-<scene>`.
+    id_prefix: String,
+}
+
+/// One frame directory of a scene: its name and its cameras (the stems of its images).
+struct FrameDir {
+    name: String,
+    cams: Vec<String>,
+}
+
+/// The scene's frames with their cameras, and the scene box around every labelled head of the
+/// scene (read from each frame's first camera).
+fn scan_scene(at: &SceneDir, options: &LoadOptions) -> Result<(Vec<FrameDir>, Aabb), DataError> {
+    let mut frames = Vec::new();
+    let mut all_heads = Vec::new();
+    for name in subdirs(&at.images)? {
+        let jpgs = at.images.join(&name).join("jpgs");
+        let cams = file_stems(&jpgs, "jpg")?;
+        let first = cams
+            .first()
+            .ok_or_else(|| DataError::MissingFile { path: jpgs, field: "camera images".into() })?;
+        let path = at.labels.join(&name).join("json_paras").join(format!("{first}.json"));
+        let info = parse_info(&read_json(&path)?, &path, options.cvcs_world_unit_m)?;
+        all_heads.extend(info.iter().filter_map(|e| e.world));
+        frames.push(FrameDir { name, cams });
+    }
+    let scene_box = derive_box(&all_heads, options, &at.labels)?;
+    Ok((frames, scene_box))
+}
+
+/// The heads of one frame over its views: each labelled person once in world coordinates (by
+/// the file's `idx`), and which of them some view sees in its image (they make the count).
+#[derive(Default)]
+struct FrameHeads {
+    world: Vec<Point3<f64>>,
+    index_of: BTreeMap<i64, usize>,
+    seen: Vec<usize>,
+}
+
+impl FrameHeads {
+    /// A view's observation of entry `e` (`None` without a pixel), with its pixel rescaled by
+    /// `factor` to the loaded image of `camera`.
+    fn observe(&mut self, e: &InfoEntry, factor: (f64, f64), camera: &Camera) -> Option<HeadObservation> {
+        let k = e.world.map(|w| {
+            *self.index_of.entry(e.idx).or_insert_with(|| {
+                self.world.push(w);
+                self.world.len() - 1
+            })
+        });
+        let pixel = crate::loaders::rescale_pixel(e.pixel?, factor);
+        let in_image = camera.contains_pixel(&pixel);
+        if let (true, Some(k)) = (in_image, k) {
+            self.seen.push(k);
+        }
+        Some(HeadObservation { world_index: k, pixel, in_image, occluded: None })
+    }
+
+    /// The world heads seen by some view, in index order.
+    fn counted(&self) -> Vec<Point3<f64>> {
+        let mut seen = self.seen.clone();
+        seen.sort_unstable();
+        seen.dedup();
+        seen.iter().map(|&k| self.world[k]).collect()
+    }
+}
+
+/// One frame: `views_per_item` of its cameras drawn with `rng` (all when it has fewer), each
+/// with its image, prior and heads, assembled into a sample.
+fn load_frame(
+    at: &SceneDir,
+    frame: &FrameDir,
+    scene_box: &Aabb,
+    rng: &mut ChaCha8Rng,
+    options: &LoadOptions,
+) -> Result<LabeledFrame, DataError> {
+    let mut chosen: Vec<String> = if frame.cams.len() > options.views_per_item {
+        frame.cams.choose_multiple(rng, options.views_per_item).cloned().collect()
+    } else {
+        frame.cams.clone()
+    };
+    chosen.sort();
+    let mut heads = FrameHeads::default();
+    let mut raw = Vec::with_capacity(chosen.len());
+    for cam in &chosen {
+        raw.push(load_view(at, &frame.name, cam, scene_box, &mut heads, options)?);
+    }
+    let counted = heads.counted();
+    let time = frame.name.chars().filter(char::is_ascii_digit).collect::<String>().parse().unwrap_or(0);
+    let meta = FrameMeta {
+        id: format!("{}-{}", at.id_prefix, frame.name),
+        scene: at.name.clone(),
+        time_index: time,
+        scene_box: *scene_box,
+    };
+    assemble(meta, raw, heads.world, &counted, &options.density)
+}
+
+/// Camera `cam` of frame `frame`: its calibration (checked against the scene box), image, prior
+/// and head observations (added to the frame's `heads`).
+fn load_view(
+    at: &SceneDir,
+    frame: &str,
+    cam: &str,
+    scene_box: &Aabb,
+    heads: &mut FrameHeads,
+    options: &LoadOptions,
+) -> Result<RawView, DataError> {
+    let json_path = at.labels.join(frame).join("json_paras").join(format!("{cam}.json"));
+    let value = read_json(&json_path)?;
+    let camera = calib::cvcs_json(&value, CVCS_SIZE.0, CVCS_SIZE.1, options.cvcs_world_unit_m, &json_path)
+        .map_err(|e| DataError::geometry(&json_path, "camera", e))?;
+    check_cameras(&[(cam.to_string(), camera.clone())], scene_box, &at.name, &json_path)?;
+    let info = parse_info(&value, &json_path, options.cvcs_world_unit_m)?;
+    let image_path = at.images.join(frame).join("jpgs").join(format!("{cam}.jpg"));
+    let field = format!("{} frame {frame} camera {cam} image", at.name);
+    let loaded = load_image(&image_path, &field, &camera, options)?;
+    let hw = [loaded.camera.height as usize, loaded.camera.width as usize];
+    let prior_rel = at.prior_rel.join(frame).join(cam);
+    let prior = load_prior(options, &prior_rel, &format!("{field} depth prior"), hw)?;
+    let observed = info.iter().filter_map(|e| heads.observe(e, loaded.factor, &loaded.camera)).collect();
+    Ok(RawView { camera_id: cam.to_string(), loaded, prior, heads: observed })
 }
 
 #[cfg(test)]
