@@ -1,6 +1,17 @@
 //! The command line's arguments: subcommands and their flags (clap derive).
 
-use crate::*;
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::{Args, Parser, Subcommand};
+use sslcounter_data::synth::SplitMode;
+use sslcounter_data::{
+    generate, read_dataset, Dataset, DepthPriorKind, MvdetDataset, Preset, Size, Split, SynthConfig,
+};
+use sslcounter_train::{ModelPreset, ParallelConfig, TrainConfig};
+
+use crate::backend::BackendChoice;
+use crate::{depth_prior, gradients, inspect};
 
 /// Multi-view crowd counting with self-supervised neural rendering (SSLCounter).
 #[derive(Parser)]

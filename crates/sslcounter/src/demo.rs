@@ -1,6 +1,18 @@
 //! `sslcounter demo`: synthesise, train, evaluate and draw figures in one command.
 
-use crate::*;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Result;
+use sslcounter_data::{read_dataset, write_synthetic, Dataset, Preset, Size, Split, SynthConfig};
+use sslcounter_render::RenderAutodiff;
+use sslcounter_train::{constant_baseline, evaluate, TrainConfig, TrainOptions};
+
+use crate::args::DemoArgs;
+use crate::backend::BackendJob;
+use crate::eval::print_table;
+use crate::inspect;
+use crate::train::{train_run, Meter};
 
 pub(crate) struct DemoJob {
     pub(crate) args: DemoArgs,

@@ -130,7 +130,8 @@ pub fn run(a: DepthPriorArgs) -> Result<()> {
     };
     let views = count_views(&a.data).with_context(|| format!("reading dataset {}", a.data.display()))?;
     // The training progress bar, counting views.
-    let bar = super::progress_bar(views, if a.geometric { "geometric prior" } else { "depth network" });
+    let bar =
+        crate::train::progress_bar(views, if a.geometric { "geometric prior" } else { "depth network" });
     let set = match &a.model {
         Some(model) => {
             let config = DepthNetConfig {

@@ -1,6 +1,13 @@
 //! `sslcounter eval`: a run's checkpoint on a split, and the table it prints.
 
-use crate::*;
+use anyhow::Result;
+use sslcounter_data::Split;
+use sslcounter_render::RenderAutodiff;
+use sslcounter_train::{evaluate, Evaluation};
+
+use crate::args::EvalArgs;
+use crate::backend::BackendJob;
+use crate::inspect;
 
 pub(crate) struct EvalJob {
     pub(crate) args: EvalArgs,

@@ -11,9 +11,10 @@ use sslcounter_train::step::StepKind;
 use sslcounter_train::trainer::frame_grid;
 use sslcounter_train::{init_system, term_gradient_norms, TermGradient};
 
+use crate::args::{DataSource, SplitArg};
 use crate::backend::{BackendChoice, BackendJob};
+use crate::eval::split_name;
 use crate::inspect::{load_run, open_run};
-use crate::{split_name, DataSource, SplitArg};
 
 #[derive(Args)]
 pub struct GradientsArgs {

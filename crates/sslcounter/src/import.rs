@@ -1,6 +1,11 @@
 //! `sslcounter import`: a benchmark in its released layout to the project's dataset format.
 
-use crate::*;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use sslcounter_data::{load_benchmark, load_mvdet, write_dataset, LoadOptions, SynthConfig};
+
+use crate::args::{ImportArgs, Layout};
 
 impl ImportArgs {
     /// The loader options these arguments ask for.

@@ -16,8 +16,9 @@ use sslcounter_train::{
     true_birds_eye, BirdsEye, RenderSettings, RunDir, System, TrainConfig,
 };
 
+use crate::args::{DataSource, SplitArg};
 use crate::backend::{BackendChoice, BackendJob};
-use crate::{split_name, DataSource, SplitArg};
+use crate::eval::split_name;
 
 /// A trained run loaded for inference.
 pub struct LoadedRun<B: Backend> {

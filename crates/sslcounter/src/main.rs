@@ -13,31 +13,18 @@ mod import;
 mod inspect;
 mod train;
 
-use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use burn::module::AutodiffModule;
-use clap::{Args, Parser, Subcommand};
-use indicatif::{ProgressBar, ProgressStyle};
-use sslcounter_data::synth::SplitMode;
-use sslcounter_data::{
-    generate, load_benchmark, load_mvdet, read_dataset, write_dataset, write_synthetic, Dataset,
-    DepthPriorKind, LoadOptions, MvdetDataset, Preset, Size, Split, SynthConfig,
-};
-use sslcounter_render::RenderAutodiff;
-use sslcounter_train::{
-    constant_baseline, evaluate, train, train_parallel, Evaluation, ModelPreset, ParallelConfig, RunAccess,
-    RunDir, TrainConfig, TrainOptions,
-};
+use clap::Parser;
+use sslcounter_data::write_synthetic;
 
-use backend::{dispatch, BackendChoice, BackendJob};
-
-use args::*;
-use demo::*;
-use eval::*;
-use import::*;
-use train::*;
+use args::{Cli, Command};
+use backend::{dispatch, BackendChoice};
+use demo::DemoJob;
+use eval::EvalJob;
+use import::import;
+use train::TrainJob;
 
 fn main() {
     tracing_subscriber::fmt()

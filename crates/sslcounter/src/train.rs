@@ -1,7 +1,20 @@
 //! `sslcounter train`: the config from a file and flags, single-process and data-parallel runs,
 //! progress and the loss curve.
 
-use crate::*;
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::Result;
+use burn::module::AutodiffModule;
+use indicatif::{ProgressBar, ProgressStyle};
+use sslcounter_data::{Dataset, Size};
+use sslcounter_render::RenderAutodiff;
+use sslcounter_train::{
+    train, train_parallel, ModelPreset, ParallelConfig, RunAccess, RunDir, TrainConfig, TrainOptions,
+};
+
+use crate::args::TrainArgs;
+use crate::backend::{self, BackendJob};
 
 /// The run's config: the --config file, or the --model preset (default: `small` with a dataset
 /// directory, else the one matching the synthetic --size), then --no-ssl, then the config's own

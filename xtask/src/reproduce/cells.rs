@@ -1,7 +1,19 @@
 //! Cells (one trained and evaluated run each) and the context that trains, caches and reads
 //! them: data sets, real-data imports, constant baselines.
 
-use super::*;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use sslcounter_train::{config::fnv1a_hex as fnv1a, Evaluation, TrainConfig};
+
+use super::profile::{Profile, Variant};
+use super::spec::tables;
+use super::{path_str, read_json, write_file};
+use crate::jobs;
 
 /// One finished cell: a trained variant on a benchmark with a seed, and its test evaluation.
 #[derive(Debug, Clone, Serialize, Deserialize)]

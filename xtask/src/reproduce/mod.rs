@@ -34,20 +34,17 @@ mod tests;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use serde::{Deserialize, Serialize};
-use sslcounter_bench::utc_now;
-use sslcounter_train::{config::fnv1a_hex as fnv1a, Evaluation, ModelPreset, TrainConfig};
+use serde::Deserialize;
+use sslcounter_train::Evaluation;
 
 use crate::jobs;
 pub(crate) use cells::*;
 pub(crate) use profile::*;
 pub(crate) use report::*;
 pub(crate) use spec::*;
-pub(crate) use stats::*;
 
 pub(crate) fn path_str(p: &Path) -> Result<&str> {
     p.to_str().with_context(|| format!("{} is not valid UTF-8", p.display()))

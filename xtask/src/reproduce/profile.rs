@@ -1,7 +1,9 @@
 //! Reproduction profiles (data size, model, steps, seeds, backend) and the variants of the
 //! base config that the tables' rows train.
 
-use super::*;
+use anyhow::{bail, Result};
+use serde::{Deserialize, Serialize};
+use sslcounter_train::{ModelPreset, TrainConfig};
 
 /// A reproduction profile: data size, model, steps, seeds and backend.
 #[derive(Debug, Clone)]

@@ -1,7 +1,18 @@
 //! The report: tables.md and tables.json, the figures, the claims section, and the generated
 //! region of docs/reproduction.md.
 
-use super::*;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use sslcounter_bench::utc_now;
+use sslcounter_train::Evaluation;
+
+use super::cells::{CellResult, Context_};
+use super::profile::Variant;
+use super::spec::{Row, Source, Table, LABEL_FRACTIONS};
+use super::stats::{aggregate, fmt_pm, Aggregate, Paired};
+use super::{machine, path_str, write_file};
 
 /// The benchmarks the figures are drawn for.
 pub(crate) const FIGURE_BENCHMARKS: [&str; 2] = ["citystreet", "pets"];

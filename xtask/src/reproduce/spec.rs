@@ -1,6 +1,6 @@
 //! The paper's six tables as rows: a name, how the row is computed, and the paper's number.
 
-use super::*;
+use super::profile::Variant;
 
 /// A row of a table: a name, how it is computed, and the paper's number for the same row.
 #[derive(Debug, Clone)]

@@ -1,6 +1,9 @@
 //! Statistics over seeds: mean and spread, and paired differences with Student-t intervals.
 
-use super::*;
+use std::collections::BTreeMap;
+
+use serde::Serialize;
+use sslcounter_train::Evaluation;
 
 /// Mean and sample standard deviation (0 for a single value).
 pub(crate) fn mean_sd(xs: &[f64]) -> (f64, f64) {

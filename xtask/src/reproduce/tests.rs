@@ -2,6 +2,9 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+use sslcounter_train::config::fnv1a_hex as fnv1a;
+
+use super::stats::{t_quantile_975, Aggregate, Paired};
 use super::*;
 
 #[test]

@@ -1,7 +1,13 @@
 //! What to generate: presets, sizes, rigs, occluders, split modes and the whole
 //! [`SynthConfig`].
 
-use super::*;
+use nalgebra::Point3;
+use serde::{Deserialize, Serialize};
+use sslcounter_geometry::Aabb;
+
+use super::prior::PriorParams;
+use crate::density::DensitySpec;
+use crate::error::DataError;
 
 /// Which real benchmark a synthetic dataset imitates.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]

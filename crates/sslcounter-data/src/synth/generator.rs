@@ -1,6 +1,23 @@
 //! The generator: clips laid out over splits, crowds simulated, frames rendered on demand.
 
-use super::*;
+use nalgebra::{Point2, Point3};
+use rand::seq::{IndexedRandom, SliceRandom};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use sslcounter_geometry::Rejection;
+
+use super::config::{Preset, SplitMode, SynthConfig};
+use super::crowd::{Crowd, CrowdParams};
+use super::prior::depth_prior;
+use super::raycast::{head_occluded, render_view};
+use super::scene::{build_scene, SynthScene};
+use super::world;
+use super::world::{sub_seed, Occluder, World};
+use crate::counts::CountStats;
+use crate::density::{ground_density, image_density, volume_density};
+use crate::error::DataError;
+use crate::sample::{Dataset, Frame, HeadObservation, LabeledFrame, Labels, Split, Splits, View, ViewLabels};
 
 /// One planned frame: where and when, and who is where.
 #[derive(Debug, Clone)]

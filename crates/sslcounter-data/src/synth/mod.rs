@@ -38,23 +38,6 @@ mod scene;
 mod tests;
 pub mod world;
 
-use nalgebra::{Point2, Point3, Vector3};
-use rand::seq::{IndexedRandom, SliceRandom};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
-use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
-use sslcounter_geometry::{Aabb, Camera, Distortion, Intrinsics, Pose, Rejection};
-
-use crate::counts::CountStats;
-use crate::density::{ground_density, image_density, volume_density, DensitySpec};
-use crate::error::DataError;
-use crate::sample::{Dataset, Frame, HeadObservation, LabeledFrame, Labels, Split, Splits, View, ViewLabels};
-use crowd::{Crowd, CrowdParams};
-use prior::{depth_prior, PriorParams};
-use raycast::{head_occluded, render_view};
-use world::{sub_seed, GroundTexture, Occluder, OccluderShape, World};
-
 pub use config::*;
 pub use generator::*;
 pub use scene::*;

@@ -1,6 +1,13 @@
 //! A synthetic scene: its box, static world and camera rig.
 
-use super::*;
+use nalgebra::{Point2, Point3, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use sslcounter_geometry::{Aabb, Camera, Distortion, Intrinsics, Pose};
+
+use super::config::{Preset, RigLayout, SynthConfig};
+use super::world::{sub_seed, GroundTexture, Occluder, OccluderShape, World};
+use crate::error::DataError;
 
 /// A synthetic scene: place, static content and camera rig.
 #[derive(Debug, Clone)]

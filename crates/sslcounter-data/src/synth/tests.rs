@@ -3,6 +3,8 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use super::*;
+use crate::counts::CountStats;
+use crate::sample::{Dataset, Split};
 
 fn check_dataset(d: &Dataset, cfg: &SynthConfig) {
     d.validate().unwrap();
