@@ -39,11 +39,11 @@ fn synth_train_eval_on_tiny() {
     assert!(eval["scene"]["mae"].as_f64().is_some_and(f64::is_finite));
 }
 
-/// Trains one step on the tiny synthetic set into `run` with `flags` (split at spaces) and
-/// returns the run's saved config.
-fn train_one_step(run: &Path, flags: &str) -> serde_json::Value {
+/// Trains one step on the tiny synthetic set into `run` with `flags` and returns the run's saved
+/// config.
+fn train_one_step(run: &Path, flags: &[&str]) -> serde_json::Value {
     let mut args = vec!["train", "--size", "tiny", "--out", path(run), "--steps", "1"];
-    args.extend(flags.split(' '));
+    args.extend(flags);
     let o = sslcounter(&args);
     assert!(o.status.success(), "{}", stderr(&o));
     serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap()
@@ -75,10 +75,16 @@ fn the_training_config_is_the_command_line() {
     }
 
     // Flags over the tiny preset: the named fields change, the others keep the preset's values.
-    let c = train_one_step(
-        &dir.path().join("flags"),
-        "--learning-rate 0.005 --weight-ssl-depth 0 --ssl-on-val --density-consistency scaled_composite",
-    );
+    let flags = [
+        "--learning-rate",
+        "0.005",
+        "--weight-ssl-depth",
+        "0",
+        "--ssl-on-val",
+        "--density-consistency",
+        "scaled_composite",
+    ];
+    let c = train_one_step(&dir.path().join("flags"), &flags);
     let tiny = serde_json::to_value(sslcounter_train::TrainConfig::tiny()).unwrap();
     assert_eq!((c["steps"].as_u64(), c["learning_rate"].as_f64()), (Some(1), Some(0.005)));
     assert_eq!(c["weights"]["ssl_depth"].as_f64(), Some(0.0));
@@ -97,13 +103,12 @@ fn the_training_config_is_the_command_line() {
         ..sslcounter_train::TrainConfig::tiny()
     };
     std::fs::write(&file, serde_json::to_string(&from_file).unwrap()).unwrap();
-    let c =
-        train_one_step(&dir.path().join("file"), &format!("--config {} --ssl-on-train false", path(&file)));
+    let c = train_one_step(&dir.path().join("file"), &["--config", path(&file), "--ssl-on-train", "false"]);
     assert_eq!((c["learning_rate"].as_f64(), c["seed"].as_u64()), (Some(0.007), Some(5)));
     assert_eq!((c["steps"].as_u64(), &c["ssl_on_train"]), (Some(1), &serde_json::json!(false)));
 
     // --no-ssl first, then the flags.
-    let c = train_one_step(&dir.path().join("no-ssl"), "--no-ssl --ssl-on-val");
+    let c = train_one_step(&dir.path().join("no-ssl"), &["--no-ssl", "--ssl-on-val"]);
     assert_eq!((&c["ssl_on_train"], &c["ssl_on_val"]), (&serde_json::json!(false), &serde_json::json!(true)));
 
     // A preset that does not exist, and a value of the wrong type, name the flag.
