@@ -377,9 +377,25 @@ impl TrainConfig {
             && LossTerm::ALL.into_iter().any(|t| t.is_ssl() && self.weights.on(t))
     }
 
-    /// A stable hash of the config (FNV-1a over its JSON), naming the run in its directory.
+    /// A stable hash of the config, naming the run in its directory: FNV-1a over its canonical
+    /// JSON ([`canonical_json`]: keys sorted at every level, no spaces), so it depends on the
+    /// values alone, not on the order in which the struct declares its fields. Options left out
+    /// of the saved config at their defaults stay out of the hash.
     pub fn hash(&self) -> String {
+        let value = serde_json::to_value(self).unwrap_or_default();
+        fnv1a_hex(canonical_json(&value).as_bytes())
+    }
+
+    /// The hash of the first run-directory format: FNV-1a over the JSON in declaration order.
+    /// Run directories and checkpoints written under it still open
+    /// ([`crate::RunDir::open_config`], [`crate::trainer::load_model`]).
+    pub fn legacy_hash(&self) -> String {
         fnv1a_hex(serde_json::to_string(self).unwrap_or_default().as_bytes())
+    }
+
+    /// Whether `hash` names this config, in the canonical or the legacy form.
+    pub fn is_named_by(&self, hash: &str) -> bool {
+        hash == self.hash() || hash == self.legacy_hash()
     }
 
     /// Parses a config from JSON, rejecting unknown keys with the file name.
@@ -401,6 +417,27 @@ fn one() -> usize {
 
 fn is_one(n: &usize) -> bool {
     *n == 1
+}
+
+/// `value` as compact JSON with every object's keys in sorted order: one text per value, whatever
+/// order a serialiser (or serde_json's `preserve_order` feature, anywhere in the dependency
+/// tree) emits the keys in. Scalars are written by serde_json (shortest round-trip floats).
+pub fn canonical_json(value: &serde_json::Value) -> String {
+    match value {
+        serde_json::Value::Object(map) => {
+            let mut entries: Vec<(&String, &serde_json::Value)> = map.iter().collect();
+            entries.sort_by(|a, b| a.0.cmp(b.0));
+            let body: Vec<String> = entries
+                .into_iter()
+                .map(|(k, v)| format!("{}:{}", serde_json::Value::from(k.as_str()), canonical_json(v)))
+                .collect();
+            format!("{{{}}}", body.join(","))
+        }
+        serde_json::Value::Array(items) => {
+            format!("[{}]", items.iter().map(canonical_json).collect::<Vec<_>>().join(","))
+        }
+        scalar => scalar.to_string(),
+    }
 }
 
 /// FNV-1a (64 bit) of `bytes` as 16 hex digits: the fingerprint behind [`TrainConfig::hash`],
@@ -426,7 +463,26 @@ mod tests {
         assert_eq!(fnv1a_hex(b"a"), "af63dc4c8601ec8c");
         assert_eq!(fnv1a_hex(b"foobar"), "85944171f73967e8");
         let c = TrainConfig::tiny();
-        assert_eq!(c.hash(), fnv1a_hex(serde_json::to_string(&c).unwrap().as_bytes()));
+        assert_eq!(c.legacy_hash(), fnv1a_hex(serde_json::to_string(&c).unwrap().as_bytes()));
+    }
+
+    #[test]
+    fn the_hash_is_over_sorted_keys_and_the_legacy_one_still_names_the_config() {
+        let value = serde_json::json!({"b": 1, "a": {"y": [1.5, {"d": true, "c": null}], "x": "s"}});
+        assert_eq!(canonical_json(&value), r#"{"a":{"x":"s","y":[1.5,{"c":null,"d":true}]},"b":1}"#);
+        let tiny = TrainConfig::tiny();
+        // Reordering the JSON's keys (as another declaration order would) keeps the hash.
+        let mut reordered = serde_json::Map::new();
+        for (k, v) in serde_json::to_value(&tiny).unwrap().as_object().unwrap().iter().rev() {
+            reordered.insert(k.clone(), v.clone());
+        }
+        let text = serde_json::to_string(&serde_json::Value::Object(reordered)).unwrap();
+        let back: TrainConfig = serde_json::from_str(&text).unwrap();
+        assert_eq!(back.hash(), tiny.hash());
+        assert_eq!(tiny.hash(), TINY_CANONICAL_HASH);
+        assert_eq!(tiny.legacy_hash(), TINY_HASH);
+        assert!(tiny.is_named_by(TINY_HASH) && tiny.is_named_by(TINY_CANONICAL_HASH));
+        assert!(!TrainConfig { seed: 9, ..tiny }.is_named_by(TINY_HASH));
     }
 
     #[test]
@@ -470,8 +526,10 @@ mod tests {
         assert!(TrainConfig::tiny().validate().is_ok() && TrainConfig::small().validate().is_ok());
     }
 
-    /// `TrainConfig::tiny().hash()` before `batch_size` existed.
+    /// `TrainConfig::tiny().legacy_hash()`, unchanged since before `batch_size` existed.
     const TINY_HASH: &str = "cbf8e8422fc34342";
+    /// `TrainConfig::tiny().hash()`: a new option left at its default must not change it.
+    const TINY_CANONICAL_HASH: &str = "e5e890dab383e1c4";
 
     #[test]
     fn batch_size_one_is_left_out_so_older_hashes_stay() {
@@ -479,7 +537,8 @@ mod tests {
         let json = serde_json::to_value(&tiny).unwrap();
         assert!(json.get("batch_size").is_none(), "{json}");
         // The hash of the tiny preset as it was before batch_size existed.
-        assert_eq!(tiny.hash(), TINY_HASH);
+        assert_eq!(tiny.legacy_hash(), TINY_HASH);
+        assert_eq!(tiny.hash(), TINY_CANONICAL_HASH);
         let parsed: TrainConfig = serde_json::from_value(json).unwrap();
         assert_eq!(parsed.batch_size, 1);
         let two = TrainConfig { batch_size: 2, ..TrainConfig::tiny() };
@@ -493,7 +552,7 @@ mod tests {
         let tiny = TrainConfig::tiny();
         let json = serde_json::to_value(&tiny).unwrap();
         assert!(json["weights"].get("scene_count").is_none(), "{json}");
-        assert_eq!(tiny.hash(), TINY_HASH);
+        assert_eq!(tiny.hash(), TINY_CANONICAL_HASH);
         let mut counted = TrainConfig::tiny();
         counted.weights.scene_count = 0.1;
         assert_eq!(serde_json::to_value(&counted).unwrap()["weights"]["scene_count"], 0.1);

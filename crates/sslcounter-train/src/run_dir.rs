@@ -21,6 +21,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::config::TrainConfig;
 use crate::error::TrainError;
 
 /// What a run directory holds, written once at creation.
@@ -50,6 +51,17 @@ impl RunDir {
     /// empty, reopens it when it holds the same run (for `--resume` or evaluation), and refuses a
     /// directory holding another run or anything else. Takes the lock.
     pub fn open(root: &Path, config_hash: &str) -> Result<Self, TrainError> {
+        Self::open_accepting(root, config_hash, None)
+    }
+
+    /// [`RunDir::open`] for the run of `config`: a directory written under the config's
+    /// [`TrainConfig::legacy_hash`] opens too, and its `run.json` is rewritten to the canonical
+    /// [`TrainConfig::hash`] (nothing else in it changes).
+    pub fn open_config(root: &Path, config: &TrainConfig) -> Result<Self, TrainError> {
+        Self::open_accepting(root, &config.hash(), Some(&config.legacy_hash()))
+    }
+
+    fn open_accepting(root: &Path, config_hash: &str, legacy: Option<&str>) -> Result<Self, TrainError> {
         fs::create_dir_all(root).map_err(|e| TrainError::io(root, e))?;
         let manifest_path = root.join("run.json");
         // A foreign directory is refused before a LOCK file is created in it.
@@ -79,7 +91,10 @@ impl RunDir {
                     format!("{} is newer than this program's {RUN_FORMAT_VERSION}", manifest.format_version),
                 ));
             }
-            if manifest.config_hash != config_hash {
+            if legacy == Some(manifest.config_hash.as_str()) && manifest.config_hash != config_hash {
+                let upgraded = RunManifest { config_hash: config_hash.to_string(), ..manifest };
+                write_json_atomic(&manifest_path, &upgraded)?;
+            } else if manifest.config_hash != config_hash {
                 return Err(TrainError::invalid(
                     &manifest_path,
                     "config_hash",
@@ -246,6 +261,21 @@ fn temp_name(path: &Path) -> PathBuf {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_run_written_under_the_legacy_hash_opens_and_is_renamed() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("run");
+        let config = TrainConfig::tiny();
+        drop(RunDir::open(&root, &config.legacy_hash()).unwrap());
+        drop(RunDir::open_config(&root, &config).unwrap());
+        let manifest: RunManifest = read_json(&root.join("run.json")).unwrap();
+        assert_eq!(manifest.config_hash, config.hash());
+        drop(RunDir::open(&root, &config.hash()).unwrap());
+        let other = TrainConfig { seed: 5, ..TrainConfig::tiny() };
+        let err = RunDir::open_config(&root, &other).unwrap_err().to_string();
+        assert!(err.contains("holds another run"), "{err}");
+    }
 
     #[test]
     fn refuses_another_run_and_foreign_directories() {

@@ -359,7 +359,7 @@ pub fn load_model<B: burn::tensor::backend::Backend>(
     device: &B::Device,
 ) -> Result<System<B>, TrainError> {
     let state: CheckpointState = read_json(&checkpoint.join("state.json"))?;
-    if state.model != config.model || state.config_hash != config.hash() {
+    if state.model != config.model || !config.is_named_by(&state.config_hash) {
         return Err(TrainError::Checkpoint {
             path: checkpoint.join("state.json"),
             detail: format!(

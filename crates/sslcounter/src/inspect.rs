@@ -53,7 +53,7 @@ pub fn open_run(root: &Path) -> Result<(TrainConfig, SslCounterConfig, RunDir)> 
         );
     }
     let config = TrainConfig::from_json_file(&config_path)?;
-    let run = RunDir::open(root, &config.hash())?;
+    let run = RunDir::open_config(root, &config)?;
     let network = read_model_config(root)?;
     Ok((config, network, run))
 }

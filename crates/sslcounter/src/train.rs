@@ -57,7 +57,7 @@ pub(crate) fn train_run<B: RenderAutodiff>(
     label: &str,
     meter: &mut Meter,
 ) -> Result<sslcounter_train::System<B::InnerBackend>> {
-    let run = RunDir::open(out, &config.hash())?;
+    let run = RunDir::open_config(out, config)?;
     sslcounter_train::run_dir::write_json_atomic(&run.path("config.json"), config)?;
     let bar = progress_bar(sslcounter_train::step_plan(config, dataset)?.total_steps, label);
     let model = train::<B>(config, dataset, &run, &options, device, &mut |log| {
@@ -114,7 +114,7 @@ pub(crate) fn parallel_run<B: RenderAutodiff>(
         bar.set_message(format!("loss {:.4}", log.loss));
     };
     if parallel.node_rank == 0 {
-        let run = RunDir::open(&args.out, &config.hash())?;
+        let run = RunDir::open_config(&args.out, config)?;
         sslcounter_train::run_dir::write_json_atomic(&run.path("config.json"), config)?;
         let access = RunAccess::Writer(&run);
         train_parallel::<B>(config, dataset, access, &options, devices, parallel, &mut on_step)?;

@@ -460,6 +460,12 @@ impl Context_ {
         let run = self.run_dir(benchmark, data, &config);
         std::fs::create_dir_all(run.parent().unwrap_or(&run))?;
         let key = Self::data_key(benchmark, data);
+        // A cell begun before the hash was canonical continues in its directory, renamed.
+        let legacy = self.dir().join("runs").join(format!("{key}-{}", config.legacy_hash()));
+        if legacy.is_dir() && !run.exists() {
+            std::fs::rename(&legacy, &run)
+                .with_context(|| format!("renaming {} to {}", legacy.display(), run.display()))?;
+        }
         let config_file = self.dir().join("runs").join(format!("{key}-{}.config.json", config.hash()));
         std::fs::write(&config_file, serde_json::to_string_pretty(&config)?)?;
         let (d, r, c) = (path_str(&data.dir)?, path_str(&run)?, path_str(&config_file)?);
