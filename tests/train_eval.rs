@@ -263,6 +263,25 @@ fn same_seed_gives_the_same_losses() {
 }
 
 #[test]
+fn mirrored_training_is_seeded_and_trains_on_other_frames() {
+    let data = dataset();
+    let off = config(4);
+    let on = TrainConfig { mirror: true, ..off.clone() };
+    let (a, b, c) =
+        (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    run(&on, &data, a.path(), TrainOptions::default());
+    run(&on, &data, b.path(), TrainOptions::default());
+    run(&off, &data, c.path(), TrainOptions::default());
+    let (mirrored, plain) = (losses(a.path()), losses(c.path()));
+    assert!(mirrored.iter().all(|l| l.is_finite()), "{mirrored:?}");
+    assert_close(&mirrored, &losses(b.path()));
+    // The first step is the same initial model on the same frame: as it is, or in another
+    // symmetry (seed 0's first samples draw at least one mirror in four steps).
+    let moved = mirrored.iter().zip(&plain).any(|(x, y)| (x - y).abs() > 1e-3 * x.abs().max(y.abs()));
+    assert!(moved, "mirroring changed no loss: {mirrored:?} vs {plain:?}");
+}
+
+#[test]
 fn resume_after_an_interruption_matches_an_uninterrupted_run() {
     let data = dataset();
     let config = config(8);

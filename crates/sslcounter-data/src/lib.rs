@@ -13,6 +13,8 @@
 //!   [`Labels`] (ground truth) kept apart; [`LabeledFrame`] pairs them, [`UnlabeledFrame`] holds a
 //!   frame only, so code handed unlabeled frames cannot reach labels. [`Dataset`] has train / val
 //!   / test [`Splits`] and a seeded labeled-fraction selector ([`Dataset::training_set`]).
+//! - [`symmetry`]: a frame and its labels mirrored through the scene box's mid-planes, cameras
+//!   mirrored with them ([`BoxSymmetry`]), for training-time augmentation.
 //! - [`counts`]: how scene and view counts are distributed over each split ([`CountStats`]).
 //! - [`density`]: normalised Gaussian density maps (image, ground plane, 3D volume).
 //! - [`format`](mod@format): [`write_dataset`] / [`read_dataset`] (and the streaming [`DatasetWriter`],
@@ -158,6 +160,7 @@ pub mod npy;
 pub mod prior;
 pub mod rig;
 pub mod sample;
+pub mod symmetry;
 pub mod synth;
 
 pub use array::{InstanceMask, Map2, RgbImage, Volume3};
@@ -180,4 +183,5 @@ pub use sample::{
     Dataset, Frame, HeadObservation, LabeledFrame, Labels, Split, Splits, TrainingSet, UnlabeledFrame, View,
     ViewLabels,
 };
+pub use symmetry::BoxSymmetry;
 pub use synth::{generate, Generator, Preset, Size, SynthConfig};

@@ -7,7 +7,9 @@
 //! - [`Intrinsics`], [`Distortion`] (OpenCV radial-tangential and Tsai's single-kappa model),
 //!   [`Pose`] (world-to-camera: `p_cam = R_cw p_world + t_cw`, camera x right, y down, z forward)
 //!   and [`Camera`]: projection with a [`Rejection`] that says why a point has no pixel, and
-//!   back-projection of a pixel to a world [`Ray`] with iterative undistortion.
+//!   back-projection of a pixel to a world [`Ray`] with iterative undistortion; [`Mirror`]
+//!   reflects the world through a vertical plane and [`Camera::mirrored`] each camera with it
+//!   (its image flipped left to right).
 //! - [`calib`]: cameras from the benchmarks' calibration forms (OpenCV K / rvec / tvec, CVCS json,
 //!   CityStreet's K with [R|t], PETS2009's Tsai XML, the MVDet layout's OpenCV FileStorage files),
 //!   validated on construction; [`filestorage`] reads OpenCV's XML and YAML FileStorage files.
@@ -39,6 +41,7 @@ mod distortion;
 mod error;
 pub mod filestorage;
 mod intrinsics;
+mod mirror;
 mod pose;
 pub mod voxel;
 
@@ -47,5 +50,6 @@ pub use camera::{Camera, Rejection, MIN_DEPTH};
 pub use distortion::Distortion;
 pub use error::GeometryError;
 pub use intrinsics::Intrinsics;
+pub use mirror::{flip_pixel, Mirror};
 pub use pose::{Pose, ROTATION_TOLERANCE};
 pub use voxel::{GroundGrid, VoxelGrid};

@@ -207,6 +207,15 @@ pub struct TrainConfig {
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     #[arg(long, action = ArgAction::Set, num_args = 0..=1, default_missing_value = "true", value_name = "BOOL")]
     pub equal_supervised_updates: bool,
+    /// Train each sample in one of the four symmetries of its scene box, drawn uniformly from
+    /// the sample's seed: as it is, mirrored through the box's x or y mid-plane (cameras
+    /// mirrored, images flipped), or turned half a turn about its vertical axis
+    /// ([`sslcounter_data::BoxSymmetry`]). Evaluation never mirrors.
+    ///
+    /// Left out of the JSON (and so of [`TrainConfig::hash`]) when off.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    #[arg(long, action = ArgAction::Set, num_args = 0..=1, default_missing_value = "true", value_name = "BOOL")]
+    pub mirror: bool,
     /// Loss weights.
     #[command(flatten)]
     pub weights: LossWeights,
@@ -262,6 +271,7 @@ impl TrainConfig {
             ssl_on_train: true,
             ssl_on_val: false,
             equal_supervised_updates: false,
+            mirror: false,
             weights: LossWeights::default(),
             depth_loss: None,
             density_consistency: DensityConsistency::PerCell,

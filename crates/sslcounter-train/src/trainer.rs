@@ -18,10 +18,10 @@ use burn::record::{FullPrecisionSettings, NamedMpkFileRecorder, Recorder};
 use burn::tensor::backend::AutodiffBackend;
 use burn::tensor::Tensor;
 use rand::seq::SliceRandom;
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use sslcounter_data::{Dataset, Frame, Labels, TrainingSet, UnlabeledFrame};
+use sslcounter_data::{BoxSymmetry, Dataset, Frame, Labels, TrainingSet, UnlabeledFrame};
 use sslcounter_geometry::VoxelGrid;
 use sslcounter_model::{ModelPreset, SslCounterConfig};
 use sslcounter_render::RenderAutodiff;
@@ -662,6 +662,14 @@ fn peer_batch<B: RenderAutodiff>(
         let step_seed = config.seed.wrapping_mul(0x9e37_79b9).wrapping_add(ray_sample);
         let (frame, labels, kind, _) = entry_step(&batch.pool[index], config, step_seed);
         let grid = frame_grid(batch.dataset, frame)?;
+        let symmetry = sample_symmetry(config, step_seed);
+        let mirrored;
+        let (frame, labels) = if symmetry == BoxSymmetry::Identity {
+            (frame, labels)
+        } else {
+            mirrored = symmetry.apply(frame, labels, &batch.dataset.density)?;
+            (&mirrored.0, mirrored.1.as_ref())
+        };
         let losses = frame_losses(model, batch.step_config, frame, labels, &grid, kind, device)?;
         for (term, t) in &losses.terms {
             stats.sums[*term] += f64::from(t.clone().into_scalar().to_f32_lossy());
@@ -695,6 +703,17 @@ fn peer_batch<B: RenderAutodiff>(
         }
     };
     Ok((stats.frames_with_terms > 0.0).then_some((grads, stats, density_scales)))
+}
+
+/// The symmetry of its scene box that the sample with seed `step_seed` trains in: drawn
+/// uniformly from the seed when `config.mirror`, else the identity. A function of the seed
+/// alone, so the two runs of a pair (same seed, same supervised samples) mirror alike.
+fn sample_symmetry(config: &TrainConfig, step_seed: u64) -> BoxSymmetry {
+    if !config.mirror {
+        return BoxSymmetry::Identity;
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(step_seed ^ 0x6d69_7272_6f72);
+    BoxSymmetry::ALL[rng.random_range(0..BoxSymmetry::ALL.len())]
 }
 
 /// The error for a non-finite loss or gradient at `step`, naming every loss term and the
@@ -795,6 +814,23 @@ mod tests {
         assert!(StepStats::from_values(&flat[1..]).is_err());
         let logged = stats.logged();
         assert_eq!(logged, [("image_density".to_string(), 1.5), ("scene_count".to_string(), 0.25)]);
+    }
+
+    #[test]
+    fn mirroring_draws_each_box_symmetry_from_the_sample_seed_alone() {
+        let on = TrainConfig { mirror: true, ..TrainConfig::tiny() };
+        let draws: Vec<BoxSymmetry> = (0..400u64).map(|s| sample_symmetry(&on, s)).collect();
+        for symmetry in BoxSymmetry::ALL {
+            let n = draws.iter().filter(|d| **d == symmetry).count();
+            assert!((70..=130).contains(&n), "{symmetry:?} drawn {n} times of 400");
+        }
+        let again: Vec<BoxSymmetry> = (0..400u64).map(|s| sample_symmetry(&on, s)).collect();
+        assert_eq!(draws, again);
+        let off = TrainConfig::tiny();
+        assert!((0..50u64).all(|s| sample_symmetry(&off, s) == BoxSymmetry::Identity));
+        // Off is left out of the saved config, so configs from before the option keep their hash.
+        assert!(!serde_json::to_string(&off).unwrap().contains("mirror"));
+        assert_ne!(on.hash(), off.hash());
     }
 
     #[test]

@@ -58,6 +58,7 @@ fn the_training_config_is_the_command_line() {
     let fields = serde_json::to_value(sslcounter_train::TrainConfig {
         batch_size: 2,
         equal_supervised_updates: true,
+        mirror: true,
         depth_loss: Some(sslcounter_train::DepthLoss::SsiDepth),
         density_consistency: sslcounter_train::DensityConsistency::ScaledComposite,
         weights: sslcounter_train::LossWeights { scene_count: 1.0, ..Default::default() },
