@@ -316,11 +316,26 @@ impl clap::FromArgMatches for ConfigFlags {
 
 impl Args for ConfigFlags {
     fn augment_args(cmd: clap::Command) -> clap::Command {
-        TrainConfig::augment_args_for_update(cmd)
+        TrainConfig::augment_args_for_update(cmd).mut_args(plain_help)
     }
 
     fn augment_args_for_update(cmd: clap::Command) -> clap::Command {
-        TrainConfig::augment_args_for_update(cmd)
+        TrainConfig::augment_args_for_update(cmd).mut_args(plain_help)
+    }
+}
+
+/// The config's help comes from its rustdoc, whose links (``[`TrainConfig::hash`]``) read as
+/// code in `--help` (`` `TrainConfig::hash` ``).
+fn plain_help(arg: clap::Arg) -> clap::Arg {
+    let plain = |s: &clap::builder::StyledStr| s.to_string().replace("[`", "`").replace("`]", "`");
+    let (help, long) = (arg.get_help().map(plain), arg.get_long_help().map(plain));
+    let arg = match help {
+        Some(h) => arg.help(h),
+        None => arg,
+    };
+    match long {
+        Some(h) => arg.long_help(h),
+        None => arg,
     }
 }
 

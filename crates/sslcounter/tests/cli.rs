@@ -74,6 +74,8 @@ fn the_training_config_is_the_command_line() {
             assert!(help.contains(&flag), "{key}: no {flag} in\n{help}");
         }
     }
+    // The help is text, not rustdoc: links read as code.
+    assert!(!help.contains("[`") && help.contains("`TrainConfig::hash`"), "{help}");
 
     // Flags over the tiny preset: the named fields change, the others keep the preset's values.
     let flags = [
