@@ -31,7 +31,7 @@
 use std::path::Path;
 
 use nalgebra::{Point2, Point3};
-use sslcounter_geometry::{calib, Camera};
+use sslcounter_geometry::{calib, Aabb, Camera};
 
 use crate::error::DataError;
 use crate::loaders::citystreet::frame_numbers;
@@ -39,7 +39,7 @@ use crate::loaders::{
     assemble, check_cameras, derive_box, load_image, load_prior, observations, read_via, FrameMeta,
     LoadOptions, RawView,
 };
-use crate::sample::{Dataset, Splits};
+use crate::sample::{Dataset, LabeledFrame, Splits};
 
 use super::hold_out_validation;
 
@@ -109,91 +109,21 @@ pub fn load_pets(root: &Path, options: &LoadOptions) -> Result<Dataset, DataErro
 /// Loads PETS2009 from `root` with the given views (e.g. `["View_001", "View_005"]`).
 pub fn load_pets_views(root: &Path, views: &[&str], options: &LoadOptions) -> Result<Dataset, DataError> {
     options.validate()?;
-    let mut cameras = Vec::with_capacity(views.len());
-    for v in views {
-        let path = root.join("calibration").join(format!("{v}.xml"));
-        if !path.exists() {
-            return Err(DataError::MissingFile { path, field: format!("{v} calibration") });
-        }
-        let cam = calib::tsai_file(&path, 1e-3).map_err(|e| DataError::geometry(&path, "calibration", e))?;
-        cameras.push((v.to_string(), cam));
-    }
-    let sequences: Vec<(&str, bool)> = TRAIN_SEQUENCES
-        .iter()
-        .map(|s| (*s, true))
-        .chain(TEST_SEQUENCES.iter().map(|s| (*s, false)))
-        .filter(|(s, _)| root.join(s).is_dir())
-        .collect();
-    if sequences.is_empty() {
-        return Err(DataError::MissingFile {
-            path: root.join(TRAIN_SEQUENCES[0]),
-            field: "PETS2009 sequences (none found)".into(),
-        });
-    }
+    let cameras = pets_cameras(root, views)?;
     let plain: Vec<Camera> = cameras.iter().map(|(_, c)| c.clone()).collect();
-    // First pass: annotations and fused heads of every frame.
-    struct Planned {
-        seq: String,
-        train: bool,
-        n: u32,
-        points: Vec<Vec<Point2<f64>>>,
-        heads: Vec<Point3<f64>>,
-        assign: Vec<Vec<Option<usize>>>,
-    }
+    // First pass: annotations and fused heads of every frame, for the scene box.
     let mut planned = Vec::new();
-    for (seq, train) in &sequences {
-        let frames = frame_numbers(&root.join(seq).join(views[0]), "frame_", ".jpg")?;
-        let via: Vec<_> = views
-            .iter()
-            .map(|v| read_via(&root.join("labels").join(seq).join(format!("via_region_data_{v}.json"))))
-            .collect::<Result<_, _>>()?;
-        for n in frames {
-            let name = format!("frame_{n:04}.jpg");
-            let mut points = Vec::with_capacity(views.len());
-            for (vi, v) in views.iter().enumerate() {
-                let p = via[vi].get(&name).ok_or_else(|| {
-                    DataError::invalid(
-                        root.join("labels").join(seq).join(format!("via_region_data_{v}.json")),
-                        name.as_str(),
-                        "no annotation entry for this frame",
-                    )
-                })?;
-                points.push(p.clone());
-            }
-            let (heads, assign) = fuse_heads(&plain, &points, options.head_height_m, options.merge_radius_m);
-            planned.push(Planned { seq: seq.to_string(), train: *train, n, points, heads, assign });
-        }
+    for (seq, train) in pets_sequences(root)? {
+        planned.extend(plan_sequence(root, seq, train, views, &plain, options)?);
     }
     let all: Vec<Point3<f64>> = planned.iter().flat_map(|p| p.heads.iter().copied()).collect();
     let scene_box = derive_box(&all, options, &root.join("labels"))?;
     check_cameras(&cameras, &scene_box, "pets2009", &root.join("calibration"))?;
+    // Second pass: images, priors and labels.
     let mut samples = Vec::with_capacity(planned.len());
     let mut splits = Splits::default();
     for (fi, p) in planned.into_iter().enumerate() {
-        let mut raw = Vec::with_capacity(views.len());
-        for (vi, (cam_id, camera)) in cameras.iter().enumerate() {
-            let rel = Path::new(&p.seq).join(cam_id).join(format!("frame_{:04}", p.n));
-            let path = root.join(&rel).with_extension("jpg");
-            let field = format!("{} frame {} {cam_id} image", p.seq, p.n);
-            if !path.exists() {
-                return Err(DataError::MissingFile { path, field });
-            }
-            let loaded = load_image(&path, &field, camera, options)?;
-            let hw = [loaded.camera.height as usize, loaded.camera.width as usize];
-            let prior =
-                load_prior(options, &rel, &format!("{} frame {} {cam_id} depth prior", p.seq, p.n), hw)?;
-            let assign = &p.assign[vi];
-            let heads = observations(&p.points[vi], &loaded, |i| assign[i]);
-            raw.push(RawView { camera_id: cam_id.clone(), loaded, prior, heads });
-        }
-        let id = format!("{}-{:04}", p.seq.replace('/', "_"), p.n);
-        samples.push(assemble(
-            FrameMeta { id, scene: "pets2009".into(), time_index: p.n, scene_box },
-            raw,
-            p.heads.clone(),
-            &p.heads,
-            &options.density,
-        )?);
+        samples.push(load_planned(root, &p, &cameras, scene_box, options)?);
         if p.train {
             splits.train.push(fi)
         } else {
@@ -209,6 +139,116 @@ pub fn load_pets_views(root: &Path, views: &[&str], options: &LoadOptions) -> Re
         samples,
         splits,
     })
+}
+
+/// The views' calibrated cameras, `(view name, camera)`, from `calibration/<view>.xml`.
+fn pets_cameras(root: &Path, views: &[&str]) -> Result<Vec<(String, Camera)>, DataError> {
+    views
+        .iter()
+        .map(|v| {
+            let path = root.join("calibration").join(format!("{v}.xml"));
+            if !path.exists() {
+                return Err(DataError::MissingFile { path, field: format!("{v} calibration") });
+            }
+            let cam =
+                calib::tsai_file(&path, 1e-3).map_err(|e| DataError::geometry(&path, "calibration", e))?;
+            Ok((v.to_string(), cam))
+        })
+        .collect()
+}
+
+/// The training and test sequences present under `root`, `(sequence, is training)`.
+fn pets_sequences(root: &Path) -> Result<Vec<(&'static str, bool)>, DataError> {
+    let sequences: Vec<(&str, bool)> = TRAIN_SEQUENCES
+        .iter()
+        .map(|s| (*s, true))
+        .chain(TEST_SEQUENCES.iter().map(|s| (*s, false)))
+        .filter(|(s, _)| root.join(s).is_dir())
+        .collect();
+    if sequences.is_empty() {
+        return Err(DataError::MissingFile {
+            path: root.join(TRAIN_SEQUENCES[0]),
+            field: "PETS2009 sequences (none found)".into(),
+        });
+    }
+    Ok(sequences)
+}
+
+/// A frame's annotations and fused heads, before its images are read.
+struct Planned {
+    seq: String,
+    train: bool,
+    n: u32,
+    /// Annotated head pixels per view.
+    points: Vec<Vec<Point2<f64>>>,
+    /// Fused 3D heads.
+    heads: Vec<Point3<f64>>,
+    /// Per view and annotation, the fused head it belongs to.
+    assign: Vec<Vec<Option<usize>>>,
+}
+
+/// Every frame of sequence `seq`: its per-view annotations and their fused heads.
+fn plan_sequence(
+    root: &Path,
+    seq: &str,
+    train: bool,
+    views: &[&str],
+    cameras: &[Camera],
+    options: &LoadOptions,
+) -> Result<Vec<Planned>, DataError> {
+    let frames = frame_numbers(&root.join(seq).join(views[0]), "frame_", ".jpg")?;
+    let via_path = |v: &str| root.join("labels").join(seq).join(format!("via_region_data_{v}.json"));
+    let via: Vec<_> = views.iter().map(|v| read_via(&via_path(v))).collect::<Result<_, _>>()?;
+    frames
+        .into_iter()
+        .map(|n| {
+            let name = format!("frame_{n:04}.jpg");
+            let points = views
+                .iter()
+                .zip(&via)
+                .map(|(v, annotations)| {
+                    annotations.get(&name).cloned().ok_or_else(|| {
+                        DataError::invalid(via_path(v), name.as_str(), "no annotation entry for this frame")
+                    })
+                })
+                .collect::<Result<Vec<_>, _>>()?;
+            let (heads, assign) = fuse_heads(cameras, &points, options.head_height_m, options.merge_radius_m);
+            Ok(Planned { seq: seq.to_string(), train, n, points, heads, assign })
+        })
+        .collect()
+}
+
+/// Reads a planned frame's images and priors and assembles the sample.
+fn load_planned(
+    root: &Path,
+    p: &Planned,
+    cameras: &[(String, Camera)],
+    scene_box: Aabb,
+    options: &LoadOptions,
+) -> Result<LabeledFrame, DataError> {
+    let mut raw = Vec::with_capacity(cameras.len());
+    for (vi, (cam_id, camera)) in cameras.iter().enumerate() {
+        let rel = Path::new(&p.seq).join(cam_id).join(format!("frame_{:04}", p.n));
+        let path = root.join(&rel).with_extension("jpg");
+        let field = format!("{} frame {} {cam_id} image", p.seq, p.n);
+        if !path.exists() {
+            return Err(DataError::MissingFile { path, field });
+        }
+        let loaded = load_image(&path, &field, camera, options)?;
+        let hw = [loaded.camera.height as usize, loaded.camera.width as usize];
+        let prior = load_prior(options, &rel, &format!("{} frame {} {cam_id} depth prior", p.seq, p.n), hw)?;
+        let assign = &p.assign[vi];
+        let heads = observations(&p.points[vi], &loaded, |i| assign[i]);
+        raw.push(RawView { camera_id: cam_id.clone(), loaded, prior, heads });
+    }
+    let id = format!("{}-{:04}", p.seq.replace('/', "_"), p.n);
+    assemble(
+        FrameMeta { id, scene: "pets2009".into(), time_index: p.n, scene_box },
+        raw,
+        p.heads.clone(),
+        &p.heads,
+        &options.density,
+    )
 }
 
 #[cfg(test)]
