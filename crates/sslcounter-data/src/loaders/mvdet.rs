@@ -444,59 +444,26 @@ pub fn load_mvdet(
         .map(|(k, f)| read_camera(root, dataset, k).map(|c| (f.clone(), c)))
         .collect::<Result<_, _>>()?;
     let grid = dataset.grid();
-    let height = options.person_height_m;
-    let scene_box = match options.scene_box {
-        Some(b) => b,
-        None => {
-            let (lo, hi) = grid.extent();
-            Aabb::new(Point3::new(lo.x, lo.y, 0.0), Point3::new(hi.x, hi.y, (height + 0.3).max(2.2)))
-                .map_err(|e| DataError::geometry(root, "scene_box", e))?
-        }
-    };
+    let scene_box = mvdet_scene_box(root, &grid, options)?;
     check_cameras(&cameras, &scene_box, dataset.name(), &root.join("calibrations"))?;
     let files = annotation_files(root)?;
     let (image_digits, _) = dataset.digits();
-    let mut errors: Vec<Vec<f64>> = vec![Vec::new(); cameras.len()];
-    let mut unprojectable = vec![0usize; cameras.len()];
+    let mut residuals = Residuals::new(cameras.len());
     let mut samples = Vec::with_capacity(files.len());
     for (n, path) in &files {
         let people = parse_annotations(&read_json(path)?, path, &grid, cameras.len())?;
         let heads: Vec<Point3<f64>> =
-            people.iter().map(|p| Point3::new(p.ground.x, p.ground.y, height)).collect();
+            people.iter().map(|p| Point3::new(p.ground.x, p.ground.y, options.person_height_m)).collect();
         let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or_default().to_string();
         let stems = [stem, format!("{n:0image_digits$}"), format!("{n:04}"), format!("{n:08}")];
-        let mut raw = Vec::with_capacity(cameras.len());
-        for (k, (folder, camera)) in cameras.iter().enumerate() {
-            let dir = root.join("Image_subsets").join(folder);
-            let field = format!("frame {n} {folder} image");
-            let image =
-                find_file(&dir, &stems, &["png", "jpg", "jpeg"]).ok_or_else(|| DataError::MissingFile {
-                    path: dir.join(format!("{n:0image_digits$}.png")),
-                    field: field.clone(),
-                })?;
-            let loaded = load_image(&image, &field, camera, options)?;
-            let hw = [loaded.camera.height as usize, loaded.camera.width as usize];
-            let prior_stem = image.file_stem().map(PathBuf::from).unwrap_or_default();
-            let prior = load_prior(
-                options,
-                &Path::new(folder).join(prior_stem),
-                &format!("{field} depth prior"),
-                hw,
-            )?;
-            let mut observed = Vec::new();
-            for (i, (person, head)) in people.iter().zip(&heads).enumerate() {
-                let Some(b) = person.boxes[k] else { continue };
-                let feet = Point3::new(person.ground.x, person.ground.y, 0.0);
-                match camera.project_unbounded(&feet) {
-                    Ok(p) => errors[k].push((p - Point2::new((b[0] + b[2]) / 2.0, b[3])).norm()),
-                    Err(_) => unprojectable[k] += 1,
-                }
-                let pixel = rescale_pixel(head_pixel(camera, head, &b), loaded.factor);
-                let in_image = loaded.camera.contains_pixel(&pixel);
-                observed.push(HeadObservation { world_index: Some(i), pixel, in_image, occluded: None });
-            }
-            raw.push(RawView { camera_id: folder.clone(), loaded, prior, heads: observed });
-        }
+        let frame = MvdetFrame { n: *n, stems: &stems, image_digits, people: &people, heads: &heads };
+        let raw = cameras
+            .iter()
+            .enumerate()
+            .map(|(k, (folder, camera))| {
+                load_mvdet_view(root, &frame, k, folder, camera, options, &mut residuals)
+            })
+            .collect::<Result<Vec<_>, _>>()?;
         samples.push(assemble(
             FrameMeta {
                 id: format!("{}-{n:08}", dataset.name()),
@@ -514,21 +481,7 @@ pub fn load_mvdet(
     let mut splits =
         Splits { train: (0..n_train).collect(), val: Vec::new(), test: (n_train..samples.len()).collect() };
     hold_out_validation(&mut splits, options.val_count);
-    let check = CalibrationCheck {
-        cameras: folders
-            .iter()
-            .zip(&errors)
-            .zip(&unprojectable)
-            .map(|((f, e), &u)| CameraCheck {
-                camera: f.clone(),
-                boxes: e.len() + u,
-                median_px: median(e.clone()),
-                unprojectable: u,
-            })
-            .collect(),
-        median_px: median(errors.concat()),
-        threshold_px: options.reprojection_warn_px,
-    };
+    let check = residuals.check(&folders, options.reprojection_warn_px);
     let dataset_out = Dataset {
         name: dataset.name().into(),
         source: format!("MVDet layout ({}) at {}", dataset.name(), root.display()),
@@ -538,6 +491,96 @@ pub fn load_mvdet(
         splits,
     };
     Ok((dataset_out, check))
+}
+
+/// The scene box: the options' own, or the position grid's extent up to a standing person and a
+/// margin.
+fn mvdet_scene_box(root: &Path, grid: &PositionGrid, options: &LoadOptions) -> Result<Aabb, DataError> {
+    if let Some(b) = options.scene_box {
+        return Ok(b);
+    }
+    let (lo, hi) = grid.extent();
+    let top = (options.person_height_m + 0.3).max(2.2);
+    Aabb::new(Point3::new(lo.x, lo.y, 0.0), Point3::new(hi.x, hi.y, top))
+        .map_err(|e| DataError::geometry(root, "scene_box", e))
+}
+
+/// One annotation file's frame: its number, the image file stems to look for, its people and
+/// their heads.
+struct MvdetFrame<'a> {
+    n: u32,
+    stems: &'a [String],
+    image_digits: usize,
+    people: &'a [Person],
+    heads: &'a [Point3<f64>],
+}
+
+/// Per camera, the pixel distances between the projected feet and the bottom centres of the
+/// boxes, and how many feet did not project: the calibration check.
+struct Residuals {
+    errors: Vec<Vec<f64>>,
+    unprojectable: Vec<usize>,
+}
+
+impl Residuals {
+    fn new(cameras: usize) -> Self {
+        Self { errors: vec![Vec::new(); cameras], unprojectable: vec![0; cameras] }
+    }
+
+    fn check(&self, folders: &[String], threshold_px: f64) -> CalibrationCheck {
+        CalibrationCheck {
+            cameras: folders
+                .iter()
+                .zip(&self.errors)
+                .zip(&self.unprojectable)
+                .map(|((f, e), &u)| CameraCheck {
+                    camera: f.clone(),
+                    boxes: e.len() + u,
+                    median_px: median(e.clone()),
+                    unprojectable: u,
+                })
+                .collect(),
+            median_px: median(self.errors.concat()),
+            threshold_px,
+        }
+    }
+}
+
+/// Camera `k`'s view of `frame`: its image, prior and the heads of the people it has a box for,
+/// with their feet's reprojection residuals added to `residuals`.
+fn load_mvdet_view(
+    root: &Path,
+    frame: &MvdetFrame<'_>,
+    k: usize,
+    folder: &str,
+    camera: &Camera,
+    options: &LoadOptions,
+    residuals: &mut Residuals,
+) -> Result<RawView, DataError> {
+    let (n, digits) = (frame.n, frame.image_digits);
+    let dir = root.join("Image_subsets").join(folder);
+    let field = format!("frame {n} {folder} image");
+    let image = find_file(&dir, frame.stems, &["png", "jpg", "jpeg"]).ok_or_else(|| {
+        DataError::MissingFile { path: dir.join(format!("{n:0digits$}.png")), field: field.clone() }
+    })?;
+    let loaded = load_image(&image, &field, camera, options)?;
+    let hw = [loaded.camera.height as usize, loaded.camera.width as usize];
+    let prior_stem = image.file_stem().map(PathBuf::from).unwrap_or_default();
+    let prior =
+        load_prior(options, &Path::new(folder).join(prior_stem), &format!("{field} depth prior"), hw)?;
+    let mut observed = Vec::new();
+    for (i, (person, head)) in frame.people.iter().zip(frame.heads).enumerate() {
+        let Some(b) = person.boxes[k] else { continue };
+        let feet = Point3::new(person.ground.x, person.ground.y, 0.0);
+        match camera.project_unbounded(&feet) {
+            Ok(p) => residuals.errors[k].push((p - Point2::new((b[0] + b[2]) / 2.0, b[3])).norm()),
+            Err(_) => residuals.unprojectable[k] += 1,
+        }
+        let pixel = rescale_pixel(head_pixel(camera, head, &b), loaded.factor);
+        let in_image = loaded.camera.contains_pixel(&pixel);
+        observed.push(HeadObservation { world_index: Some(i), pixel, in_image, occluded: None });
+    }
+    Ok(RawView { camera_id: folder.to_string(), loaded, prior, heads: observed })
 }
 
 /// The cameras of [`write_example_layout`]: `count` cameras on a circle around the grid's
