@@ -630,47 +630,9 @@ pub fn write_example_layout(
 ) -> Result<Vec<Vec<Point3<f64>>>, DataError> {
     let cameras = dataset.max_cameras().map_or(cameras, |m| cameras.min(m));
     let cams = example_cameras(dataset, cameras)?;
-    let unit = dataset.world_unit_m();
     for (k, cam) in cams.iter().enumerate() {
-        let name = dataset.camera_name(k);
-        let kd = [
-            cam.intrinsics.fx,
-            0.0,
-            cam.intrinsics.cx,
-            0.0,
-            cam.intrinsics.fy,
-            cam.intrinsics.cy,
-            0.0,
-            0.0,
-            1.0,
-        ];
-        let intr_dir = match dataset {
-            MvdetDataset::Wildtrack => "intrinsic_zero",
-            MvdetDataset::MultiviewX => "intrinsic",
-        };
-        let intrinsic = format!(
-            "<?xml version=\"1.0\"?>\n<opencv_storage>\n{}{}</opencv_storage>\n",
-            xml_matrix("camera_matrix", 3, 3, &kd),
-            xml_matrix("distortion_coefficients", 1, 5, &[0.0; 5])
-        );
-        write_text(&root.join(format!("calibrations/{intr_dir}/intr_{name}.xml")), intrinsic)?;
-        let r = nalgebra::Rotation3::from_matrix_unchecked(*cam.pose.rotation()).scaled_axis();
-        let t = cam.pose.translation() / unit;
-        let extrinsic = match dataset {
-            MvdetDataset::Wildtrack => format!(
-                "<?xml version=\"1.0\"?>\n<opencv_storage>\n<rvec>{:e} {:e} {:e} </rvec>\n<tvec>{:e} {:e} {:e} </tvec>\n</opencv_storage>\n",
-                r.x, r.y, r.z, t.x, t.y, t.z
-            ),
-            MvdetDataset::MultiviewX => format!(
-                "<?xml version=\"1.0\"?>\n<opencv_storage>\n{}{}</opencv_storage>\n",
-                xml_matrix("rvec", 3, 1, &[r.x, r.y, r.z]),
-                xml_matrix("tvec", 3, 1, &[t.x, t.y, t.z])
-            ),
-        };
-        write_text(&root.join(format!("calibrations/extrinsic/extr_{name}.xml")), extrinsic)?;
+        write_example_calibration(root, dataset, k, cam)?;
     }
-    let grid = dataset.grid();
-    let (lo, hi) = grid.extent();
     let (image_digits, json_digits) = dataset.digits();
     let height = ((f64::from(width) * 9.0 / 16.0).round() as u32).max(1);
     let image = image::RgbImage::from_pixel(width.max(1), height, image::Rgb([110, 120, 130]));
@@ -680,35 +642,7 @@ pub fn write_example_layout(
             MvdetDataset::Wildtrack => f * 5,
             MvdetDataset::MultiviewX => f,
         };
-        let mut people = Vec::new();
-        let mut heads = Vec::new();
-        for p in 0..5 {
-            let s = (p as f64 + 0.5) / 5.0;
-            let t = 0.3 + 0.4 * ((f as f64 * 0.07 + s * 2.0) % 1.0);
-            let ground = Point2::new(lo.x + (hi.x - lo.x) * (0.25 + 0.5 * s), lo.y + (hi.y - lo.y) * t);
-            let id = grid
-                .position_id(ground)
-                .ok_or_else(|| DataError::config("example", "person off the grid"))?;
-            let g = grid.world(id).ok_or_else(|| DataError::config("example", "person off the grid"))?;
-            let views: Vec<serde_json::Value> = cams
-                .iter()
-                .enumerate()
-                .map(|(k, cam)| {
-                    let feet = cam.project(&Point3::new(g.x, g.y, 0.0));
-                    let top = cam.project(&Point3::new(g.x, g.y, 1.8));
-                    match (feet, top) {
-                        (Ok(a), Ok(b)) => {
-                            let half = (a.y - b.y).abs() / 6.0;
-                            serde_json::json!({"viewNum": k, "xmin": (a.x - half).round(), "ymin": b.y.round(),
-                                               "xmax": (a.x + half).round(), "ymax": a.y.round()})
-                        }
-                        _ => serde_json::json!({"viewNum": k, "xmin": -1, "ymin": -1, "xmax": -1, "ymax": -1}),
-                    }
-                })
-                .collect();
-            people.push(serde_json::json!({"personID": p, "positionID": id, "views": views}));
-            heads.push(Point3::new(g.x, g.y, 1.8));
-        }
+        let (people, heads) = example_people(dataset, &cams, f)?;
         write_text(
             &root.join(format!("annotations_positions/{n:0json_digits$}.json")),
             serde_json::Value::Array(people).to_string(),
@@ -723,6 +657,82 @@ pub fn write_example_layout(
         truth.push(heads);
     }
     Ok(truth)
+}
+
+/// Camera `k`'s intrinsic and extrinsic files, as the dataset releases them.
+fn write_example_calibration(
+    root: &Path,
+    dataset: MvdetDataset,
+    k: usize,
+    cam: &Camera,
+) -> Result<(), DataError> {
+    let name = dataset.camera_name(k);
+    let kd =
+        [cam.intrinsics.fx, 0.0, cam.intrinsics.cx, 0.0, cam.intrinsics.fy, cam.intrinsics.cy, 0.0, 0.0, 1.0];
+    let intr_dir = match dataset {
+        MvdetDataset::Wildtrack => "intrinsic_zero",
+        MvdetDataset::MultiviewX => "intrinsic",
+    };
+    let intrinsic = format!(
+        "<?xml version=\"1.0\"?>\n<opencv_storage>\n{}{}</opencv_storage>\n",
+        xml_matrix("camera_matrix", 3, 3, &kd),
+        xml_matrix("distortion_coefficients", 1, 5, &[0.0; 5])
+    );
+    write_text(&root.join(format!("calibrations/{intr_dir}/intr_{name}.xml")), intrinsic)?;
+    let r = nalgebra::Rotation3::from_matrix_unchecked(*cam.pose.rotation()).scaled_axis();
+    let t = cam.pose.translation() / dataset.world_unit_m();
+    let extrinsic = match dataset {
+        MvdetDataset::Wildtrack => format!(
+            "<?xml version=\"1.0\"?>\n<opencv_storage>\n<rvec>{:e} {:e} {:e} </rvec>\n<tvec>{:e} {:e} {:e} </tvec>\n</opencv_storage>\n",
+            r.x, r.y, r.z, t.x, t.y, t.z
+        ),
+        MvdetDataset::MultiviewX => format!(
+            "<?xml version=\"1.0\"?>\n<opencv_storage>\n{}{}</opencv_storage>\n",
+            xml_matrix("rvec", 3, 1, &[r.x, r.y, r.z]),
+            xml_matrix("tvec", 3, 1, &[t.x, t.y, t.z])
+        ),
+    };
+    write_text(&root.join(format!("calibrations/extrinsic/extr_{name}.xml")), extrinsic)
+}
+
+/// Frame `f`'s five people: their annotation records (a box per camera that sees them, from
+/// the projected feet and a 1.8 m top) and their heads.
+fn example_people(
+    dataset: MvdetDataset,
+    cams: &[Camera],
+    f: usize,
+) -> Result<(Vec<serde_json::Value>, Vec<Point3<f64>>), DataError> {
+    let grid = dataset.grid();
+    let (lo, hi) = grid.extent();
+    let mut people = Vec::new();
+    let mut heads = Vec::new();
+    for p in 0..5 {
+        let s = (p as f64 + 0.5) / 5.0;
+        let t = 0.3 + 0.4 * ((f as f64 * 0.07 + s * 2.0) % 1.0);
+        let ground = Point2::new(lo.x + (hi.x - lo.x) * (0.25 + 0.5 * s), lo.y + (hi.y - lo.y) * t);
+        let off_grid = || DataError::config("example", "person off the grid");
+        let id = grid.position_id(ground).ok_or_else(off_grid)?;
+        let g = grid.world(id).ok_or_else(off_grid)?;
+        let views: Vec<serde_json::Value> = cams
+            .iter()
+            .enumerate()
+            .map(|(k, cam)| {
+                let feet = cam.project(&Point3::new(g.x, g.y, 0.0));
+                let top = cam.project(&Point3::new(g.x, g.y, 1.8));
+                match (feet, top) {
+                    (Ok(a), Ok(b)) => {
+                        let half = (a.y - b.y).abs() / 6.0;
+                        serde_json::json!({"viewNum": k, "xmin": (a.x - half).round(), "ymin": b.y.round(),
+                                           "xmax": (a.x + half).round(), "ymax": a.y.round()})
+                    }
+                    _ => serde_json::json!({"viewNum": k, "xmin": -1, "ymin": -1, "xmax": -1, "ymax": -1}),
+                }
+            })
+            .collect();
+        people.push(serde_json::json!({"personID": p, "positionID": id, "views": views}));
+        heads.push(Point3::new(g.x, g.y, 1.8));
+    }
+    Ok((people, heads))
 }
 
 #[cfg(test)]
