@@ -358,6 +358,29 @@ fn table_row(r: &Row, agg: Option<&Aggregate>, views: usize) -> String {
 /// The claims section: each qualitative claim of the paper, the measured difference of scene
 /// MAE (positive: the claim's direction) with its standard error, and a verdict.
 pub(crate) fn claims(lookup: &Lookup) -> String {
+    let mut md = String::from(
+        "## Claims\n\nFor each claim of the paper, paired by seed (the two runs of a seed share the \
+         labeled frames, initial weights and supervised rays): the mean over seeds of the scene-MAE \
+         difference in the claim's direction (positive: the claim's better method is better here), \
+         its standard error, the Student-t 95 % interval (n - 1 degrees of freedom) and the verdict: \
+         supported when the interval excludes zero in the claim's direction, contradicted when it \
+         excludes zero the other way, else cannot tell. The last column is the number of seeds at \
+         which the observed mean and spread would decide it.\n\n\
+         | claim | seeds | difference | std. error | 95 % interval | verdict | seeds to decide |\n\
+         |---|---:|---:|---:|---|---|---:|\n",
+    );
+    for (name, b, better, worse) in claim_list() {
+        match (lookup(b, &better), lookup(b, &worse)) {
+            (Some(x), Some(y)) => md.push_str(&claim_row(&name, &Paired::of(&x, &y))),
+            _ => md.push_str(&format!("| {name} | | | | | not run (select its tables) | |\n")),
+        }
+    }
+    md.push('\n');
+    md
+}
+
+/// The paper's claims: `(claim, benchmark, the run it says is better, the run it says is worse)`.
+fn claim_list() -> Vec<(String, &'static str, Source, Source)> {
     use Source::Run;
     let v = Variant::no_ssl;
     let ssl = Variant::ssl;
@@ -406,43 +429,27 @@ pub(crate) fn claims(lookup: &Lookup) -> String {
             Run(v(1.0)),
         ));
     }
-    let mut md = String::from(
-        "## Claims\n\nFor each claim of the paper, paired by seed (the two runs of a seed share the \
-         labeled frames, initial weights and supervised rays): the mean over seeds of the scene-MAE \
-         difference in the claim's direction (positive: the claim's better method is better here), \
-         its standard error, the Student-t 95 % interval (n - 1 degrees of freedom) and the verdict: \
-         supported when the interval excludes zero in the claim's direction, contradicted when it \
-         excludes zero the other way, else cannot tell. The last column is the number of seeds at \
-         which the observed mean and spread would decide it.\n\n\
-         | claim | seeds | difference | std. error | 95 % interval | verdict | seeds to decide |\n\
-         |---|---:|---:|---:|---|---|---:|\n",
-    );
+    list
+}
+
+/// One claim's row of the claims table.
+fn claim_row(name: &str, p: &Paired) -> String {
     let num = |x: f64, digits: usize| if x.is_finite() { format!("{x:.digits$}") } else { "-".into() };
-    for (name, b, better, worse) in list {
-        match (lookup(b, &better), lookup(b, &worse)) {
-            (Some(x), Some(y)) => {
-                let p = Paired::of(&x, &y);
-                let interval = if p.interval.0.is_finite() {
-                    format!("[{:+.2}, {:+.2}]", p.interval.0, p.interval.1)
-                } else {
-                    "-".into()
-                };
-                let decide = match (p.verdict(), p.seeds_to_decide()) {
-                    ("supported" | "contradicted", _) => "decided".into(),
-                    (_, Some(n)) => n.to_string(),
-                    (_, None) => "-".into(),
-                };
-                md.push_str(&format!(
-                    "| {name} | {} | {:+.2} | {} | {interval} | {} | {decide} |\n",
-                    p.n,
-                    p.mean,
-                    num(p.se, 2),
-                    p.verdict()
-                ));
-            }
-            _ => md.push_str(&format!("| {name} | | | | | not run (select its tables) | |\n")),
-        }
-    }
-    md.push('\n');
-    md
+    let interval = if p.interval.0.is_finite() {
+        format!("[{:+.2}, {:+.2}]", p.interval.0, p.interval.1)
+    } else {
+        "-".into()
+    };
+    let decide = match (p.verdict(), p.seeds_to_decide()) {
+        ("supported" | "contradicted", _) => "decided".into(),
+        (_, Some(n)) => n.to_string(),
+        (_, None) => "-".into(),
+    };
+    format!(
+        "| {name} | {} | {:+.2} | {} | {interval} | {} | {decide} |\n",
+        p.n,
+        p.mean,
+        num(p.se, 2),
+        p.verdict()
+    )
 }
