@@ -23,19 +23,7 @@ impl BackendJob for DemoJob {
     fn run<B: RenderAutodiff>(self, device: B::Device, backend_name: &str) -> Result<()> {
         let a = self.args;
         let start = Instant::now();
-        let synth = SynthConfig::preset(Preset::CityStreet, a.size, 0);
-        let data_dir = a.out.join("data");
-        if !data_dir.join("manifest.json").exists() {
-            write_synthetic(&synth, &data_dir)?;
-        }
-        let dataset = read_dataset(&data_dir)?;
-        println!(
-            "dataset: {} frames of {} views ({}x{}), backend {backend_name}",
-            dataset.samples.len(),
-            dataset.samples.first().map_or(0, |s| s.frame().views.len()),
-            synth.width,
-            synth.height
-        );
+        let dataset = demo_dataset(&a, backend_name)?;
         let mut config = if a.size == Size::Tiny { TrainConfig::tiny() } else { TrainConfig::small() };
         if let Some(s) = a.steps {
             config.steps = s;
@@ -45,28 +33,10 @@ impl BackendJob for DemoJob {
         // order and rays), with its unlabeled steps besides, so the two differ in the SSL terms.
         let ssl = TrainConfig { equal_supervised_updates: true, ..config.clone() };
         let no_ssl = config.clone().without_ssl();
-        let inner = device.clone();
-        let resume = TrainOptions { resume: true, stop_after: None };
-        let ssl_model = train_run::<B>(
-            &ssl,
-            &dataset,
-            &a.out.join("run-ssl"),
-            resume,
-            &device,
-            "SSLCounter",
-            &mut Meter::default(),
-        )?;
-        let ssl_eval = evaluate(&ssl_model, &dataset, Split::Test, ssl.density_scale, &inner)?;
-        let base_model = train_run::<B>(
-            &no_ssl,
-            &dataset,
-            &a.out.join("run-no-ssl"),
-            resume,
-            &device,
-            "no SSL",
-            &mut Meter::default(),
-        )?;
-        let base_eval = evaluate(&base_model, &dataset, Split::Test, no_ssl.density_scale, &inner)?;
+        let (ssl_model, ssl_eval) =
+            train_and_test::<B>(&ssl, &dataset, &a.out.join("run-ssl"), "SSLCounter", &device)?;
+        let (base_model, base_eval) =
+            train_and_test::<B>(&no_ssl, &dataset, &a.out.join("run-no-ssl"), "no SSL", &device)?;
         // The late-fusion baseline reads the supervised-only model's per-view density maps.
         let fusion_eval = sslcounter_train::evaluate_late_fusion(
             &base_model,
@@ -74,23 +44,22 @@ impl BackendJob for DemoJob {
             Split::Test,
             sslcounter_train::DEFAULT_PLANE_HEIGHT,
             no_ssl.density_scale,
-            &inner,
+            &device,
         )?;
         let constant = constant_baseline(&dataset, config.labeled_fraction, config.seed, Split::Test)?;
         let figures =
-            demo_figures(&dataset, &ssl_model, &base_model, &config, &a.out.join("figures"), &inner)?;
+            demo_figures(&dataset, &ssl_model, &base_model, &config, &a.out.join("figures"), &device)?;
+        let ssl_steps = sslcounter_train::step_plan(&ssl, &dataset)?.total_steps;
         let results = serde_json::json!({
             "sslcounter": ssl_eval, "no_ssl": base_eval, "late_fusion": fusion_eval, "constant": constant,
-            "steps": config.steps, "ssl_steps": sslcounter_train::step_plan(&ssl, &dataset)?.total_steps,
+            "steps": config.steps, "ssl_steps": ssl_steps,
             "labeled_fraction": config.labeled_fraction,
             "backend": backend_name, "seconds": start.elapsed().as_secs_f64(),
         });
         sslcounter_train::run_dir::write_json_atomic(&a.out.join("results.json"), &results)?;
         println!(
-            "\ntest split, {} labels, {} supervised steps each (SSLCounter: {} steps in all):",
-            config.labeled_fraction,
-            config.steps,
-            sslcounter_train::step_plan(&ssl, &dataset)?.total_steps
+            "\ntest split, {} labels, {} supervised steps each (SSLCounter: {ssl_steps} steps in all):",
+            config.labeled_fraction, config.steps,
         );
         print_table(&[
             ("SSLCounter", &ssl_eval),
@@ -108,6 +77,39 @@ impl BackendJob for DemoJob {
         );
         Ok(())
     }
+}
+
+/// The demo's synthetic CityStreet twin under `OUT/data`, written on first use and read back.
+fn demo_dataset(a: &DemoArgs, backend_name: &str) -> Result<Dataset> {
+    let synth = SynthConfig::preset(Preset::CityStreet, a.size, 0);
+    let data_dir = a.out.join("data");
+    if !data_dir.join("manifest.json").exists() {
+        write_synthetic(&synth, &data_dir)?;
+    }
+    let dataset = read_dataset(&data_dir)?;
+    println!(
+        "dataset: {} frames of {} views ({}x{}), backend {backend_name}",
+        dataset.samples.len(),
+        dataset.samples.first().map_or(0, |s| s.frame().views.len()),
+        synth.width,
+        synth.height
+    );
+    Ok(dataset)
+}
+
+/// Trains (or resumes) `config` in `dir` with the command line's own training entry point, then
+/// evaluates the model on the test split.
+fn train_and_test<B: RenderAutodiff>(
+    config: &TrainConfig,
+    dataset: &Dataset,
+    dir: &Path,
+    name: &str,
+    device: &B::Device,
+) -> Result<(sslcounter_train::System<B::InnerBackend>, sslcounter_train::Evaluation)> {
+    let resume = TrainOptions { resume: true, stop_after: None };
+    let model = train_run::<B>(config, dataset, dir, resume, device, name, &mut Meter::default())?;
+    let eval = evaluate(&model, dataset, Split::Test, config.density_scale, device)?;
+    Ok((model, eval))
 }
 
 /// The demo's figures for the first test frame: SSLCounter's renders of every view, and the

@@ -39,6 +39,29 @@ fn synth_train_eval_on_tiny() {
     assert!(eval["scene"]["mae"].as_f64().is_some_and(f64::is_finite));
 }
 
+/// The README's main job at the tiny size: both runs, the comparison table, `results.json` and
+/// the figures.
+#[test]
+fn the_demo_trains_both_models_and_writes_its_results() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    let o = sslcounter(&["demo", "--size", "tiny", "--steps", "2", "--out", path(&out)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("late fusion (MVMS-style)"));
+    let results: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+    for key in ["sslcounter", "no_ssl", "late_fusion", "constant"] {
+        assert!(results[key]["scene"]["mae"].as_f64().is_some_and(f64::is_finite), "{key}: {results}");
+    }
+    // SSLCounter makes the supervised-only run's two supervised steps and its unlabeled ones.
+    assert!(results["ssl_steps"].as_u64().unwrap() > 2, "{results}");
+    for run in ["run-ssl", "run-no-ssl"] {
+        assert!(out.join(run).join("checkpoints").is_dir(), "{run}");
+    }
+    let figures = std::fs::read_dir(out.join("figures")).unwrap().count();
+    assert!(figures >= 2, "{figures} figures");
+}
+
 /// Trains one step on the tiny synthetic set into `run` with `flags` and returns the run's saved
 /// config.
 fn train_one_step(run: &Path, flags: &[&str]) -> serde_json::Value {
