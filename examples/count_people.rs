@@ -16,7 +16,7 @@ use sslcounter_train::{
 fn main() -> anyhow::Result<()> {
     let run_path = std::path::PathBuf::from(std::env::args().nth(1).unwrap_or_else(|| "my-run".into()));
     let config = TrainConfig::from_json_file(&run_path.join("config.json"))?;
-    let run = RunDir::open(&run_path, &config.hash())?;
+    let run = RunDir::open_config(&run_path, &config)?;
     let (step, checkpoint) = latest_checkpoint(&run)?.ok_or_else(|| anyhow::anyhow!("no checkpoint"))?;
     let device = Default::default();
     let system = load_model::<TestBackend>(&checkpoint, &config, &read_model_config(&run_path)?, &device)?;

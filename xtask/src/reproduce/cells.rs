@@ -359,14 +359,36 @@ impl Context_ {
     ) -> Result<Option<CellResult>> {
         let config = variant.config(&self.profile.base, seed);
         let path = self.cell_path(benchmark, data, variant, seed, &config);
-        if !path.exists() {
+        // A cell written before the config hash was canonical carries the legacy hash.
+        let legacy = path.with_file_name(format!(
+            "{}-{}-s{seed}-{}.json",
+            Self::data_key(benchmark, data),
+            variant.label(),
+            &config.legacy_hash()[..8]
+        ));
+        let found = if path.exists() {
+            path.clone()
+        } else if legacy.exists() {
+            legacy
+        } else {
+            return Ok(None);
+        };
+        let text = std::fs::read_to_string(&found).with_context(|| format!("reading {}", found.display()))?;
+        let mut cell: CellResult =
+            serde_json::from_str(&text).with_context(|| format!("{}: not a cell result", found.display()))?;
+        let same_data = cell.data == data.real && cell.data_hash.as_deref() == Some(data.hash.as_str());
+        if !(config.is_named_by(&cell.config_hash) && same_data) {
             return Ok(None);
         }
-        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-        let cell: CellResult =
-            serde_json::from_str(&text).with_context(|| format!("{}: not a cell result", path.display()))?;
-        let same_data = cell.data == data.real && cell.data_hash.as_deref() == Some(data.hash.as_str());
-        Ok((cell.config_hash == config.hash() && same_data).then_some(cell))
+        if found != path {
+            // Renamed to the canonical hash, unless this invocation writes nothing.
+            cell.config_hash = config.hash();
+            if !self.check {
+                write_file(&path, &serde_json::to_string_pretty(&cell)?)?;
+                std::fs::remove_file(&found).with_context(|| format!("removing {}", found.display()))?;
+            }
+        }
+        Ok(Some(cell))
     }
 
     /// Runs (or reads back) one cell.

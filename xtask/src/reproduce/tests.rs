@@ -3,6 +3,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use sslcounter_train::config::fnv1a_hex as fnv1a;
+use sslcounter_train::TrainConfig;
 
 use super::stats::{t_quantile_975, Aggregate, Paired};
 use super::*;
@@ -84,6 +85,53 @@ fn real_data_cells_are_named_and_matched_apart_from_synthetic_ones() {
     old.as_object_mut().unwrap().remove("steps");
     let old: CellResult = serde_json::from_value(old).unwrap();
     assert_eq!(old.data_hash, None);
+}
+
+#[test]
+fn a_cell_named_by_the_legacy_config_hash_is_found_and_renamed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let hash = fnv1a(b"pets twins");
+    let mut ctx = Context_ {
+        root: tmp.path().to_path_buf(),
+        profile: Profile::named("cpu").unwrap(),
+        binary: None,
+        report_only: true,
+        check: true,
+        real_roots: BTreeMap::new(),
+        jobs: 1,
+    };
+    let data = DataSet { dir: ctx.data("pets"), hash: hash.clone(), real: None };
+    let variant = Variant::no_ssl(1.0);
+    let mut cell = fake_cell("pets", &variant, 2, &hash, 1.5);
+    cell.config_hash = cell.config.legacy_hash();
+    let canonical = ctx.cell_path("pets", &data, &variant, 2, &cell.config);
+    let legacy = canonical.with_file_name(format!(
+        "{}-{}-s2-{}.json",
+        Context_::data_key("pets", &data),
+        variant.label(),
+        &cell.config.legacy_hash()[..8]
+    ));
+    assert_ne!(canonical, legacy);
+    write_file(&legacy, &serde_json::to_string_pretty(&cell).unwrap()).unwrap();
+    // --check reads it and writes nothing.
+    let found = ctx.cached_cell("pets", &data, &variant, 2).unwrap().expect("found under the legacy name");
+    assert_eq!(found.config_hash, cell.config.hash());
+    assert!(legacy.exists() && !canonical.exists());
+    // Otherwise it is renamed to the canonical hash, contents the same but for the hash.
+    ctx.check = false;
+    ctx.cached_cell("pets", &data, &variant, 2).unwrap().expect("found");
+    assert!(!legacy.exists() && canonical.exists());
+    let back: CellResult = serde_json::from_str(&std::fs::read_to_string(&canonical).unwrap()).unwrap();
+    assert_eq!(back.config_hash, cell.config.hash());
+    assert_eq!(back.eval.scene.mae, cell.eval.scene.mae);
+    // A cell whose hash names another config is not taken.
+    let other = TrainConfig { seed: 3, ..cell.config.clone() };
+    std::fs::write(
+        &canonical,
+        serde_json::to_string(&CellResult { config_hash: other.hash(), ..cell }).unwrap(),
+    )
+    .unwrap();
+    assert!(ctx.cached_cell("pets", &data, &variant, 2).unwrap().is_none());
 }
 
 #[test]
