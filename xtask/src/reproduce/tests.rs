@@ -37,6 +37,19 @@ fn an_import_from_another_root_is_not_reused() {
     assert!(check_import_source(&synthetic, Path::new("/data/CityStreet"), dir).is_err());
 }
 
+/// A `--report-only` context of the `cpu` profile over `root`, without a binary.
+fn report_context(root: &Path, check: bool) -> Context_ {
+    Context_ {
+        root: root.to_path_buf(),
+        profile: Profile::named("cpu").unwrap(),
+        binary: None,
+        report_only: true,
+        check,
+        real_roots: BTreeMap::new(),
+        jobs: 1,
+    }
+}
+
 /// A finished cell of `variant` on `benchmark` with `seed`, on data of `data_hash`, whose
 /// test predictions are `truth + offset` (so its scene MAE is `|offset|`).
 fn fake_cell(benchmark: &str, variant: &Variant, seed: u64, data_hash: &str, offset: f64) -> CellResult {
@@ -91,15 +104,7 @@ fn real_data_cells_are_named_and_matched_apart_from_synthetic_ones() {
 fn a_cell_named_by_the_legacy_config_hash_is_found_and_renamed() {
     let tmp = tempfile::tempdir().unwrap();
     let hash = fnv1a(b"pets twins");
-    let mut ctx = Context_ {
-        root: tmp.path().to_path_buf(),
-        profile: Profile::named("cpu").unwrap(),
-        binary: None,
-        report_only: true,
-        check: true,
-        real_roots: BTreeMap::new(),
-        jobs: 1,
-    };
+    let mut ctx = report_context(tmp.path(), true);
     let data = DataSet { dir: ctx.data("pets"), hash: hash.clone(), real: None };
     let variant = Variant::no_ssl(1.0);
     let mut cell = fake_cell("pets", &variant, 2, &hash, 1.5);
@@ -183,15 +188,7 @@ fn report_only_needs_no_binary_and_trains_nothing() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("results/cpu");
     let hash = fnv1a(b"pets twins");
-    let ctx = Context_ {
-        root: tmp.path().to_path_buf(),
-        profile: Profile::named("cpu").unwrap(),
-        binary: None,
-        report_only: true,
-        check: false,
-        real_roots: BTreeMap::new(),
-        jobs: 1,
-    };
+    let ctx = report_context(tmp.path(), false);
     let data = DataSet { dir: ctx.data("pets"), hash: hash.clone(), real: None };
     let (base, ssl) = (Variant::no_ssl(1.0), Variant::ssl(1.0, false));
     let mut written = 0;
