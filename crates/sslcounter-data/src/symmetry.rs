@@ -98,7 +98,11 @@ pub fn mirror_frame(frame: &Frame, mirror: &Mirror) -> Result<Frame, DataError> 
 /// `labels` of `frame` mirrored through `mirror` (a plane through the box's centre): 3D heads
 /// reflected, head pixels flipped, image density maps rebuilt from the flipped in-image heads
 /// with `spec`, true depth and instance masks flipped, the ground map and the volume flipped
-/// along the mirror's axis. Counts are unchanged.
+/// along the mirror's axis. Counts are unchanged. The volume's voxels span the box exactly, so
+/// its flip is exact; the ground grid's cells start at the box's minimum and may overhang its
+/// maximum, so its flip is exact only when the box's extent is a multiple of `ground_cell_m`
+/// (otherwise mass moves by the overhang, under a cell; training and evaluation read the volume,
+/// not the ground map).
 pub fn mirror_labels(
     labels: &Labels,
     frame: &Frame,
