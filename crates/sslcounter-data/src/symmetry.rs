@@ -60,13 +60,15 @@ impl BoxSymmetry {
         labels: Option<&Labels>,
         spec: &DensitySpec,
     ) -> Result<(Frame, Option<Labels>), DataError> {
-        let mut frame = frame.clone();
-        let mut labels = labels.cloned();
-        for mirror in self.mirrors(&frame.scene_box) {
-            if let Some(l) = &labels {
-                labels = Some(mirror_labels(l, &frame, &mirror, spec)?);
-            }
-            frame = mirror_frame(&frame, &mirror)?;
+        let mirrors = self.mirrors(&frame.scene_box);
+        let Some((first, rest)) = mirrors.split_first() else {
+            return Ok((frame.clone(), labels.cloned()));
+        };
+        let mut labels = labels.map(|l| mirror_labels(l, frame, first, spec)).transpose()?;
+        let mut frame = mirror_frame(frame, first)?;
+        for mirror in rest {
+            labels = labels.map(|l| mirror_labels(&l, &frame, mirror, spec)).transpose()?;
+            frame = mirror_frame(&frame, mirror)?;
         }
         Ok((frame, labels))
     }
@@ -92,7 +94,13 @@ pub fn mirror_frame(frame: &Frame, mirror: &Mirror) -> Result<Frame, DataError> 
             })
         })
         .collect::<Result<Vec<_>, DataError>>()?;
-    Ok(Frame { views, ..frame.clone() })
+    Ok(Frame {
+        id: frame.id.clone(),
+        scene: frame.scene.clone(),
+        time_index: frame.time_index,
+        scene_box: frame.scene_box,
+        views,
+    })
 }
 
 /// `labels` of `frame` mirrored through `mirror` (a plane through the box's centre): 3D heads
@@ -175,27 +183,23 @@ enum Axis {
     Y,
 }
 
+/// A row-major array of rows `width` pixels of `channels` values each, every row reversed
+/// pixel by pixel.
+fn flip_columns<T: Copy>(data: &[T], width: usize, channels: usize) -> Vec<T> {
+    let row = (width * channels).max(1);
+    data.chunks(row).flat_map(|r| r.chunks(channels.max(1)).rev().flatten().copied()).collect()
+}
+
 fn flip_image(image: &RgbImage) -> RgbImage {
-    let (w, h) = (image.width as usize, image.height as usize);
-    let mut data = Vec::with_capacity(image.data.len());
-    for y in 0..h {
-        for x in (0..w).rev() {
-            let i = (y * w + x) * 3;
-            data.extend_from_slice(&image.data[i..i + 3]);
-        }
-    }
-    RgbImage { width: image.width, height: image.height, data }
+    RgbImage { data: flip_columns(&image.data, image.width as usize, 3), ..*image }
 }
 
 fn flip_mask(mask: &InstanceMask) -> InstanceMask {
-    let w = mask.width as usize;
-    let data = mask.data.chunks(w.max(1)).flat_map(|row| row.iter().rev().copied()).collect();
-    InstanceMask { width: mask.width, height: mask.height, data }
+    InstanceMask { data: flip_columns(&mask.data, mask.width as usize, 1), ..*mask }
 }
 
 fn flip_map_columns(map: &Map2) -> Map2 {
-    let data = map.data.chunks(map.width.max(1)).flat_map(|row| row.iter().rev().copied()).collect();
-    Map2 { height: map.height, width: map.width, data }
+    Map2 { data: flip_columns(&map.data, map.width, 1), ..*map }
 }
 
 fn flip_map_rows(map: &Map2) -> Map2 {

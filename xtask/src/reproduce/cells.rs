@@ -221,9 +221,20 @@ impl Context_ {
         seed: u64,
         config: &TrainConfig,
     ) -> PathBuf {
-        let hash = config.hash();
+        self.cell_file(benchmark, data, variant, seed, &config.hash())
+    }
+
+    /// The cell file named by the first eight digits of `config_hash`.
+    fn cell_file(
+        &self,
+        benchmark: &str,
+        data: &DataSet,
+        variant: &Variant,
+        seed: u64,
+        config_hash: &str,
+    ) -> PathBuf {
         let key = Self::data_key(benchmark, data);
-        self.dir().join("cells").join(format!("{key}-{}-s{seed}-{}.json", variant.label(), &hash[..8]))
+        self.dir().join("cells").join(format!("{key}-{}-s{seed}-{}.json", variant.label(), &config_hash[..8]))
     }
 
     /// Runs `sslcounter args`. `in_cell`: a cell's training or evaluation, which with `--jobs`
@@ -360,12 +371,7 @@ impl Context_ {
         let config = variant.config(&self.profile.base, seed);
         let path = self.cell_path(benchmark, data, variant, seed, &config);
         // A cell written before the config hash was canonical carries the legacy hash.
-        let legacy = path.with_file_name(format!(
-            "{}-{}-s{seed}-{}.json",
-            Self::data_key(benchmark, data),
-            variant.label(),
-            &config.legacy_hash()[..8]
-        ));
+        let legacy = self.cell_file(benchmark, data, variant, seed, &config.legacy_hash());
         let found = if path.exists() {
             path.clone()
         } else if legacy.exists() {
