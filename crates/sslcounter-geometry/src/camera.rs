@@ -154,11 +154,24 @@ impl Camera {
         Camera::new(self.intrinsics.scaled(sx, sy), self.distortion, self.pose, width, height)
     }
 
-    /// Checks that undistortion converges at the image border, where distortion is strongest.
+    /// Checks that undistortion converges at the image border, where distortion is strongest:
+    /// at the four corners and the four edge midpoints of the image's outer pixel edges, a set
+    /// that mirroring the image left-right or top-bottom maps onto itself.
     fn check_invertible(&self) -> Result<(), GeometryError> {
         let (w, h) = (self.width as f64 - 0.5, self.height as f64 - 0.5);
+        let (mid_x, mid_y) = ((w - 0.5) / 2.0, (h - 0.5) / 2.0);
         let max_r = self.distortion.max_radius();
-        for pixel in [(-0.5, -0.5), (w, -0.5), (-0.5, h), (w, h), (w / 2.0, -0.5), (-0.5, h / 2.0)] {
+        let border = [
+            (-0.5, -0.5),
+            (w, -0.5),
+            (-0.5, h),
+            (w, h),
+            (mid_x, -0.5),
+            (mid_x, h),
+            (-0.5, mid_y),
+            (w, mid_y),
+        ];
+        for pixel in border {
             let pixel = Point2::new(pixel.0, pixel.1);
             let xd = self.intrinsics.to_normalised(pixel);
             let xu = self.distortion.undistort(xd);

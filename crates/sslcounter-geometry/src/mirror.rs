@@ -95,6 +95,48 @@ mod tests {
         Camera::new(k, distortion, pose, 320, 240).unwrap()
     }
 
+    /// The border check of [`Camera::new`] samples a set of pixels that the left-right flip
+    /// maps onto itself, so a lens over an image is accepted exactly when its mirror image is
+    /// (principal point at `W - 1 - cx`, `p2` negated). Swept over lenses whose tangential terms
+    /// fold a small image at different places: the earlier six-pixel set (both left-hand edge
+    /// midpoints but neither right-hand one) disagreed with the mirror image on 8 of these 600.
+    #[test]
+    fn a_lens_is_accepted_exactly_when_its_mirror_image_is() {
+        let pose = camera(Distortion::None).pose;
+        let (width, height) = (64u32, 48u32);
+        let lens = |k1: f64, p1: f64, p2: f64, cx: f64, cy: f64| {
+            let k = Intrinsics::new(40.0, 40.0, cx, cy).unwrap();
+            Camera::new(k, Distortion::RadialTangential { k1, k2: 0.0, p1, p2, k3: 0.0 }, pose, width, height)
+        };
+        let (mut accepted, mut refused) = (0, 0);
+        for k1 in [-0.2, 0.1] {
+            for p1 in [-0.18, -0.12, 0.0, 0.12, 0.18] {
+                for p2 in [-0.18, -0.12, 0.12, 0.18] {
+                    for cx in [7.0, 17.0, 26.0, 41.0, 51.0] {
+                        for cy in [9.0, 24.0, 39.0] {
+                            let case = format!("k1 {k1}, p1 {p1}, p2 {p2}, cx {cx}, cy {cy}");
+                            let cam = lens(k1, p1, p2, cx, cy);
+                            let image = lens(k1, p1, -p2, f64::from(width) - 1.0 - cx, cy);
+                            assert_eq!(cam.is_ok(), image.is_ok(), "{case}");
+                            let Ok(cam) = cam else {
+                                refused += 1;
+                                continue;
+                            };
+                            accepted += 1;
+                            for m in [Mirror::X { at: 0.3 }, Mirror::Y { at: -0.2 }] {
+                                assert!(cam.mirrored(&m).is_ok(), "{m:?}: {case}");
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        assert!(
+            accepted > 100 && refused > 100,
+            "the sweep must span the fold: {accepted} accepted, {refused} refused"
+        );
+    }
+
     fn points() -> Vec<Point3<f64>> {
         let mut out = Vec::new();
         for i in 0..7 {
