@@ -215,6 +215,127 @@ impl Scratch {
     }
 }
 
+/// One ray's inputs to the backward, `[M]` each (`colour` `[M, 3]`).
+struct RayInputs<'a> {
+    sdf: &'a [f32],
+    t: &'a [f32],
+    colour: &'a [f32],
+    density: &'a [f32],
+}
+
+/// The gradients of one ray's outputs (`None`: zero); `weights` `[M]`.
+struct RayOutputGrads<'a> {
+    depth: Option<f32>,
+    colour: Option<[f32; 3]>,
+    density: Option<f32>,
+    opacity: Option<f32>,
+    weights: Option<&'a [f32]>,
+}
+
+impl Scratch {
+    /// `d w_j` of one ray (after [`Scratch::forward`]) into `grad`.
+    fn weight_grads(&mut self, input: &RayInputs<'_>, g: &RayOutputGrads<'_>) {
+        let m = input.sdf.len();
+        let (t, col, dens) = (input.t, input.colour, input.density);
+        for j in 0..m {
+            let mut d = 0.0f32;
+            if let Some(gd) = g.depth {
+                d += gd * interval(j, m, |q| t[q]);
+            }
+            if let Some(gc) = g.colour {
+                for (ch, gc) in gc.iter().enumerate() {
+                    d += gc * interval(j, m, |q| col[3 * q + ch]);
+                }
+            }
+            if let Some(gr) = g.density {
+                d += gr * interval(j, m, |q| dens[q]);
+            }
+            if let Some(go) = g.opacity {
+                d += go;
+            }
+            if let Some(gw) = g.weights {
+                d += gw[j];
+            }
+            self.grad[j] = d;
+        }
+    }
+
+    /// The gradients of the composited values' interval inputs: `d v'_i = w_i g`, half to each
+    /// end of the interval (all to the last entry), added to `dt` `[M]`, `dcol` `[M, 3]` and
+    /// `ddens` `[M]`.
+    fn spread_interval_grads(
+        &self,
+        g: &RayOutputGrads<'_>,
+        dt: &mut [f32],
+        dcol: &mut [f32],
+        ddens: &mut [f32],
+    ) {
+        let m = self.w.len();
+        let spread = |d: &mut [f32], stride: usize, ch: usize, g: f32| {
+            for j in 0..m {
+                let dv = self.w[j] * g;
+                if j + 1 < m {
+                    d[stride * j + ch] += 0.5 * dv;
+                    d[stride * (j + 1) + ch] += 0.5 * dv;
+                } else {
+                    d[stride * j + ch] += dv;
+                }
+            }
+        };
+        if let Some(gd) = g.depth {
+            spread(dt, 1, 0, gd);
+        }
+        if let Some(gc) = g.colour {
+            for (ch, &g) in gc.iter().enumerate() {
+                spread(dcol, 3, ch, g);
+            }
+        }
+        if let Some(gr) = g.density {
+            spread(ddens, 1, 0, gr);
+        }
+    }
+
+    /// From `d w` (in `grad`, `M >= 2`) to `d sdf` (written to `dsdf` `[M]`), this ray's part of
+    /// `d beta` added to `dbeta` term by term (the sum order of one pass over the chunk's rays).
+    /// Overwrites `grad` with `d alpha`.
+    fn sdf_grads(&mut self, sdf: &[f32], beta: f32, dsdf: &mut [f32], dbeta: &mut f64) {
+        let m = sdf.len();
+        // w = T alpha; T_i = exp(S_i), S_i = sum_{k < i} ln(max(keep_k, eps)).
+        // Reverse scan: d ln(...)_k = sum_{i > k} d S_i, d S_i = d w_i alpha_i T_i.
+        for (((ds, g), a), t) in self.ds.iter_mut().zip(&self.grad).zip(&self.alpha).zip(&self.trans) {
+            *ds = g * a * t;
+        }
+        let mut acc = 0.0f32;
+        for kk in (0..m - 1).rev() {
+            acc += self.ds[kk + 1];
+            let keep = self.keep[kk];
+            // d alpha_kk from the transmittance (log backward, floor mask, 1 - alpha).
+            let from_t = if keep < TRANSMITTANCE_EPS { 0.0 } else { -acc / keep };
+            // d alpha_kk = d w_kk T_kk + from_t (overwrites d w_kk, read just now).
+            self.grad[kk] = self.grad[kk] * self.trans[kk] + from_t;
+        }
+        // alpha_j = clamp(ratio_j): d phi.
+        self.dphi.fill(0.0);
+        for j in 0..m - 1 {
+            let ratio = self.ratio[j];
+            let passes = !(ratio < 0.0) && !(ratio > 1.0);
+            let dr = if passes { self.grad[j] } else { 0.0 };
+            let (prev, next) = (self.phi[j], self.phi[j + 1]);
+            let b = prev + ALPHA_GUARD;
+            self.dphi[j] += dr * next / (b * b);
+            self.dphi[j + 1] -= dr / b;
+        }
+        // phi = sigmoid(clamp(beta s)).
+        for (j, ds) in dsdf.iter_mut().enumerate() {
+            let x = self.x[j];
+            let passes = !(x < -SIGMOID_LIMIT) && !(x > SIGMOID_LIMIT);
+            let dx = if passes { self.dphi[j] * self.e[j] * self.phi[j] * self.phi[j] } else { 0.0 };
+            *ds = dx * beta;
+            *dbeta += f64::from(dx) * f64::from(sdf[j]);
+        }
+    }
+}
+
 /// `max(keep, eps)` as burn's `clamp_min` (a `mask_fill` of `keep < eps`: NaN stays NaN).
 #[inline]
 fn floor_keep(keep: f32) -> f32 {
@@ -346,99 +467,31 @@ pub fn composite_backward(
                 let ray = chunk * r + i;
                 let span = ray * m..(ray + 1) * m;
                 let local = i * m..(i + 1) * m;
-                let sdf = &inputs.sdf[span.clone()];
-                let (t, dens) = (&inputs.t[span.clone()], &inputs.density[span.clone()]);
-                let col = &inputs.colour[3 * span.start..3 * span.end];
-                s.forward(sdf, beta);
-
-                // d w_i.
-                let gd = grads.depth.map(|g| g[ray]);
-                let gc = grads.colour.map(|g| [g[3 * ray], g[3 * ray + 1], g[3 * ray + 2]]);
-                let gr = grads.density.map(|g| g[ray]);
-                let go = grads.opacity.map(|g| g[ray]);
-                let gw = grads.weights.map(|g| &g[span.clone()]);
-                for j in 0..m {
-                    let mut g = 0.0f32;
-                    if let Some(gd) = gd {
-                        g += gd * interval(j, m, |q| t[q]);
-                    }
-                    if let Some(gc) = gc {
-                        for (ch, gc) in gc.iter().enumerate() {
-                            g += gc * interval(j, m, |q| col[3 * q + ch]);
-                        }
-                    }
-                    if let Some(gr) = gr {
-                        g += gr * interval(j, m, |q| dens[q]);
-                    }
-                    if let Some(go) = go {
-                        g += go;
-                    }
-                    if let Some(gw) = gw {
-                        g += gw[j];
-                    }
-                    s.grad[j] = g;
-                }
-
-                // The interval values: d v'_i = w_i g, half to each end (all to the last entry).
-                let spread = |d: &mut [f32], stride: usize, ch: usize, g: f32| {
-                    for j in 0..m {
-                        let dv = s.w[j] * g;
-                        if j + 1 < m {
-                            d[stride * j + ch] += 0.5 * dv;
-                            d[stride * (j + 1) + ch] += 0.5 * dv;
-                        } else {
-                            d[stride * j + ch] += dv;
-                        }
-                    }
+                let input = RayInputs {
+                    sdf: &inputs.sdf[span.clone()],
+                    t: &inputs.t[span.clone()],
+                    colour: &inputs.colour[3 * span.start..3 * span.end],
+                    density: &inputs.density[span.clone()],
                 };
-                if let Some(gd) = gd {
-                    spread(&mut dt[local.clone()], 1, 0, gd);
-                }
-                if let Some(gc) = gc {
-                    for (ch, &g) in gc.iter().enumerate() {
-                        spread(&mut dcol[3 * local.start..3 * local.end], 3, ch, g);
-                    }
-                }
-                if let Some(gr) = gr {
-                    spread(&mut ddens[local.clone()], 1, 0, gr);
-                }
+                let g = RayOutputGrads {
+                    depth: grads.depth.map(|g| g[ray]),
+                    colour: grads.colour.map(|g| [g[3 * ray], g[3 * ray + 1], g[3 * ray + 2]]),
+                    density: grads.density.map(|g| g[ray]),
+                    opacity: grads.opacity.map(|g| g[ray]),
+                    weights: grads.weights.map(|g| &g[span.clone()]),
+                };
+                s.forward(input.sdf, beta);
+                s.weight_grads(&input, &g);
+                s.spread_interval_grads(
+                    &g,
+                    &mut dt[local.clone()],
+                    &mut dcol[3 * local.start..3 * local.end],
+                    &mut ddens[local.clone()],
+                );
                 if m < 2 {
                     continue;
                 }
-
-                // w = T alpha; T_i = exp(S_i), S_i = sum_{k < i} ln(max(keep_k, eps)).
-                // Reverse scan: d ln(...)_k = sum_{i > k} d S_i, d S_i = d w_i alpha_i T_i.
-                for (((ds, g), a), t) in s.ds.iter_mut().zip(&s.grad).zip(&s.alpha).zip(&s.trans) {
-                    *ds = g * a * t;
-                }
-                let mut acc = 0.0f32;
-                for kk in (0..m - 1).rev() {
-                    acc += s.ds[kk + 1];
-                    let keep = s.keep[kk];
-                    // d alpha_kk from the transmittance (log backward, floor mask, 1 - alpha).
-                    let from_t = if keep < TRANSMITTANCE_EPS { 0.0 } else { -acc / keep };
-                    // d alpha_kk = d w_kk T_kk + from_t (overwrites d w_kk, read just now).
-                    s.grad[kk] = s.grad[kk] * s.trans[kk] + from_t;
-                }
-                // alpha_j = clamp(ratio_j): d phi.
-                s.dphi.fill(0.0);
-                for j in 0..m - 1 {
-                    let ratio = s.ratio[j];
-                    let passes = !(ratio < 0.0) && !(ratio > 1.0);
-                    let dr = if passes { s.grad[j] } else { 0.0 };
-                    let (prev, next) = (s.phi[j], s.phi[j + 1]);
-                    let b = prev + ALPHA_GUARD;
-                    s.dphi[j] += dr * next / (b * b);
-                    s.dphi[j + 1] -= dr / b;
-                }
-                // phi = sigmoid(clamp(beta s)).
-                for (j, ds) in dsdf[local].iter_mut().enumerate() {
-                    let x = s.x[j];
-                    let passes = !(x < -SIGMOID_LIMIT) && !(x > SIGMOID_LIMIT);
-                    let dx = if passes { s.dphi[j] * s.e[j] * s.phi[j] * s.phi[j] } else { 0.0 };
-                    *ds = dx * beta;
-                    dbeta += f64::from(dx) * f64::from(sdf[j]);
-                }
+                s.sdf_grads(input.sdf, beta, &mut dsdf[local], &mut dbeta);
             }
             dbeta
         })

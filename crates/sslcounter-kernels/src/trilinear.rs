@@ -237,6 +237,96 @@ fn point_gradient(volume: &[f32], shape: &VolumeShape, axes: &[Axis; 3], g: &[f3
     [du(&axes[0], dwx), du(&axes[1], dwy), du(&axes[2], dwz)]
 }
 
+/// `d points` `[N, 3]` of every point into `gp`, in parallel over chunks of points.
+fn point_gradients(volume: &[f32], shape: &VolumeShape, points: &[f32], grad_out: &[f32], gp: &mut [f32]) {
+    let c = shape.channels;
+    gp.par_chunks_mut(POINTS_PER_CHUNK * 3)
+        .zip(points.par_chunks(POINTS_PER_CHUNK * 3))
+        .zip(grad_out.par_chunks(POINTS_PER_CHUNK * c))
+        .for_each(|((gp, ps), g)| {
+            for ((d, p), g) in gp.chunks_exact_mut(3).zip(ps.chunks_exact(3)).zip(g.chunks_exact(c)) {
+                d.copy_from_slice(&point_gradient(volume, shape, &point_axes(p, shape), g));
+            }
+        });
+}
+
+/// The points sorted by the `(z, y)` row of their lower corner: the sorted keys (`row << 32 |
+/// point index`) and `starts` (`[rows + 1]`; `starts[r]..starts[r + 1]` are the keys of row
+/// `r`). At most `2^32 - 1` points and rows (checked by the caller).
+fn points_by_row(points: &[f32], shape: &VolumeShape) -> (Vec<u64>, Vec<usize>) {
+    let n = points.len() / 3;
+    let rows = shape.z * shape.y;
+    let mut keys: Vec<u64> = points
+        .par_chunks_exact(3)
+        .enumerate()
+        .map(|(p, pt)| {
+            let a = point_axes(pt, shape);
+            (((a[2].lo * shape.y + a[1].lo) as u64) << 32) | p as u64
+        })
+        .collect();
+    keys.par_sort_unstable();
+    let mut starts = vec![0usize; rows + 1];
+    let mut at = 0usize;
+    for (r, start) in starts.iter_mut().enumerate().skip(1) {
+        while at < n && (keys[at] >> 32) < r as u64 {
+            at += 1;
+        }
+        *start = at;
+    }
+    starts[rows] = n;
+    (keys, starts)
+}
+
+/// What the volume gradient's rows are gathered from (see [`trilinear_backward`]).
+struct RowSources<'a> {
+    shape: &'a VolumeShape,
+    points: &'a [f32],
+    grad_out: &'a [f32],
+    keys: &'a [u64],
+    starts: &'a [usize],
+}
+
+impl RowSources<'_> {
+    /// Adds to `row` (`[X, C]`, the gradient's `(z, y)` row number `r`) the contributions of
+    /// the points of the (up to) four rows whose corners reach it, in the fixed order.
+    fn accumulate(&self, r: usize, row: &mut [f32]) {
+        let (shape, c) = (self.shape, self.shape.channels);
+        let (z, y) = (r / shape.y, r % shape.y);
+        // (source row along the axis, whether the target is that row's upper corner).
+        let sources = |t: usize, n: usize| {
+            let mut s = [(t, false), (0, true)];
+            let count = if n >= 2 && t >= 1 {
+                s[1].0 = t - 1;
+                2
+            } else {
+                1
+            };
+            (s, count)
+        };
+        let ((zsrc, nzs), (ysrc, nys)) = (sources(z, shape.z), sources(y, shape.y));
+        for &(sz, z_upper) in &zsrc[..nzs] {
+            for &(sy, y_upper) in &ysrc[..nys] {
+                let b = sz * shape.y + sy;
+                for &key in &self.keys[self.starts[b]..self.starts[b + 1]] {
+                    let p = (key & 0xFFFF_FFFF) as usize;
+                    let [ax, ay, az] = point_axes(&self.points[3 * p..3 * p + 3], shape);
+                    let (xs, nx) = ax.terms();
+                    let (ys, _) = ay.terms();
+                    let (zs, _) = az.terms();
+                    let wzy = zs[usize::from(z_upper)].1 * ys[usize::from(y_upper)].1;
+                    let g = &self.grad_out[p * c..][..c];
+                    for &(xi, wx) in &xs[..nx] {
+                        let w = wzy * wx;
+                        for (o, g) in row[xi * c..][..c].iter_mut().zip(g) {
+                            *o += g * w;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// Gradients of [`trilinear_forward`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct TrilinearGrads {
@@ -299,76 +389,18 @@ pub fn trilinear_backward(
     // stored (a few flops against `C`-long row updates).
     if let Some(gp) = grad_points.as_mut() {
         if c > 0 {
-            gp.par_chunks_mut(POINTS_PER_CHUNK * 3)
-                .zip(points.par_chunks(POINTS_PER_CHUNK * 3))
-                .zip(grad_out.par_chunks(POINTS_PER_CHUNK * c))
-                .for_each(|((gp, ps), g)| {
-                    for ((d, p), g) in gp.chunks_exact_mut(3).zip(ps.chunks_exact(3)).zip(g.chunks_exact(c)) {
-                        d.copy_from_slice(&point_gradient(volume, &shape, &point_axes(p, &shape), g));
-                    }
-                });
+            point_gradients(volume, &shape, points, grad_out, gp);
         }
     }
     if c == 0 {
         return Ok(TrilinearGrads { volume: grad_volume, points: grad_points });
     }
-    let mut keys: Vec<u64> = points
-        .par_chunks_exact(3)
-        .enumerate()
-        .map(|(p, pt)| {
-            let a = point_axes(pt, &shape);
-            (((a[2].lo * shape.y + a[1].lo) as u64) << 32) | p as u64
-        })
-        .collect();
-    keys.par_sort_unstable();
-    // starts[r]..starts[r + 1]: the keys of the points whose lower corner is in row r.
-    let mut starts = vec![0usize; rows + 1];
-    let mut at = 0usize;
-    for (r, start) in starts.iter_mut().enumerate().skip(1) {
-        while at < n && (keys[at] >> 32) < r as u64 {
-            at += 1;
-        }
-        *start = at;
-    }
-    starts[rows] = n;
-
+    let (keys, starts) = points_by_row(points, &shape);
+    let sources = RowSources { shape: &shape, points, grad_out, keys: &keys, starts: &starts };
     let row_len = shape.x * c;
     grad_volume.par_chunks_mut(ROWS_PER_TASK * row_len).enumerate().for_each(|(task, block)| {
         for (i, row) in block.chunks_exact_mut(row_len).enumerate() {
-            let r = task * ROWS_PER_TASK + i;
-            let (z, y) = (r / shape.y, r % shape.y);
-            // (source row along the axis, whether the target is that row's upper corner).
-            let sources = |t: usize, n: usize| {
-                let mut s = [(t, false), (0, true)];
-                let count = if n >= 2 && t >= 1 {
-                    s[1].0 = t - 1;
-                    2
-                } else {
-                    1
-                };
-                (s, count)
-            };
-            let ((zsrc, nzs), (ysrc, nys)) = (sources(z, shape.z), sources(y, shape.y));
-            for &(sz, z_upper) in &zsrc[..nzs] {
-                for &(sy, y_upper) in &ysrc[..nys] {
-                    let b = sz * shape.y + sy;
-                    for &key in &keys[starts[b]..starts[b + 1]] {
-                        let p = (key & 0xFFFF_FFFF) as usize;
-                        let [ax, ay, az] = point_axes(&points[3 * p..3 * p + 3], &shape);
-                        let (xs, nx) = ax.terms();
-                        let (ys, _) = ay.terms();
-                        let (zs, _) = az.terms();
-                        let wzy = zs[usize::from(z_upper)].1 * ys[usize::from(y_upper)].1;
-                        let g = &grad_out[p * c..][..c];
-                        for &(xi, wx) in &xs[..nx] {
-                            let w = wzy * wx;
-                            for (o, g) in row[xi * c..][..c].iter_mut().zip(g) {
-                                *o += g * w;
-                            }
-                        }
-                    }
-                }
-            }
+            sources.accumulate(task * ROWS_PER_TASK + i, row);
         }
     });
     Ok(TrilinearGrads { volume: grad_volume, points: grad_points })
