@@ -17,6 +17,17 @@ pub struct WarmupCosine {
 }
 
 impl WarmupCosine {
+    /// The schedule of `config` (`learning_rate`, `warmup_steps`, `final_lr_fraction`) over a
+    /// run of `total_steps`.
+    pub fn of(config: &crate::config::TrainConfig, total_steps: usize) -> Self {
+        WarmupCosine {
+            peak: config.learning_rate,
+            warmup_steps: config.warmup_steps,
+            total_steps,
+            final_fraction: config.final_lr_fraction,
+        }
+    }
+
     /// The learning rate at (0-based) `step`.
     pub fn at(&self, step: usize) -> f64 {
         if step < self.warmup_steps {

@@ -466,12 +466,7 @@ pub(crate) fn run_peer<B: RenderAutodiff>(
         }
     }
     let total_steps = plan.total_steps;
-    let schedule = WarmupCosine {
-        peak: config.learning_rate,
-        warmup_steps: config.warmup_steps,
-        total_steps,
-        final_fraction: config.final_lr_fraction,
-    };
+    let schedule = WarmupCosine::of(config, total_steps);
     let end = options.stop_after.map_or(total_steps, |s| s.min(total_steps));
     if let Some(sync) = &peer.sync {
         agree_on_start(sync, config, &model, peer, start, end, device)?;
@@ -489,13 +484,7 @@ pub(crate) fn run_peer<B: RenderAutodiff>(
             continue;
         };
         let values = stats.logged();
-        let loss_value: f64 = values.iter().map(|(_, v)| v).sum();
-        if !loss_value.is_finite() {
-            return Err(non_finite(&checkpoints, step + 1, "loss".into(), &values));
-        }
-        if let Some(param) = crate::finite::non_finite_gradient(&model, &grads) {
-            return Err(non_finite(&checkpoints, step + 1, format!("gradient of {param}"), &values));
-        }
+        let loss_value = checked_loss(&model, &grads, &values, &checkpoints, step)?;
         model = optim.step(lr, model, grads);
         let first = samples.sample(step * config.batch_size).0;
         let pool_kind = entry_step(&pool[first], config, 0).3;
@@ -519,6 +508,25 @@ pub(crate) fn run_peer<B: RenderAutodiff>(
         sync.leave::<B::InnerBackend>()?;
     }
     Ok(model)
+}
+
+/// The step's total loss (the sum of its logged terms), or the error naming what is not finite:
+/// the loss, else the first parameter whose gradient is not (no update is made then).
+fn checked_loss<B: RenderAutodiff>(
+    model: &System<B>,
+    grads: &GradientsParams,
+    values: &[(String, f64)],
+    checkpoints: &Path,
+    step: usize,
+) -> Result<f64, TrainError> {
+    let loss: f64 = values.iter().map(|(_, v)| v).sum();
+    if !loss.is_finite() {
+        return Err(non_finite(checkpoints, step + 1, "loss".into(), values));
+    }
+    if let Some(param) = crate::finite::non_finite_gradient(model, grads) {
+        return Err(non_finite(checkpoints, step + 1, format!("gradient of {param}"), values));
+    }
+    Ok(loss)
 }
 
 /// Frames each peer computes per step: `batch_size` over the peers, which must divide it.
