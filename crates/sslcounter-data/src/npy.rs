@@ -5,6 +5,10 @@
 //! accepts versions 1.0, 2.0 and 3.0, dtypes `<f4` and `<f8` (converted to `f32`, so that maps
 //! saved with NumPy's default `float64` load too), C order only, and checks that the data length
 //! matches the shape exactly and that every value is finite.
+//!
+//! Hand-written rather than `npyz`: npyz 0.9 parses the header as a Python literal with a
+//! backtracking parser, and a 262-byte header of nested `{` kept it busy past the fuzzer's 10 s
+//! timeout (the `npy` fuzz target found it). This reader parses only the three keys it needs.
 
 use std::io::Write;
 use std::path::Path;

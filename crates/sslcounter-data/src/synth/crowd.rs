@@ -76,6 +76,36 @@ const SUBSTEP_S: f64 = 0.1;
 /// radius plus the clearance is about 0.64 m), metres.
 const OVERLAP_SWEEP_M: f64 = 1.0;
 
+/// The social force on walker `i` (at rank `r` of `by_x`, the walkers sorted by x): repulsion
+/// from the neighbours within 1.5 m (a sweep along `by_x`) and from the obstacles.
+fn social_force(
+    i: usize,
+    positions: &[Point2<f64>],
+    radii: &[f64],
+    by_x: &[usize],
+    r: usize,
+    obstacles: &[Footprint],
+) -> Vector2<f64> {
+    let mut force = Vector2::zeros();
+    let near = by_x[..r].iter().rev().take_while(|&&j| positions[i].x - positions[j].x < 1.5);
+    for &j in near.chain(by_x[r + 1..].iter().take_while(|&&j| positions[j].x - positions[i].x < 1.5)) {
+        let d = positions[i] - positions[j];
+        let dn = d.norm();
+        if dn < 1.5 && dn > 1e-9 {
+            let gap = dn - radii[i] - radii[j];
+            force += d / dn * 1.2 * (-gap / 0.25).exp();
+        }
+    }
+    for o in obstacles {
+        let (gap, dir) = o.distance(positions[i]);
+        let gap = gap - radii[i];
+        if gap < 1.5 {
+            force += dir * 2.0 * (-gap.max(0.0) / 0.3).exp();
+        }
+    }
+    force
+}
+
 /// Walker indices sorted by x (ties by index), for neighbour sweeps.
 fn sorted_by_x(positions: &[Point2<f64>]) -> Vec<usize> {
     let mut order: Vec<usize> = (0..positions.len()).collect();
@@ -350,8 +380,14 @@ impl Crowd {
 
     fn step(&mut self, dt: f64) {
         self.steer_population(dt);
-        // Groups: linger, or walk their centre towards the goal; a leaving group that reached
-        // the edge is gone, with its people.
+        self.move_groups(dt);
+        self.move_walkers(dt);
+        self.resolve_overlaps();
+    }
+
+    /// Groups linger, or walk their centre towards the goal; a leaving group that reached the
+    /// edge is gone, with its people.
+    fn move_groups(&mut self, dt: f64) {
         let mut gone = vec![false; self.groups.len()];
         for (g, is_gone) in gone.iter_mut().enumerate() {
             let group = &mut self.groups[g];
@@ -380,6 +416,10 @@ impl Crowd {
         if gone.iter().any(|&g| g) {
             self.walkers.retain(|w| !gone[w.group]);
         }
+    }
+
+    /// Each walker steers to its place in its group, with a smooth wander and the social forces.
+    fn move_walkers(&mut self, dt: f64) {
         let wander_noise = Normal::new(0.0, 0.35).ok();
         let n = self.walkers.len();
         let positions: Vec<Point2<f64>> = self.walkers.iter().map(|w| w.person.position).collect();
@@ -406,27 +446,8 @@ impl Crowd {
                         * 0.5;
                 desired += *w;
             }
-            // Social forces from neighbours (within 1.5 m: a sweep over the walkers sorted by x)
-            // and obstacles.
-            let mut force = Vector2::zeros();
-            let r = rank[i];
-            let near = by_x[..r].iter().rev().take_while(|&&j| positions[i].x - positions[j].x < 1.5);
-            for &j in near.chain(by_x[r + 1..].iter().take_while(|&&j| positions[j].x - positions[i].x < 1.5))
-            {
-                let d = positions[i] - positions[j];
-                let dn = d.norm();
-                if dn < 1.5 && dn > 1e-9 {
-                    let gap = dn - radii[i] - radii[j];
-                    force += d / dn * 1.2 * (-gap / 0.25).exp();
-                }
-            }
-            for o in &self.obstacles {
-                let (gap, dir) = o.distance(positions[i]);
-                let gap = gap - radii[i];
-                if gap < 1.5 {
-                    force += dir * 2.0 * (-gap.max(0.0) / 0.3).exp();
-                }
-            }
+            // Social forces from neighbours and obstacles.
+            let force = social_force(i, &positions, &radii, &by_x, rank[i], &self.obstacles);
             let w = &mut self.walkers[i];
             w.velocity += ((desired - w.velocity) / 0.6 + force) * dt;
             let v = w.velocity.norm();
@@ -435,7 +456,6 @@ impl Crowd {
             }
             w.person.position += w.velocity * dt;
         }
-        self.resolve_overlaps();
     }
 
     /// Pushes overlapping bodies apart, walkers out of obstacles and back into the area.
