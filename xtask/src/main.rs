@@ -335,6 +335,17 @@ fn machine() -> String {
     format!("{}, {cores} logical cores, {}", reproduce::cpu_model(), sslcounter_bench::utc_now())
 }
 
+/// A JSON file next to the benchmark results, if it exists.
+fn read_json_if_present(path: &Path) -> Result<Option<Value>> {
+    match std::fs::read_to_string(path) {
+        Ok(text) => {
+            Ok(Some(serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?))
+        }
+        Err(_) => Ok(None),
+    }
+}
+
+/// `bench/results.md` from `decoder_json` and the other benchmark files beside it.
 fn report(decoder_json: &Path) -> Result<String> {
     let text = std::fs::read_to_string(decoder_json)
         .with_context(|| format!("reading {}", decoder_json.display()))?;
@@ -349,6 +360,23 @@ fn report(decoder_json: &Path) -> Result<String> {
          Medians after warm-up; a concurrent build on the same machine inflates every number.\n\n",
         measured_on.trim()
     ));
+    out.push_str(&decoder_report(&v));
+    let pipeline = read_json_if_present(&decoder_json.with_file_name("pipeline.json"))?;
+    if let Some(p) = &pipeline {
+        out.push_str(&pipeline_report(p));
+    }
+    if let Some(peer) = read_json_if_present(&decoder_json.with_file_name("peer.json"))? {
+        out.push_str(&peer_report(&peer, &v, pipeline.as_ref().unwrap_or(&Value::Null)));
+    }
+    if let Some(g) = read_json_if_present(&decoder_json.with_file_name("generator.json"))? {
+        out.push_str(&generator_report(&g));
+    }
+    Ok(out)
+}
+
+/// The decoder benchmark's sections: the step per variant and its scaling.
+fn decoder_report(v: &Value) -> String {
+    let mut out = String::new();
     let s = &v["shape"];
     out.push_str(&format!(
         "## Decoder step (forward + backward)\n\nK = {} rays, M = {} samples, C = {} channels, volume {} x {} x {}, \
@@ -386,40 +414,26 @@ fn report(decoder_json: &Path) -> Result<String> {
             run["sweep"]["loglog_slope"].as_f64().map_or("n/a".into(), |x| format!("{x:.2}"))
         ));
     }
-    let pipeline_json = decoder_json.with_file_name("pipeline.json");
-    if let Ok(text) = std::fs::read_to_string(&pipeline_json) {
-        let p: Value =
-            serde_json::from_str(&text).with_context(|| format!("parsing {}", pipeline_json.display()))?;
-        out.push_str(&pipeline_report(&p));
+    out
+}
+
+/// The synthetic generator's section (`bench/generator.json`).
+fn generator_report(g: &Value) -> String {
+    let mut out = String::from(
+        "\n## Synthetic generator (`bench/generator.json`)\n\n| preset | size | image | views | frames / s |\n|---|---|---|---|---|\n",
+    );
+    for r in g["results"].as_array().into_iter().flatten() {
+        out.push_str(&format!(
+            "| {} | {} | {}x{} | {} | {:.2} |\n",
+            r["preset"].as_str().unwrap_or("?"),
+            r["size"].as_str().unwrap_or("?"),
+            r["image_size"][0],
+            r["image_size"][1],
+            r["views_per_frame"],
+            r["frames_per_second"].as_f64().unwrap_or(f64::NAN)
+        ));
     }
-    let peer_json = decoder_json.with_file_name("peer.json");
-    if let Ok(text) = std::fs::read_to_string(&peer_json) {
-        let peer: Value =
-            serde_json::from_str(&text).with_context(|| format!("parsing {}", peer_json.display()))?;
-        let pipeline = std::fs::read_to_string(&pipeline_json)
-            .ok()
-            .and_then(|t| serde_json::from_str::<Value>(&t).ok())
-            .unwrap_or(Value::Null);
-        out.push_str(&peer_report(&peer, &v, &pipeline));
-    }
-    let generator_json = decoder_json.with_file_name("generator.json");
-    if let Ok(text) = std::fs::read_to_string(&generator_json) {
-        let g: Value =
-            serde_json::from_str(&text).with_context(|| format!("parsing {}", generator_json.display()))?;
-        out.push_str("\n## Synthetic generator (`bench/generator.json`)\n\n| preset | size | image | views | frames / s |\n|---|---|---|---|---|\n");
-        for r in g["results"].as_array().into_iter().flatten() {
-            out.push_str(&format!(
-                "| {} | {} | {}x{} | {} | {:.2} |\n",
-                r["preset"].as_str().unwrap_or("?"),
-                r["size"].as_str().unwrap_or("?"),
-                r["image_size"][0],
-                r["image_size"][1],
-                r["views_per_frame"],
-                r["frames_per_second"].as_f64().unwrap_or(f64::NAN)
-            ));
-        }
-    }
-    Ok(out)
+    out
 }
 
 /// The fastest CPU run of a variant: `(median ms, backend)` over `runs` (wgpu excluded), where

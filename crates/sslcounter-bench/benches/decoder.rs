@@ -146,10 +146,22 @@ fn run<B: sslcounter_render::RenderAutodiff>(
         decoder_chunked.push(ChunkedTiming { chunk_rays, timing, samples_per_s });
     }
 
-    // The lookup alone (forward + backward into the volume) at the same number of points.
     let n = shape.samples_per_step();
-    let volume = random_volume::<B>(&shape, &device);
-    let points = random_points::<B>(n, 5, &device);
+    let lookup = lookup_alone::<B>(&shape, plan, &device)?;
+    let sweep = sweep::<B>(&decoder, &shape, plan, &device)?;
+    Ok(BackendRun { backend, decoder: decoder_timings, decoder_chunked, lookup_points: n, lookup, sweep })
+}
+
+/// The lookup alone (forward + backward into the volume) at the decoder step's number of
+/// points, by each method.
+fn lookup_alone<B: sslcounter_render::RenderAutodiff>(
+    shape: &DecoderShape,
+    plan: &Plan,
+    device: &B::Device,
+) -> Result<Vec<LookupTiming>, Box<dyn std::error::Error>> {
+    let n = shape.samples_per_step();
+    let volume = random_volume::<B>(shape, device);
+    let points = random_points::<B>(n, 5, device);
     let mut lookup = Vec::new();
     for method in METHODS {
         let timing = time_runs(plan.warmup, plan.repetitions, |_| lookup_step(&volume, &points, method))?;
@@ -157,21 +169,29 @@ fn run<B: sslcounter_render::RenderAutodiff>(
         eprintln!("lookup {method:?}: {:.2} ms", timing.median_ms);
         lookup.push(LookupTiming { method, timing, points_per_s });
     }
+    Ok(lookup)
+}
 
-    // Cost against K x M with the default lookup.
+/// The decoder step's cost against K x M with the default lookup, and its log-log slope.
+fn sweep<B: sslcounter_render::RenderAutodiff>(
+    decoder: &BenchDecoder<B>,
+    shape: &DecoderShape,
+    plan: &Plan,
+    device: &B::Device,
+) -> Result<Sweep, Box<dyn std::error::Error>> {
     let method = TrilinearMethod::default();
-    let mut points_out = Vec::new();
+    let mut points = Vec::new();
     for &k in plan.sweep_rays {
-        let sweep_shape = DecoderShape { rays: k, ..shape };
-        let inputs = bench_inputs::<B>(&sweep_shape, 11, &device)?;
+        let sweep_shape = DecoderShape { rays: k, ..*shape };
+        let inputs = bench_inputs::<B>(&sweep_shape, 11, device)?;
         for &m in plan.sweep_samples {
             let timing = time_runs(plan.sweep_warmup, plan.sweep_repetitions, |i| {
-                decoder_step(&decoder, &inputs, m, method, i as u64)
+                decoder_step(decoder, &inputs, m, method, i as u64)
             })?;
             let samples_per_step = k * m;
             let samples_per_s = samples_per_step as f64 / (timing.median_ms * 1e-3);
             eprintln!("sweep K={k} M={m}: {:.2} ms", timing.median_ms);
-            points_out.push(SweepPoint {
+            points.push(SweepPoint {
                 rays: k,
                 samples: m,
                 samples_per_step,
@@ -180,20 +200,13 @@ fn run<B: sslcounter_render::RenderAutodiff>(
             });
         }
     }
-    let fit: Vec<(f64, f64)> = points_out.iter().map(|p| (p.samples_per_step as f64, p.median_ms)).collect();
-    Ok(BackendRun {
-        backend,
-        decoder: decoder_timings,
-        decoder_chunked,
-        lookup_points: n,
-        lookup,
-        sweep: Sweep {
-            method,
-            warmup: plan.sweep_warmup,
-            repetitions: plan.sweep_repetitions,
-            loglog_slope: loglog_slope(&fit),
-            points: points_out,
-        },
+    let fit: Vec<(f64, f64)> = points.iter().map(|p| (p.samples_per_step as f64, p.median_ms)).collect();
+    Ok(Sweep {
+        method,
+        warmup: plan.sweep_warmup,
+        repetitions: plan.sweep_repetitions,
+        loglog_slope: loglog_slope(&fit),
+        points,
     })
 }
 

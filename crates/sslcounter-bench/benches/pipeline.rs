@@ -291,21 +291,17 @@ fn train_steps<B: RenderAutodiff>(
     Ok((timing, StepSetup { dataset, config, system }))
 }
 
-fn run<B: RenderAutodiff>(
-    key: &'static str,
-    backend: &str,
+/// The lifting step at the fixed shape, fused, as burn tensor ops and with `grid_sample_2d`.
+fn lifting_at_fixed_shape<B: RenderAutodiff>(
     plan: &Plan,
-    device: B::Device,
-) -> Result<serde_json::Value, Error> {
-    eprintln!("== {backend}");
-    let measured = utc_now();
-    // Lifting at the fixed shape.
-    let mut lifting = Vec::new();
+    device: &B::Device,
+) -> Result<Vec<LiftingTiming>, Error> {
     let variants = [
         (FeatureSampler::Trilinear, Some(LiftMethod::Fused)),
         (FeatureSampler::Trilinear, Some(LiftMethod::Reference)),
         (FeatureSampler::GridSample, None),
     ];
+    let mut lifting = Vec::new();
     for (sampler, method) in variants {
         let timing = lifting_step::<B>(
             sampler,
@@ -314,7 +310,7 @@ fn run<B: RenderAutodiff>(
             LIFT_GRID,
             plan,
             plan.repetitions,
-            &device,
+            device,
         )?;
         let voxels = LIFT_GRID.iter().product::<usize>();
         let voxel_views_per_s = (voxels * LIFT_VIEWS) as f64 / (timing.median_ms * 1e-3);
@@ -334,7 +330,16 @@ fn run<B: RenderAutodiff>(
             voxel_views_per_s,
         });
     }
-    let mut lifting_sweep = Vec::new();
+    Ok(lifting)
+}
+
+/// The default lifting over the plan's grids and one to three views, with its log-log slope in
+/// voxels x views.
+fn lifting_sweep<B: RenderAutodiff>(
+    plan: &Plan,
+    device: &B::Device,
+) -> Result<(Vec<LiftingPoint>, Option<f64>), Error> {
+    let mut sweep = Vec::new();
     for &grid in plan.lift_grids {
         for views in 1..=LIFT_VIEWS {
             let t = lifting_step::<B>(
@@ -344,18 +349,24 @@ fn run<B: RenderAutodiff>(
                 grid,
                 plan,
                 plan.sweep_repetitions,
-                &device,
+                device,
             )?;
             let voxel_views = grid.iter().product::<usize>() * views;
             eprintln!("lifting sweep {grid:?} x {views} views: {:.2} ms", t.median_ms);
-            lifting_sweep.push(LiftingPoint { views, grid, voxel_views, median_ms: t.median_ms });
+            sweep.push(LiftingPoint { views, grid, voxel_views, median_ms: t.median_ms });
         }
     }
-    let fit: Vec<(f64, f64)> = lifting_sweep.iter().map(|p| (p.voxel_views as f64, p.median_ms)).collect();
-    let lifting_sweep_loglog_slope = loglog_slope(&fit);
+    let fit: Vec<(f64, f64)> = sweep.iter().map(|p| (p.voxel_views as f64, p.median_ms)).collect();
+    Ok((sweep, loglog_slope(&fit)))
+}
 
-    // Training step and inference for the small config.
-    let setup = small_setup::<B>(1.0, FUSED, &device)?;
+/// The `small` config's training step (fused), with the analytic FLOPs of a step; returns the
+/// trained setup too, for the inference pass.
+fn fused_train_step<B: RenderAutodiff>(
+    plan: &Plan,
+    device: &B::Device,
+) -> Result<(StepTiming, StepSetup<B>), Error> {
+    let setup = small_setup::<B>(1.0, FUSED, device)?;
     let (frame, _) = first_frame(&setup.dataset)?;
     let views = frame.views.len();
     let image = [frame.views[0].image.height as usize, frame.views[0].image.width as usize];
@@ -364,62 +375,110 @@ fn run<B: RenderAutodiff>(
     let cost = network.cost_for(views, image, grid.dims)?;
     let points = views * setup.config.rays_per_view * setup.config.samples_per_ray;
     let flops_per_step = 3.0 * (cost.frame_flops() + cost.decoder_flops(points)) as f64;
-    let (config_rays, config_samples) = (setup.config.rays_per_view, setup.config.samples_per_ray);
-    let (timing, setup) = train_steps(setup, plan.warmup, plan.repetitions, &device)?;
+    let (rays_per_view, samples_per_ray) = (setup.config.rays_per_view, setup.config.samples_per_ray);
+    let (timing, setup) = train_steps(setup, plan.warmup, plan.repetitions, device)?;
     let achieved_gflops = flops_per_step / (timing.median_ms * 1e-3) / 1e9;
     eprintln!("train step: {:.1} ms, {:.2} GFLOP/s", timing.median_ms, achieved_gflops);
-    let train_step = StepTiming {
+    let step = StepTiming {
         preset: "citystreet small",
         image,
         views,
-        rays_per_view: config_rays,
-        samples_per_ray: config_samples,
+        rays_per_view,
+        samples_per_ray,
         frames_per_s: 1e3 / timing.median_ms,
         timing,
         flops_per_step,
         achieved_gflops,
     };
-    // The same step with the fields, then the lifting, as burn tensor ops (the reference), same
-    // weights.
-    let reference = small_setup::<B>(1.0, Methods { fields: FieldMethod::Reference, ..FUSED }, &device)?;
-    let (train_step_reference_fields, _) = train_steps(reference, plan.warmup, plan.repetitions, &device)?;
-    eprintln!("train step, reference fields: {:.1} ms", train_step_reference_fields.median_ms);
-    let reference = small_setup::<B>(1.0, Methods { lifting: LiftMethod::Reference, ..FUSED }, &device)?;
-    let (train_step_reference_lifting, _) = train_steps(reference, plan.warmup, plan.repetitions, &device)?;
-    eprintln!("train step, reference lifting: {:.1} ms", train_step_reference_lifting.median_ms);
-    let inference = {
-        let (frame, _) = first_frame(&setup.dataset)?;
-        let model = setup.system.valid();
-        let inputs = frame_inputs::<B::InnerBackend>(frame, &device)?;
-        let grid = frame_grid(&setup.dataset, frame)?;
-        let timing = time_runs(plan.warmup, plan.repetitions, |_| {
-            let out = model
-                .network
-                .forward(inputs.images.clone(), &inputs.cameras, &grid)
-                .map_err(|e| BenchError::Invalid { name: "forward", detail: e.to_string() })?;
-            Ok(out.scene_count().into_scalar().elem::<f64>())
-        })?;
-        let flops_per_frame = cost.frame_flops() as f64;
-        eprintln!("inference: {:.1} ms/frame", timing.median_ms);
-        InferenceTiming {
-            frames_per_s: 1e3 / timing.median_ms,
-            achieved_gflops: flops_per_frame / (timing.median_ms * 1e-3) / 1e9,
-            flops_per_frame,
-            timing,
-        }
-    };
+    Ok((step, setup))
+}
 
-    // Training step against image size.
-    let mut image_sweep = Vec::new();
+/// The same training step with one part run by burn's tensor ops (the reference), same weights.
+fn reference_train_step<B: RenderAutodiff>(
+    methods: Methods,
+    what: &str,
+    plan: &Plan,
+    device: &B::Device,
+) -> Result<Timing, Error> {
+    let reference = small_setup::<B>(1.0, methods, device)?;
+    let (timing, _) = train_steps(reference, plan.warmup, plan.repetitions, device)?;
+    eprintln!("train step, reference {what}: {:.1} ms", timing.median_ms);
+    Ok(timing)
+}
+
+/// An inference pass (forward only) of the trained `setup` on its first frame.
+fn inference<B: RenderAutodiff>(
+    setup: &StepSetup<B>,
+    plan: &Plan,
+    device: &B::Device,
+) -> Result<InferenceTiming, Error> {
+    let (frame, _) = first_frame(&setup.dataset)?;
+    let model = setup.system.valid();
+    let inputs = frame_inputs::<B::InnerBackend>(frame, device)?;
+    let grid = frame_grid(&setup.dataset, frame)?;
+    let image = [frame.views[0].image.height as usize, frame.views[0].image.width as usize];
+    let cost = model_config(&setup.config, &setup.dataset)?.cost_for(frame.views.len(), image, grid.dims)?;
+    let timing = time_runs(plan.warmup, plan.repetitions, |_| {
+        let out = model
+            .network
+            .forward(inputs.images.clone(), &inputs.cameras, &grid)
+            .map_err(|e| BenchError::Invalid { name: "forward", detail: e.to_string() })?;
+        Ok(out.scene_count().into_scalar().elem::<f64>())
+    })?;
+    let flops_per_frame = cost.frame_flops() as f64;
+    eprintln!("inference: {:.1} ms/frame", timing.median_ms);
+    Ok(InferenceTiming {
+        frames_per_s: 1e3 / timing.median_ms,
+        achieved_gflops: flops_per_frame / (timing.median_ms * 1e-3) / 1e9,
+        flops_per_frame,
+        timing,
+    })
+}
+
+/// The training step against image size, with its log-log slope in pixels.
+fn image_sweep<B: RenderAutodiff>(
+    plan: &Plan,
+    device: &B::Device,
+) -> Result<(Vec<ImagePoint>, Option<f64>), Error> {
+    let mut sweep = Vec::new();
     for &scale in plan.image_scales {
-        let setup = small_setup::<B>(scale, FUSED, &device)?;
+        let setup = small_setup::<B>(scale, FUSED, device)?;
         let (frame, _) = first_frame(&setup.dataset)?;
         let image = [frame.views[0].image.height as usize, frame.views[0].image.width as usize];
-        let (t, _) = train_steps(setup, 1, plan.sweep_repetitions, &device)?;
+        let (t, _) = train_steps(setup, 1, plan.sweep_repetitions, device)?;
         eprintln!("train step at {image:?}: {:.1} ms", t.median_ms);
-        image_sweep.push(ImagePoint { image, pixels: image[0] * image[1], median_ms: t.median_ms });
+        sweep.push(ImagePoint { image, pixels: image[0] * image[1], median_ms: t.median_ms });
     }
-    let fit: Vec<(f64, f64)> = image_sweep.iter().map(|p| (p.pixels as f64, p.median_ms)).collect();
+    let fit: Vec<(f64, f64)> = sweep.iter().map(|p| (p.pixels as f64, p.median_ms)).collect();
+    Ok((sweep, loglog_slope(&fit)))
+}
+
+/// Every measurement of one backend.
+fn run<B: RenderAutodiff>(
+    key: &'static str,
+    backend: &str,
+    plan: &Plan,
+    device: B::Device,
+) -> Result<serde_json::Value, Error> {
+    eprintln!("== {backend}");
+    let measured = utc_now();
+    let lifting = lifting_at_fixed_shape::<B>(plan, &device)?;
+    let (lifting_sweep, lifting_sweep_loglog_slope) = lifting_sweep::<B>(plan, &device)?;
+    let (train_step, setup) = fused_train_step::<B>(plan, &device)?;
+    let train_step_reference_fields = reference_train_step::<B>(
+        Methods { fields: FieldMethod::Reference, ..FUSED },
+        "fields",
+        plan,
+        &device,
+    )?;
+    let train_step_reference_lifting = reference_train_step::<B>(
+        Methods { lifting: LiftMethod::Reference, ..FUSED },
+        "lifting",
+        plan,
+        &device,
+    )?;
+    let inference = inference(&setup, plan, &device)?;
+    let (image_sweep, image_sweep_loglog_slope) = image_sweep::<B>(plan, &device)?;
     Ok(serde_json::to_value(BackendRun {
         key,
         backend: backend.to_string(),
@@ -431,7 +490,7 @@ fn run<B: RenderAutodiff>(
         train_step_reference_fields,
         train_step_reference_lifting,
         inference,
-        image_sweep_loglog_slope: loglog_slope(&fit),
+        image_sweep_loglog_slope,
         image_sweep,
     })?)
 }
@@ -473,25 +532,60 @@ fn wgpu_device() -> Option<(burn::backend::wgpu::WgpuDevice, String)> {
     .map(|adapter| (device, adapter))
 }
 
-fn main() -> Result<(), Error> {
-    let (out, quick) = bench_args(concat!(env!("CARGO_MANIFEST_DIR"), "/../../bench/pipeline.json"));
-    let plan = if quick {
-        Plan {
-            warmup: 1,
-            repetitions: 3,
-            sweep_repetitions: 1,
-            lift_grids: &[[24, 24, 4], [48, 48, 8]],
-            image_scales: &[0.5, 1.0],
+impl Plan {
+    /// The full plan, or a quick look (`--quick`: fewer repetitions and sweep points).
+    fn new(quick: bool) -> Self {
+        if quick {
+            Plan {
+                warmup: 1,
+                repetitions: 3,
+                sweep_repetitions: 1,
+                lift_grids: &[[24, 24, 4], [48, 48, 8]],
+                image_scales: &[0.5, 1.0],
+            }
+        } else {
+            Plan {
+                warmup: 2,
+                repetitions: 9,
+                sweep_repetitions: 3,
+                lift_grids: &[[24, 24, 4], [48, 48, 8], [96, 96, 8]],
+                image_scales: &[0.5, 1.0, 1.5, 2.0],
+            }
+        }
+    }
+}
+
+/// The runs to write: the `measured` ones, and for the backends not `selected` their earlier
+/// runs from `out`, in the order of [`BACKENDS`].
+fn merge_with_earlier(
+    out: &std::path::Path,
+    selected: &[&str],
+    measured: Vec<serde_json::Value>,
+) -> Result<Vec<serde_json::Value>, Error> {
+    let earlier: Vec<serde_json::Value> = if selected.len() < BACKENDS.len() {
+        match std::fs::read_to_string(out) {
+            Ok(text) => serde_json::from_str::<serde_json::Value>(&text)
+                .map_err(|e| format!("{}: cannot keep its other runs: {e}", out.display()))?["runs"]
+                .as_array()
+                .cloned()
+                .unwrap_or_default(),
+            Err(_) => Vec::new(),
         }
     } else {
-        Plan {
-            warmup: 2,
-            repetitions: 9,
-            sweep_repetitions: 3,
-            lift_grids: &[[24, 24, 4], [48, 48, 8], [96, 96, 8]],
-            image_scales: &[0.5, 1.0, 1.5, 2.0],
-        }
+        Vec::new()
     };
+    let mut runs = Vec::new();
+    for key in BACKENDS {
+        let fresh = measured.iter().find(|r| run_key(r) == key);
+        let kept = earlier.iter().find(|r| run_key(r) == key && !selected.contains(&key));
+        runs.extend(fresh.or(kept).cloned());
+    }
+    Ok(runs)
+}
+
+fn main() -> Result<(), Error> {
+    let (out, quick) = bench_args(concat!(env!("CARGO_MANIFEST_DIR"), "/../../bench/pipeline.json"));
+    let plan = Plan::new(quick);
     let selected = selected_backends()?;
     let ndarray_name = "ndarray (simd, multi-threads): Autodiff<NdArray<f32>>";
     let mut measured: Vec<serde_json::Value> = Vec::new();
@@ -528,25 +622,7 @@ fn main() -> Result<(), Error> {
             None => eprintln!("*** wgpu: no usable adapter, skipped ***"),
         }
     }
-    // The backends not selected keep their earlier runs from the same file.
-    let mut runs = Vec::new();
-    let earlier: Vec<serde_json::Value> = if selected.len() < BACKENDS.len() {
-        match std::fs::read_to_string(&out) {
-            Ok(text) => serde_json::from_str::<serde_json::Value>(&text)
-                .map_err(|e| format!("{}: cannot keep its other runs: {e}", out.display()))?["runs"]
-                .as_array()
-                .cloned()
-                .unwrap_or_default(),
-            Err(_) => Vec::new(),
-        }
-    } else {
-        Vec::new()
-    };
-    for key in BACKENDS {
-        let fresh = measured.iter().find(|r| run_key(r) == key);
-        let kept = earlier.iter().find(|r| run_key(r) == key && !selected.contains(&key));
-        runs.extend(fresh.or(kept).cloned());
-    }
+    let runs = merge_with_earlier(&out, &selected, measured)?;
     let report = Report {
         schema: "sslcounter-train/pipeline-bench/v2",
         optimised: !cfg!(debug_assertions),

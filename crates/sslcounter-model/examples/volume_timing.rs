@@ -9,6 +9,7 @@
 
 use std::time::Instant;
 
+use burn::backend::ndarray::NdArrayDevice;
 use burn::backend::{Autodiff, NdArray};
 use burn::tensor::{Distribution, Tensor};
 use nalgebra::{Point3, Vector3};
@@ -30,7 +31,7 @@ fn median_ms(reps: usize, mut run: impl FnMut()) -> f64 {
     times[times.len() / 2]
 }
 
-fn cameras(count: usize, size: [usize; 2]) -> Result<Vec<Camera>, Box<dyn std::error::Error>> {
+fn cameras(count: usize, size: [usize; 2]) -> Result<Vec<Camera>, Error> {
     let [h, w] = size;
     let f = 2.2 * w as f64;
     let k = Intrinsics::new(f, f, w as f64 / 2.0 - 0.5, h as f64 / 2.0 - 0.5)?;
@@ -44,11 +45,10 @@ fn cameras(count: usize, size: [usize; 2]) -> Result<Vec<Camera>, Box<dyn std::e
     Ok(out)
 }
 
-fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let skip_native = args.iter().any(|a| a == "--skip-native");
-    let reps: usize = args.iter().find(|a| !a.starts_with("--")).map(|s| s.parse()).transpose()?.unwrap_or(5);
-    let device = Default::default();
+type Error = Box<dyn std::error::Error>;
+
+/// The volume-network bodies, each with im2col and native convolutions.
+fn volume_bodies(reps: usize, skip_native: bool, device: &NdArrayDevice) -> Result<(), Error> {
     println!("| preset | body | convolution | input | forward ms | forward + backward ms |");
     println!("|---|---|---|---|---|---|");
     for name in ["tiny", "small"] {
@@ -65,14 +65,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 let input = Tensor::<NdArray, 3>::random(
                     [1, vcfg.in_channels, nx * ny * nz],
                     Distribution::Normal(0.0, 1.0),
-                    &device,
+                    device,
                 );
-                let inner = vcfg.init::<NdArray>(&device);
+                let inner = vcfg.init::<NdArray>(device);
                 let fwd = median_ms(runs, || {
                     let v = inner.forward(input.clone(), [nx, ny, nz]);
                     drop(v);
                 });
-                let net = vcfg.init::<Train>(&device);
+                let net = vcfg.init::<Train>(device);
                 let train_input = Tensor::<Train, 3>::from_inner(input.clone());
                 let bwd = median_ms(runs, || {
                     if let Ok(v) = net.forward(train_input.clone(), [nx, ny, nz]) {
@@ -86,7 +86,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             }
         }
     }
-    println!();
+    Ok(())
+}
+
+/// A whole frame (3 views), forward and forward + backward.
+fn whole_frames(reps: usize, device: &NdArrayDevice) -> Result<(), Error> {
     println!(
         "| preset | views | frame forward ms (NdArray) | frame forward + backward ms (Autodiff<NdArray>) |"
     );
@@ -97,15 +101,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let grid = VoxelGrid::new(aabb, cfg.grid_dims)?;
         let [h, w] = cfg.image_size;
         let cams = cameras(3, cfg.image_size)?;
-        let model = cfg.init::<NdArray>(&device)?;
-        let plan = model.plan(&cams, &grid, [h, w], &device)?;
-        let images = Tensor::<NdArray, 4>::random([3, 3, h, w], Distribution::Uniform(0.0, 1.0), &device);
+        let model = cfg.init::<NdArray>(device)?;
+        let plan = model.plan(&cams, &grid, [h, w], device)?;
+        let images = Tensor::<NdArray, 4>::random([3, 3, h, w], Distribution::Uniform(0.0, 1.0), device);
         let fwd = median_ms(reps, || {
             let out = model.forward_with_plan(images.clone(), &plan);
             drop(out);
         });
-        let train = cfg.init::<Train>(&device)?;
-        let train_plan = train.plan(&cams, &grid, [h, w], &device)?;
+        let train = cfg.init::<Train>(device)?;
+        let train_plan = train.plan(&cams, &grid, [h, w], device)?;
         let train_images = Tensor::<Train, 4>::from_inner(images.clone());
         let bwd = median_ms(reps, || {
             if let Ok(out) = train.forward_with_plan(train_images.clone(), &train_plan) {
@@ -116,7 +120,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         });
         println!("| {name} | 3 | {fwd:.1} | {bwd:.1} |");
     }
-    println!();
+    Ok(())
+}
+
+/// The frame's stages one at a time: encoder, lifting, volume network, scene density.
+fn stages(reps: usize, device: &NdArrayDevice) -> Result<(), Error> {
     println!(
         "| preset | stage (3 views) | forward ms (NdArray) | forward + backward ms (Autodiff<NdArray>) |"
     );
@@ -127,11 +135,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let grid = VoxelGrid::new(aabb, cfg.grid_dims)?;
         let [h, w] = cfg.image_size;
         let cams = cameras(3, cfg.image_size)?;
-        let model = cfg.init::<NdArray>(&device)?;
-        let train = cfg.init::<Train>(&device)?;
-        let plan = model.plan(&cams, &grid, [h, w], &device)?;
-        let train_plan = train.plan(&cams, &grid, [h, w], &device)?;
-        let images = Tensor::<NdArray, 4>::random([3, 3, h, w], Distribution::Uniform(0.0, 1.0), &device);
+        let model = cfg.init::<NdArray>(device)?;
+        let train = cfg.init::<Train>(device)?;
+        let plan = model.plan(&cams, &grid, [h, w], device)?;
+        let train_plan = train.plan(&cams, &grid, [h, w], device)?;
+        let images = Tensor::<NdArray, 4>::random([3, 3, h, w], Distribution::Uniform(0.0, 1.0), device);
         let encoded = model.encoder.forward(images.clone())?;
         let fused = model.lifting.forward(&encoded.pyramid, &plan)?;
         let volume = model.volume_net.forward(fused.clone(), cfg.grid_dims)?;
@@ -175,4 +183,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         println!("| {name} | scene density | {fwd:.1} | {bwd:.1} |");
     }
     Ok(())
+}
+
+fn main() -> Result<(), Error> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let skip_native = args.iter().any(|a| a == "--skip-native");
+    let reps: usize = args.iter().find(|a| !a.starts_with("--")).map(|s| s.parse()).transpose()?.unwrap_or(5);
+    let device = Default::default();
+    volume_bodies(reps, skip_native, &device)?;
+    println!();
+    whole_frames(reps, &device)?;
+    println!();
+    stages(reps, &device)
 }

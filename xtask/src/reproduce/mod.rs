@@ -104,6 +104,61 @@ impl Default for Options {
     }
 }
 
+/// A cell's key: benchmark, variant label, seed.
+type CellKey = (String, String, u64);
+
+/// What the selected tables need: each benchmark's constant baseline and dataset, the cells
+/// already on disk, and the cells to train (in the tables' order, each once).
+struct Needed {
+    datasets: BTreeMap<String, DataSet>,
+    cells: BTreeMap<CellKey, CellResult>,
+    constants: BTreeMap<String, Evaluation>,
+    todo: Vec<(String, Variant, u64)>,
+}
+
+/// The [`Needed`] of `selected`; a missing cell is to train when `train_seed` takes its seed
+/// (and the run is not `--report-only`).
+fn needed(ctx: &Context_, selected: &[Table], train_seed: &dyn Fn(u64) -> bool) -> Result<Needed> {
+    let mut need = Needed {
+        datasets: BTreeMap::new(),
+        cells: BTreeMap::new(),
+        constants: BTreeMap::new(),
+        todo: Vec::new(),
+    };
+    let mut seen: BTreeSet<CellKey> = BTreeSet::new();
+    for table in selected {
+        for r in &table.rows {
+            let variant = match r.source {
+                Source::Constant => {
+                    if !need.constants.contains_key(table.benchmark) {
+                        need.constants.insert(table.benchmark.into(), ctx.constant(table.benchmark)?);
+                    }
+                    continue;
+                }
+                Source::Run(v) | Source::LateFusion(v) => v,
+            };
+            if !need.datasets.contains_key(table.benchmark) {
+                need.datasets.insert(table.benchmark.into(), ctx.dataset(table.benchmark)?);
+            }
+            let data = &need.datasets[table.benchmark];
+            for &seed in &ctx.profile.seeds {
+                let key = (table.benchmark.to_string(), variant.label(), seed);
+                if !seen.insert(key.clone()) {
+                    continue;
+                }
+                match ctx.cached_cell(table.benchmark, data, &variant, seed)? {
+                    Some(cell) => {
+                        need.cells.insert(key, cell);
+                    }
+                    None if ctx.report_only || !train_seed(seed) => {}
+                    None => need.todo.push((table.benchmark.to_string(), variant, seed)),
+                }
+            }
+        }
+    }
+    Ok(need)
+}
+
 /// Runs the profile's cells (or `only`'s part of them) and writes the report (see [`Options`]).
 pub fn reproduce(root: &Path, profile: &str, options: Options) -> Result<()> {
     let Options { only, binary, report_only, check, real_roots, jobs, seeds } = options;
@@ -123,7 +178,6 @@ pub fn reproduce(root: &Path, profile: &str, options: Options) -> Result<()> {
     }
     let train_seed = |seed: u64| seeds.is_empty() || seeds.contains(&seed);
     let ctx = Context_ { root: root.to_path_buf(), profile, binary, report_only, check, real_roots, jobs };
-    let mut datasets: BTreeMap<String, DataSet> = BTreeMap::new();
     let wanted = |id: &str| only.is_empty() || only.iter().any(|o| id.starts_with(o.as_str()));
     let selected: Vec<Table> = tables().into_iter().filter(|t| wanted(t.id)).collect();
     if selected.is_empty() && !wanted("figures") {
@@ -135,41 +189,7 @@ pub fn reproduce(root: &Path, profile: &str, options: Options) -> Result<()> {
              the synthetic `cpu` profile writes (--profile cpu, no --only, no --data-root)"
         );
     }
-    let mut cells: BTreeMap<(String, String, u64), CellResult> = BTreeMap::new();
-    let mut constants: BTreeMap<String, Evaluation> = BTreeMap::new();
-    // The cells to train, in the tables' order (each once).
-    let mut todo: Vec<(String, Variant, u64)> = Vec::new();
-    let mut seen: BTreeSet<(String, String, u64)> = BTreeSet::new();
-    for table in &selected {
-        for r in &table.rows {
-            let variant = match r.source {
-                Source::Constant => {
-                    if !constants.contains_key(table.benchmark) {
-                        constants.insert(table.benchmark.into(), ctx.constant(table.benchmark)?);
-                    }
-                    continue;
-                }
-                Source::Run(v) | Source::LateFusion(v) => v,
-            };
-            if !datasets.contains_key(table.benchmark) {
-                datasets.insert(table.benchmark.into(), ctx.dataset(table.benchmark)?);
-            }
-            let data = &datasets[table.benchmark];
-            for &seed in &ctx.profile.seeds {
-                let key = (table.benchmark.to_string(), variant.label(), seed);
-                if !seen.insert(key.clone()) {
-                    continue;
-                }
-                match ctx.cached_cell(table.benchmark, data, &variant, seed)? {
-                    Some(cell) => {
-                        cells.insert(key, cell);
-                    }
-                    None if report_only || !train_seed(seed) => {}
-                    None => todo.push((table.benchmark.to_string(), variant, seed)),
-                }
-            }
-        }
-    }
+    let Needed { datasets, mut cells, constants, todo } = needed(&ctx, &selected, &train_seed)?;
     // Each cell writes its result as it finishes, so an error loses none that finished.
     let trained = jobs::run_all(&todo, jobs, |(benchmark, variant, seed)| {
         ctx.cell(benchmark, &datasets[benchmark.as_str()], variant, *seed)
