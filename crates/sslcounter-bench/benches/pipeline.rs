@@ -361,11 +361,11 @@ fn lifting_sweep<B: RenderAutodiff>(
 }
 
 /// The `small` config's training step (fused), with the analytic FLOPs of a step; returns the
-/// trained setup too, for the inference pass.
+/// trained setup too, and the FLOPs of one frame's forward pass, for the inference pass.
 fn fused_train_step<B: RenderAutodiff>(
     plan: &Plan,
     device: &B::Device,
-) -> Result<(StepTiming, StepSetup<B>), Error> {
+) -> Result<(StepTiming, StepSetup<B>, f64), Error> {
     let setup = small_setup::<B>(1.0, FUSED, device)?;
     let (frame, _) = first_frame(&setup.dataset)?;
     let views = frame.views.len();
@@ -390,7 +390,7 @@ fn fused_train_step<B: RenderAutodiff>(
         flops_per_step,
         achieved_gflops,
     };
-    Ok((step, setup))
+    Ok((step, setup, cost.frame_flops() as f64))
 }
 
 /// The same training step with one part run by burn's tensor ops (the reference), same weights.
@@ -406,9 +406,11 @@ fn reference_train_step<B: RenderAutodiff>(
     Ok(timing)
 }
 
-/// An inference pass (forward only) of the trained `setup` on its first frame.
+/// An inference pass (forward only) of the trained `setup` on its first frame, of
+/// `flops_per_frame`.
 fn inference<B: RenderAutodiff>(
     setup: &StepSetup<B>,
+    flops_per_frame: f64,
     plan: &Plan,
     device: &B::Device,
 ) -> Result<InferenceTiming, Error> {
@@ -416,8 +418,6 @@ fn inference<B: RenderAutodiff>(
     let model = setup.system.valid();
     let inputs = frame_inputs::<B::InnerBackend>(frame, device)?;
     let grid = frame_grid(&setup.dataset, frame)?;
-    let image = [frame.views[0].image.height as usize, frame.views[0].image.width as usize];
-    let cost = model_config(&setup.config, &setup.dataset)?.cost_for(frame.views.len(), image, grid.dims)?;
     let timing = time_runs(plan.warmup, plan.repetitions, |_| {
         let out = model
             .network
@@ -425,7 +425,6 @@ fn inference<B: RenderAutodiff>(
             .map_err(|e| BenchError::Invalid { name: "forward", detail: e.to_string() })?;
         Ok(out.scene_count().into_scalar().elem::<f64>())
     })?;
-    let flops_per_frame = cost.frame_flops() as f64;
     eprintln!("inference: {:.1} ms/frame", timing.median_ms);
     Ok(InferenceTiming {
         frames_per_s: 1e3 / timing.median_ms,
@@ -464,7 +463,7 @@ fn run<B: RenderAutodiff>(
     let measured = utc_now();
     let lifting = lifting_at_fixed_shape::<B>(plan, &device)?;
     let (lifting_sweep, lifting_sweep_loglog_slope) = lifting_sweep::<B>(plan, &device)?;
-    let (train_step, setup) = fused_train_step::<B>(plan, &device)?;
+    let (train_step, setup, flops_per_frame) = fused_train_step::<B>(plan, &device)?;
     let train_step_reference_fields = reference_train_step::<B>(
         Methods { fields: FieldMethod::Reference, ..FUSED },
         "fields",
@@ -477,7 +476,7 @@ fn run<B: RenderAutodiff>(
         plan,
         &device,
     )?;
-    let inference = inference(&setup, plan, &device)?;
+    let inference = inference(&setup, flops_per_frame, plan, &device)?;
     let (image_sweep, image_sweep_loglog_slope) = image_sweep::<B>(plan, &device)?;
     Ok(serde_json::to_value(BackendRun {
         key,
