@@ -21,11 +21,15 @@
 //! can be fused with the lookups it is made of).
 //!
 //! Everything is generic over `B: Backend`, except what reads the volume, which is generic over
-//! [`ops::RenderOps`], the crate's backend extension (fused kernels where a backend has them).
+//! [`ops::RenderOps`], the crate's backend extension (fused kernels where a backend has them:
+//! the CPU kernels of `sslcounter-kernels` on ndarray and flex, the GPU lookup kernels of the
+//! private `cube` module on wgpu).
 //! Randomness (pixels, sample offsets) comes from seeded host streams uploaded with `from_data`,
 //! so a seed means the same samples on every backend.
 
 pub mod composite;
+#[cfg(feature = "wgpu")]
+mod cube;
 pub mod error;
 pub mod fields;
 pub mod lifting;

@@ -88,9 +88,22 @@ pub fn lift_views_reference<B: Backend>(
     mask: Tensor<B, 3>,
     empty: Tensor<B, 1>,
 ) -> Result<Tensor<B, 2>> {
+    lift_views_with(trilinear_gather, features, points, mask, empty)
+}
+
+/// [`lift_views_reference`] with `lookup` (semantics of [`trilinear_gather`]) in place of
+/// `trilinear_gather`: the GPU path samples the maps with its lookup kernel
+/// ([`RenderOps::trilinear_lookup`]) and keeps the tensor-level statistics.
+pub(crate) fn lift_views_with<B: Backend>(
+    lookup: impl FnOnce(Tensor<B, 5>, Tensor<B, 3>) -> Result<Tensor<B, 3>>,
+    features: Tensor<B, 4>,
+    points: Tensor<B, 3>,
+    mask: Tensor<B, 3>,
+    empty: Tensor<B, 1>,
+) -> Result<Tensor<B, 2>> {
     check_lift_shapes(&features, &points, &mask, &empty)?;
     let [v, f, h, w] = features.dims();
-    let samples = trilinear_gather(features.reshape([v, f, 1, h, w]), points)?; // [V, N, F]
+    let samples = lookup(features.reshape([v, f, 1, h, w]), points)?; // [V, N, F]
     view_statistics(samples, mask, empty)
 }
 

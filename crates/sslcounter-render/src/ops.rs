@@ -12,7 +12,8 @@
 //! | --- | --- | --- | --- | --- |
 //! | burn-ndarray (f32), burn-flex | the fused CPU kernel of `sslcounter-kernels`, forward and backward | the same | the same | the same |
 //! | `Autodiff<B>` | B's fused kernel as one autodiff node with a hand-written backward, if B has one; else the reference under burn's autodiff | the same | the same | the same |
-//! | burn-ndarray (f64), burn-wgpu | the reference ([`crate::trilinear::trilinear_gather`]) | the reference ([`crate::composite::composite_reference`]) | the reference ([`crate::fields::field_network_reference`]) | the reference ([`crate::lifting::lift_views_reference`]) |
+//! | burn-wgpu | GPU kernels (`crate::cube`: cubecl, atomic-add backward), one autodiff node with their backward under `Autodiff` ([`RenderOps::DEVICE_TRILINEAR`]) | the reference ([`crate::composite::composite_reference`]) | the reference ([`crate::fields::field_network_reference`]) | the GPU lookup on each map, then [`crate::lifting::view_statistics`] |
+//! | burn-ndarray (f64) | the reference ([`crate::trilinear::trilinear_gather`]) | the reference | the reference | the reference ([`crate::lifting::lift_views_reference`]) |
 //!
 //! burn's autodiff nodes have one output each, so the compositing node's output packs every
 //! per-ray result into `[K, 6 + M]` (depth, colour, density, opacity, then the weights); the
@@ -57,7 +58,7 @@ use sslcounter_kernels::{
 use crate::composite::{check_composite_shapes, composite_reference, Composited};
 use crate::error::{RenderError, Result};
 use crate::fields::{check_field_shapes, field_network_reference};
-use crate::lifting::{check_lift_shapes, lift_views_reference};
+use crate::lifting::{check_lift_shapes, lift_views_reference, lift_views_with};
 use crate::trilinear::{check_lookup_shapes, trilinear_gather};
 
 /// A burn backend with the renderer's operations; every method has the reference as its default.
@@ -78,6 +79,26 @@ pub trait RenderOps: Backend {
         } else {
             trilinear_gather(volume, points)
         }
+    }
+
+    /// Whether [`RenderOps::trilinear_lookup`] is a device kernel of the backend itself (the GPU
+    /// kernels of `crate::cube` on burn-wgpu) whose backward is
+    /// [`RenderOps::trilinear_lookup_backward`]: an `Autodiff<B>` then makes one node of B's
+    /// lookup, and the lifting samples its maps with it.
+    const DEVICE_TRILINEAR: bool = false;
+
+    /// The backward of [`RenderOps::trilinear_lookup`]: `d volume` `[B, C, Z, Y, X]` and, with
+    /// `want_points`, `d points` `[B, N, 3]`, from the lookup's inputs and `grad` `[B, N, C]`.
+    /// The default runs the CPU kernel on host copies; a backend with
+    /// [`RenderOps::DEVICE_TRILINEAR`] overrides it with its device kernel.
+    fn trilinear_lookup_backward(
+        volume: Tensor<Self, 5>,
+        points: Tensor<Self, 3>,
+        grad: Tensor<Self, 3>,
+        want_points: bool,
+    ) -> Result<(Tensor<Self, 5>, Option<Tensor<Self, 3>>)> {
+        let grad = host_f32("grad", grad.into_data())?;
+        Ok(HostLookup::read(volume, points)?.backward(&grad, want_points))
     }
 
     /// Whether [`RenderOps::neus_composite`] runs the fused kernel (for an `Autodiff<B>`: whether
@@ -148,6 +169,8 @@ pub trait RenderOps: Backend {
     ) -> Result<Tensor<Self, 2>> {
         if Self::FUSED_LIFT {
             Ok(HostLift::read(features, points, mask, empty)?.forward())
+        } else if Self::DEVICE_TRILINEAR {
+            lift_views_with(Self::trilinear_lookup, features, points, mask, empty)
         } else {
             lift_views_reference(features, points, mask, empty)
         }
@@ -247,7 +270,7 @@ fn host_f32(what: &'static str, data: TensorData) -> Result<Vec<f32>> {
 /// A kernel's result on inputs this module has checked: the shapes were validated (by
 /// [`check_lookup_shapes`], [`check_composite_shapes`], [`check_field_shapes`]) and the buffers
 /// built from them, so an error is a defect here. `kernel` names it in the panic message.
-fn kernel_result<T>(kernel: &str, result: sslcounter_kernels::Result<T>) -> T {
+fn kernel_result<T, E: std::fmt::Display>(kernel: &str, result: std::result::Result<T, E>) -> T {
     result.unwrap_or_else(|e| {
         panic!("sslcounter-render: the fused {kernel} kernel rejected inputs whose shapes were checked: {e}")
     })
@@ -279,6 +302,62 @@ impl<B: Backend> Backward<B, 2> for TrilinearBackward {
             grads.register::<B>(node.id, d_points.into_primitive().tensor());
         }
     }
+}
+
+/// The autodiff node of a device lookup ([`RenderOps::DEVICE_TRILINEAR`]): it keeps the inputs
+/// (device tensors) and runs B's backward kernel.
+#[derive(Debug)]
+struct DeviceTrilinearBackward;
+
+impl<B: RenderOps> Backward<B, 2> for DeviceTrilinearBackward {
+    /// The volume `[B, C, Z, Y, X]` and the points `[B, N, 3]`.
+    type State = (B::FloatTensorPrimitive, B::FloatTensorPrimitive);
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let [volume_node, points_node] = ops.parents;
+        let grad = Tensor::<B, 3>::from_primitive(TensorPrimitive::Float(grads.consume::<B>(&ops.node)));
+        let (volume, points) = ops.state;
+        let (d_volume, d_points) = kernel_result(
+            "trilinear",
+            B::trilinear_lookup_backward(
+                Tensor::from_primitive(TensorPrimitive::Float(volume)),
+                Tensor::from_primitive(TensorPrimitive::Float(points)),
+                grad,
+                points_node.is_some(),
+            ),
+        );
+        if let Some(node) = volume_node {
+            grads.register::<B>(node.id, d_volume.into_primitive().tensor());
+        }
+        if let (Some(node), Some(d_points)) = (points_node, d_points) {
+            grads.register::<B>(node.id, d_points.into_primitive().tensor());
+        }
+    }
+}
+
+/// B's device lookup as one autodiff node ([`DeviceTrilinearBackward`]).
+fn device_lookup<B: RenderOps, C: CheckpointStrategy>(
+    volume: Tensor<Autodiff<B, C>, 5>,
+    points: Tensor<Autodiff<B, C>, 3>,
+) -> Result<Tensor<Autodiff<B, C>, 3>> {
+    check_lookup_shapes(&volume, &points)?;
+    let volume = volume.into_primitive().tensor();
+    let points = points.into_primitive().tensor();
+    let out = B::trilinear_lookup(
+        Tensor::from_primitive(TensorPrimitive::Float(volume.primitive.clone())),
+        Tensor::from_primitive(TensorPrimitive::Float(points.primitive.clone())),
+    )?
+    .into_primitive()
+    .tensor();
+    let out = match DeviceTrilinearBackward
+        .prepare::<C>([volume.node.clone(), points.node.clone()])
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(prep) => prep.finish((volume.primitive, points.primitive), out),
+        OpsKind::UnTracked(prep) => prep.finish(out),
+    };
+    Ok(Tensor::from_primitive(TensorPrimitive::Float(out)))
 }
 
 /// Values per ray of the fused compositing's packed output: depth, colour (3), density, opacity,
@@ -615,6 +694,9 @@ impl<B: RenderOps, C: CheckpointStrategy> RenderOps for Autodiff<B, C> {
     const FUSED_TRILINEAR: bool = B::FUSED_TRILINEAR;
 
     fn trilinear_lookup(volume: Tensor<Self, 5>, points: Tensor<Self, 3>) -> Result<Tensor<Self, 3>> {
+        if B::DEVICE_TRILINEAR && !B::FUSED_TRILINEAR {
+            return device_lookup::<B, C>(volume, points);
+        }
         if !B::FUSED_TRILINEAR {
             return trilinear_gather(volume, points);
         }
@@ -636,6 +718,8 @@ impl<B: RenderOps, C: CheckpointStrategy> RenderOps for Autodiff<B, C> {
         };
         Ok(Tensor::from_primitive(TensorPrimitive::Float(out)))
     }
+
+    const DEVICE_TRILINEAR: bool = B::DEVICE_TRILINEAR;
 
     const FUSED_COMPOSITE: bool = B::FUSED_COMPOSITE;
 
@@ -718,6 +802,9 @@ impl<B: RenderOps, C: CheckpointStrategy> RenderOps for Autodiff<B, C> {
         mask: Tensor<Self, 3>,
         empty: Tensor<Self, 1>,
     ) -> Result<Tensor<Self, 2>> {
+        if !B::FUSED_LIFT && B::DEVICE_TRILINEAR {
+            return lift_views_with(Self::trilinear_lookup, features, points, mask, empty);
+        }
         if !B::FUSED_LIFT {
             return lift_views_reference(features, points, mask, empty);
         }
@@ -759,9 +846,25 @@ impl RenderOps for burn::backend::Flex {
     const FUSED_LIFT: bool = true;
 }
 
-/// The reference (no GPU kernel yet).
+/// The trilinear lookup (and with it the lifting's sampling) as GPU kernels (`crate::cube`);
+/// compositing and the fields run the reference.
 #[cfg(feature = "wgpu")]
-impl RenderOps for burn::backend::Wgpu {}
+impl RenderOps for burn::backend::Wgpu {
+    const DEVICE_TRILINEAR: bool = true;
+
+    fn trilinear_lookup(volume: Tensor<Self, 5>, points: Tensor<Self, 3>) -> Result<Tensor<Self, 3>> {
+        crate::cube::trilinear_forward(volume, points)
+    }
+
+    fn trilinear_lookup_backward(
+        volume: Tensor<Self, 5>,
+        points: Tensor<Self, 3>,
+        grad: Tensor<Self, 3>,
+        want_points: bool,
+    ) -> Result<(Tensor<Self, 5>, Option<Tensor<Self, 3>>)> {
+        crate::cube::trilinear_backward(volume, points, grad, want_points)
+    }
+}
 
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::expect_used)]

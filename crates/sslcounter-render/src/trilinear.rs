@@ -28,14 +28,14 @@ use crate::ops::RenderOps;
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub enum TrilinearMethod {
     /// The backend's [`RenderOps::trilinear_lookup`] (the default): the fused CPU kernel on
-    /// burn-ndarray (f32) and burn-flex, one autodiff node with a hand-written backward under
-    /// `Autodiff`, and [`trilinear_gather`] on the other backends.
+    /// burn-ndarray (f32) and burn-flex, the GPU kernels on burn-wgpu, one autodiff node with a
+    /// hand-written backward under `Autodiff`, and [`trilinear_gather`] on the other backends.
     #[default]
     Fused,
     /// [`trilinear_gather`]: row selects of the 8 corners (4 on a one-cell-high volume) from the
     /// flattened volume (it reads `8 C` values per point where the slice method reads `4 C Z`,
     /// and at the benchmark shape its forward plus backward is over 20 times faster on ndarray;
-    /// see [`mod@crate::bench`]).
+    /// see the decoder harness of `sslcounter-bench`).
     Gather,
     /// [`trilinear_slices`]: burn's `grid_sample_2d` over all height slices, then linear
     /// interpolation along height.
