@@ -207,6 +207,15 @@ pub struct TrainConfig {
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     #[arg(long, action = ArgAction::Set, num_args = 0..=1, default_missing_value = "true", value_name = "BOOL")]
     pub equal_supervised_updates: bool,
+    /// With `equal_supervised_updates`: at most this many unlabeled samples per labeled one (a
+    /// budget; the unlabeled frames are still drawn in their own seeded order, each fewer
+    /// times). Unset: the pool's own share, `unlabeled / labeled` per labeled sample, so at 10 %
+    /// labels a run makes about 10 times the supervised-only run's steps.
+    ///
+    /// Left out of the JSON (and so of [`TrainConfig::hash`]) when unset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[arg(long, value_name = "RATIO")]
+    pub max_unlabeled_per_labeled: Option<f64>,
     /// Train each sample in one of the four symmetries of its scene box, drawn uniformly from
     /// the sample's seed: as it is, mirrored through the box's x or y mid-plane (cameras
     /// mirrored, images flipped), or turned half a turn about its vertical axis
@@ -271,6 +280,7 @@ impl TrainConfig {
             ssl_on_train: true,
             ssl_on_val: false,
             equal_supervised_updates: false,
+            max_unlabeled_per_labeled: None,
             mirror: false,
             weights: LossWeights::default(),
             depth_loss: None,
@@ -354,6 +364,21 @@ impl TrainConfig {
         }
         if self.checkpoint_every == 0 || self.log_every == 0 {
             return Err(TrainError::config("checkpoint_every / log_every", "must be at least 1"));
+        }
+        if let Some(ratio) = self.max_unlabeled_per_labeled {
+            if !(ratio.is_finite() && ratio >= 0.0) {
+                return Err(TrainError::config(
+                    "max_unlabeled_per_labeled",
+                    format!("must be finite and >= 0, got {ratio}"),
+                ));
+            }
+            if !self.equal_supervised_updates {
+                return Err(TrainError::config(
+                    "max_unlabeled_per_labeled",
+                    "caps the unlabeled samples added between supervised updates: it needs \
+                     equal_supervised_updates",
+                ));
+            }
         }
         Ok(())
     }

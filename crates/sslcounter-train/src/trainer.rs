@@ -225,11 +225,15 @@ fn build_pool<'a>(set: &'a TrainingSet, config: &TrainConfig) -> Vec<Entry<'a>> 
 /// With `equal_supervised_updates` the labeled samples are exactly those of the supervised-only
 /// run of the same seed and fraction (its `k`-th labeled sample: entry `pool_index(labeled,
 /// seed, k)`, rays seeded by `k`), and the extra entries are spread evenly between them, in
-/// their own seeded order, `extra / labeled` of them per labeled sample.
+/// their own seeded order, `spread / labeled` of them per labeled sample (`spread` is `extra`,
+/// or fewer under `max_unlabeled_per_labeled`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 struct Schedule {
     labeled: usize,
     extra: usize,
+    /// Extra samples per `labeled` labeled ones in equal mode: `extra`, capped at
+    /// `floor(max_unlabeled_per_labeled * labeled)`.
+    spread: usize,
     equal: bool,
     seed: u64,
 }
@@ -250,15 +254,20 @@ impl Schedule {
         self.labeled + self.extra
     }
 
-    /// Labeled samples among the first `j` (equal mode): `floor(j * labeled / pool)`.
+    /// Samples per `labeled` labeled ones in equal mode: `labeled + spread`.
+    fn cycle_len(&self) -> usize {
+        self.labeled + self.spread
+    }
+
+    /// Labeled samples among the first `j` (equal mode): `floor(j * labeled / cycle)`.
     fn labeled_before(&self, j: usize) -> usize {
-        ((j as u128 * self.labeled as u128) / self.pool_len() as u128) as usize
+        ((j as u128 * self.labeled as u128) / self.cycle_len() as u128) as usize
     }
 
     /// `(pool entry, ray sample index)` of sample `j`. Ray sample indices of extra entries start
     /// at `2^40`, apart from every labeled one.
     fn sample(&self, j: usize) -> (usize, u64) {
-        if !self.equal || self.extra == 0 {
+        if !self.equal || self.spread == 0 {
             return (pool_index(self.pool_len(), self.seed, j), j as u64);
         }
         let k = self.labeled_before(j);
@@ -274,9 +283,9 @@ impl Schedule {
     fn plan(&self, config: &TrainConfig) -> StepPlan {
         let global = config.batch_size;
         let base = config.steps * global;
-        let samples = if self.equal && self.extra > 0 {
+        let samples = if self.equal && self.spread > 0 {
             // The first sample after the `base`-th labeled one is where the run may stop.
-            let mut n = (base as u128 * self.pool_len() as u128).div_ceil(self.labeled as u128) as usize;
+            let mut n = (base as u128 * self.cycle_len() as u128).div_ceil(self.labeled as u128) as usize;
             while self.labeled_before(n) < base {
                 n += 1;
             }
@@ -286,7 +295,7 @@ impl Schedule {
         };
         let total_steps = samples.div_ceil(global);
         let samples = total_steps * global;
-        let supervised_samples = if self.equal && self.extra > 0 {
+        let supervised_samples = if self.equal && self.spread > 0 {
             self.labeled_before(samples)
         } else {
             (0..samples).filter(|&j| self.sample(j).0 < self.labeled).count()
@@ -305,9 +314,16 @@ pub fn step_plan(config: &TrainConfig, dataset: &Dataset) -> Result<StepPlan, Tr
 
 fn schedule_of(pool: &[Entry<'_>], config: &TrainConfig) -> Schedule {
     let labeled = pool.iter().filter(|e| matches!(e, Entry::Labeled(..))).count();
+    let extra = pool.len() - labeled;
+    let spread = match config.max_unlabeled_per_labeled {
+        // `validate` keeps the ratio finite and >= 0; the product saturates in the cast.
+        Some(ratio) => extra.min((ratio * labeled as f64).floor() as usize),
+        None => extra,
+    };
     Schedule {
         labeled,
-        extra: pool.len() - labeled,
+        extra,
+        spread,
         equal: config.equal_supervised_updates && labeled > 0,
         seed: config.seed,
     }
@@ -844,8 +860,8 @@ mod tests {
     #[test]
     fn equal_supervised_updates_repeat_the_supervised_only_schedule() {
         let (labeled, extra, seed) = (7, 10, 3);
-        let supervised_only = Schedule { labeled, extra: 0, equal: false, seed };
-        let ssl = Schedule { labeled, extra, equal: true, seed };
+        let supervised_only = Schedule { labeled, extra: 0, spread: 0, equal: false, seed };
+        let ssl = Schedule { labeled, extra, spread: extra, equal: true, seed };
         let config = TrainConfig { steps: 50, ..TrainConfig::tiny() };
         let plan = ssl.plan(&config);
         assert_eq!(plan.supervised_samples, 50);
@@ -869,10 +885,45 @@ mod tests {
         assert_eq!(extras.len(), extra);
         assert!(run.iter().filter(|(e, _)| *e >= labeled).all(|(_, r)| *r >= 1 << 40));
         // Off, or without extra entries, the schedule is the plain one.
-        let plain = Schedule { labeled, extra, equal: false, seed };
+        let plain = Schedule { labeled, extra, spread: extra, equal: false, seed };
         assert_eq!(plain.plan(&config).total_steps, 50);
         assert_eq!(plain.sample(5), (pool_index(labeled + extra, seed, 5), 5));
-        let no_extra = Schedule { labeled, extra: 0, equal: true, seed };
+        let no_extra = Schedule { labeled, extra: 0, spread: 0, equal: true, seed };
         assert_eq!(no_extra.plan(&config).total_steps, 50);
+    }
+
+    #[test]
+    fn a_cap_on_unlabeled_samples_shortens_the_run_and_keeps_the_supervised_schedule() {
+        // 10 % labels: 4 labeled, 36 unlabeled entries; at most one unlabeled per labeled.
+        let (labeled, extra, seed) = (4, 36, 5);
+        let config = TrainConfig {
+            steps: 50,
+            equal_supervised_updates: true,
+            max_unlabeled_per_labeled: Some(1.0),
+            ..TrainConfig::tiny()
+        };
+        config.validate().unwrap();
+        let capped = Schedule { labeled, extra, spread: labeled, equal: true, seed };
+        let plan = capped.plan(&config);
+        assert_eq!((plan.supervised_samples, plan.total_steps), (50, 100));
+        let uncapped = Schedule { spread: extra, ..capped };
+        assert_eq!(uncapped.plan(&config).total_steps, 500);
+        let run: Vec<(usize, u64)> = (0..plan.samples).map(|j| capped.sample(j)).collect();
+        let supervised_only = Schedule { labeled, extra: 0, spread: 0, equal: false, seed };
+        let own: Vec<(usize, u64)> = run.iter().copied().filter(|(e, _)| *e < labeled).collect();
+        assert_eq!(own, (0..50).map(|j| supervised_only.sample(j)).collect::<Vec<_>>());
+        // The unlabeled samples alternate with the labeled ones and run through all 36 entries
+        // in their own order, as the uncapped run's do.
+        assert!(run.chunks(2).all(|pair| (pair[0].0 < labeled) != (pair[1].0 < labeled)));
+        let extras: Vec<(usize, u64)> = run.iter().copied().filter(|(e, _)| *e >= labeled).collect();
+        let uncapped_extras: Vec<(usize, u64)> =
+            (0..500).map(|j| uncapped.sample(j)).filter(|(e, _)| *e >= labeled).take(50).collect();
+        assert_eq!(extras, uncapped_extras);
+        assert_eq!(extras.iter().map(|(e, _)| *e).collect::<std::collections::BTreeSet<_>>().len(), extra);
+        // Without equal updates the cap is refused, as is a negative one.
+        let refused = TrainConfig { equal_supervised_updates: false, ..config.clone() };
+        assert!(refused.validate().unwrap_err().to_string().contains("max_unlabeled_per_labeled"));
+        let negative = TrainConfig { max_unlabeled_per_labeled: Some(-1.0), ..config };
+        assert!(negative.validate().is_err());
     }
 }

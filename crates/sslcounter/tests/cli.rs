@@ -81,6 +81,7 @@ fn the_training_config_is_the_command_line() {
     let fields = serde_json::to_value(sslcounter_train::TrainConfig {
         batch_size: 2,
         equal_supervised_updates: true,
+        max_unlabeled_per_labeled: Some(1.0),
         mirror: true,
         depth_loss: Some(sslcounter_train::DepthLoss::SsiDepth),
         density_consistency: sslcounter_train::DensityConsistency::ScaledComposite,

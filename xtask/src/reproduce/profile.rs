@@ -81,6 +81,14 @@ impl Profile {
     }
 }
 
+/// At most this many unlabeled steps per supervised one in a self-supervised cell below 100 %
+/// labels (`max_unlabeled_per_labeled`). Without a cap a run at 10 % labels would make about ten
+/// times the supervised-only run's steps (30000 at the `cpu` profile's 3000, about four hours
+/// per cell on a 2-core machine); with one unlabeled step per supervised one it makes twice as
+/// many, and each unlabeled `small` training frame is still visited about 11 (`citystreet`,
+/// 270 of 300 frames) to 21 times (`cvcs`, 144 of 160). At 70 % labels the pool's own share (0.43) is below the cap, so nothing changes there.
+pub(crate) const UNLABELED_PER_LABELED: f64 = 1.0;
+
 /// What a cell changes in the base config.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub(crate) struct Variant {
@@ -137,7 +145,8 @@ impl Variant {
     /// The base config with this variant and `seed` applied. A self-supervised variant makes
     /// as many supervised updates as the supervised-only run of its fraction, on the same
     /// labeled frames in the same order with the same rays (`equal_supervised_updates`), its
-    /// unlabeled steps added between them, so the pair differs in the SSL terms only.
+    /// unlabeled steps added between them, so the pair differs in the SSL terms only; below
+    /// 100 % labels at most [`UNLABELED_PER_LABELED`] unlabeled steps per supervised one.
     pub(crate) fn config(&self, base: &TrainConfig, seed: u64) -> TrainConfig {
         let mut c = base.clone();
         c.labeled_fraction = self.fraction;
@@ -146,6 +155,9 @@ impl Variant {
             return c.without_ssl();
         }
         c.equal_supervised_updates = true;
+        if self.fraction < 1.0 {
+            c.max_unlabeled_per_labeled = Some(UNLABELED_PER_LABELED);
+        }
         c.ssl_on_train = self.ssl_train;
         c.ssl_on_val = self.ssl_val;
         if !self.depth {

@@ -306,3 +306,16 @@ fn the_check_passes_on_an_up_to_date_region_and_names_the_file_otherwise() {
     let err = format!("{:#}", check_generated_region(&missing, md, "../results/cpu/").unwrap_err());
     assert!(err.contains("missing.md"), "{err}");
 }
+
+#[test]
+fn self_supervised_cells_below_full_labels_cap_their_unlabeled_steps() {
+    let base = profile::Profile::named("cpu").unwrap().base;
+    let at = |v: profile::Variant| v.config(&base, 0);
+    let ssl_10 = at(profile::Variant::ssl(0.1, false));
+    assert!(ssl_10.equal_supervised_updates);
+    assert_eq!(ssl_10.max_unlabeled_per_labeled, Some(profile::UNLABELED_PER_LABELED));
+    ssl_10.validate().unwrap();
+    // The 100 % cells (shared with Tables 1-3) and the supervised-only cells are unchanged.
+    assert_eq!(at(profile::Variant::ssl(1.0, false)).max_unlabeled_per_labeled, None);
+    assert_eq!(at(profile::Variant::no_ssl(0.1)).max_unlabeled_per_labeled, None);
+}
