@@ -93,19 +93,21 @@ fn point_corners(volume: &Tensor<f32>, points: &Tensor<f32>, b: usize, p: usize)
     }
 }
 
+/// `(batch entry, point, channel)` of this unit, one unit per value of `per_value` `[B, N, C]`.
+#[cube]
+fn unit_of(per_value: &Tensor<f32>) -> (usize, usize, usize) {
+    let channels = per_value.shape(2);
+    let point = ABSOLUTE_POS / channels;
+    (point / per_value.shape(1), point % per_value.shape(1), ABSOLUTE_POS % channels)
+}
+
 /// `out [B, N, C] = lookup(volume [B, Z, Y, X, C], points [B, N, 3])`, one unit per output value.
 #[cube(launch)]
 fn trilinear_forward_kernel(volume: &Tensor<f32>, points: &Tensor<f32>, output: &mut Tensor<f32>) {
-    let channels = output.shape(2);
-    let n_points = output.shape(1);
-    if ABSOLUTE_POS >= output.shape(0) * n_points * channels {
+    if ABSOLUTE_POS >= output.shape(0) * output.shape(1) * output.shape(2) {
         terminate!();
     }
-    let ch = ABSOLUTE_POS % channels;
-    let point = ABSOLUTE_POS / channels;
-    let p = point % n_points;
-    let b = point / n_points;
-
+    let (b, p, ch) = unit_of(output);
     let k = point_corners(volume, points, b, p);
     let c = ch * volume.stride(4);
     let (gz0, gz1) = k.wz;
@@ -187,15 +189,10 @@ fn trilinear_volume_backward_kernel<A: FloatAdd>(
     grad: &Tensor<f32>,
     grad_volume: &mut Tensor<Atomic<A::Word>>,
 ) {
-    let channels = grad.shape(2);
-    let n_points = grad.shape(1);
-    if ABSOLUTE_POS >= grad.shape(0) * n_points * channels {
+    if ABSOLUTE_POS >= grad.shape(0) * grad.shape(1) * grad.shape(2) {
         terminate!();
     }
-    let ch = ABSOLUTE_POS % channels;
-    let point = ABSOLUTE_POS / channels;
-    let p = point % n_points;
-    let b = point / n_points;
+    let (b, p, ch) = unit_of(grad);
     let g = grad[b * grad.stride(0) + p * grad.stride(1) + ch * grad.stride(2)];
 
     let k = point_corners(volume, points, b, p);
