@@ -28,8 +28,9 @@
 //! about 3e-5), which the reference sigmoid then used and burn's division backward still uses
 //! (docs/experiments.md section 12). Those numbers predate two changes: the sigmoid divides now,
 //! and ndarray and flex composite with the same fused kernel, so `composite.*` compares the kernel
-//! with itself there (and with the reference on wgpu), while `composite_reference.*` compares the
-//! tensor reference across all three. The tolerances leave room for
+//! with itself there (and with wgpu's GPU kernel, within 8.8e-7 on lavapipe), while
+//! `composite_reference.*` compares the tensor reference across all three. On wgpu
+//! `trilinear_fused.*` and `lifting.*` run the GPU lookup kernels. The tolerances leave room for
 //! other CPUs and GPUs, though the AVX2 numbers are within a factor of two of them.
 //!
 //! The wgpu part needs a Vulkan (or Metal / DirectX) adapter. CI installs Mesa's software

@@ -1,5 +1,9 @@
 //! GPU kernels for [`crate::ops::RenderOps`] on burn's cubecl backends (burn-wgpu here): the
-//! trilinear lookup, forward and backward.
+//! trilinear lookup and the NeuS compositing, forward and backward.
+//!
+//! The compositing replaces about 100 small tensor ops (and their backward) with two kernels of
+//! one unit per ray, the transcription of `sslcounter_kernels::composite` (same formulas, clamp
+//! conventions and summation order along a ray; the rays' `d beta` summed by burn).
 //!
 //! Why hand-written: burn 0.21's GPU backward of a row `select` (which the reference lookup,
 //! [`crate::trilinear::trilinear_gather`], is made of) runs one thread per channel looping over
@@ -27,6 +31,7 @@ use burn_cubecl::{
 };
 use cubecl::{calculate_cube_count_elemwise, features::AtomicUsage, ir::FloatKind, prelude::*};
 
+use crate::composite::check_composite_shapes;
 use crate::error::Result;
 use crate::trilinear::check_lookup_shapes;
 
@@ -403,6 +408,347 @@ fn backward_with<R: CubeRuntime>(
     Ok((grad_volume, grad_points))
 }
 
+/// The NeuS constants of the compositing kernels (`sslcounter_kernels::composite`): the opacity
+/// ratio's guard, the transmittance floor and the sigmoid argument's clamp.
+#[derive(CubeLaunch, CubeType, Clone, Copy)]
+struct NeusConstants {
+    guard: f32,
+    floor: f32,
+    limit: f32,
+}
+
+impl NeusConstants {
+    fn launch_arg<R: CubeRuntime>() -> NeusConstantsLaunch<R> {
+        NeusConstantsLaunch::new(
+            sslcounter_kernels::composite::ALPHA_GUARD,
+            sslcounter_kernels::composite::TRANSMITTANCE_EPS,
+            sslcounter_kernels::composite::SIGMOID_LIMIT,
+        )
+    }
+}
+
+/// `(phi, exp(-clamp(x)))` of `x = beta s`: the clamped sigmoid of the reference.
+#[cube]
+fn sigmoid(x: f32, c: &NeusConstants) -> (f32, f32) {
+    let e = (-clamp(x, -c.limit, c.limit)).exp();
+    (1.0 / (e + 1.0), e)
+}
+
+/// `max(keep, floor)` (burn's `clamp_min`).
+#[cube]
+fn floor_keep(keep: f32, c: &NeusConstants) -> f32 {
+    select(keep < c.floor, c.floor, keep)
+}
+
+/// The interval value of entry `i` of a ray's `m` values at `at + q * stride`: `(v_i + v_{i+1}) /
+/// 2`, or `v_{m-1}` for the last entry.
+#[cube]
+fn interval(values: &Tensor<f32>, at: usize, stride: usize, i: usize, m: usize) -> f32 {
+    let mut v = values[at + i * stride];
+    if i + 1 < m {
+        v = (v + values[at + (i + 1) * stride]) * 0.5;
+    }
+    v
+}
+
+/// NeuS compositing, one unit per ray: `packed [K, 6 + M]` = depth, colour (3), density,
+/// opacity, then the `M` weights (the layout of `ops::PACKED_HEAD`), from `t`, `sdf`,
+/// `densities` `[K, M]`, `colours` `[K, M, 3]` and `beta` `[1]`.
+#[cube(launch)]
+fn composite_forward_kernel(
+    t: &Tensor<f32>,
+    sdf: &Tensor<f32>,
+    colours: &Tensor<f32>,
+    densities: &Tensor<f32>,
+    beta: &Tensor<f32>,
+    packed: &mut Tensor<f32>,
+    c: &NeusConstants,
+) {
+    let k = ABSOLUTE_POS;
+    if k >= t.shape(0) {
+        terminate!();
+    }
+    let m = t.shape(1);
+    let b = beta[0];
+    let (ts, ss, cs, ds) =
+        (k * t.stride(0), k * sdf.stride(0), k * colours.stride(0), k * densities.stride(0));
+    let out = k * packed.stride(0);
+    let ps = packed.stride(1);
+    let mut depth = 0.0f32;
+    let mut r = 0.0f32;
+    let mut g = 0.0f32;
+    let mut bl = 0.0f32;
+    let mut dens = 0.0f32;
+    let mut opacity = 0.0f32;
+    let (first, _e) = sigmoid(sdf[ss] * b, c);
+    let mut phi = first;
+    // The running log-transmittance `S_i = sum_{q < i} ln(max(1 - alpha_q, floor))`.
+    let mut log_t = 0.0f32;
+    let mut trans = 1.0f32;
+    for i in 0..m {
+        let mut alpha = 0.0f32;
+        let mut next = phi;
+        if i + 1 < m {
+            let (n, _e) = sigmoid(sdf[ss + (i + 1) * sdf.stride(1)] * b, c);
+            next = n;
+            alpha = clamp((phi - next + c.guard) / (phi + c.guard), 0.0f32, 1.0f32);
+        }
+        let w = trans * alpha;
+        depth += w * interval(t, ts, t.stride(1), i, m);
+        r += w * interval(colours, cs, colours.stride(1), i, m);
+        g += w * interval(colours, cs + colours.stride(2), colours.stride(1), i, m);
+        bl += w * interval(colours, cs + 2 * colours.stride(2), colours.stride(1), i, m);
+        dens += w * interval(densities, ds, densities.stride(1), i, m);
+        opacity += w;
+        packed[out + (6 + i) * ps] = w;
+        log_t += floor_keep(1.0 - alpha, c).ln();
+        trans = log_t.exp();
+        phi = next;
+    }
+    packed[out] = depth;
+    packed[out + ps] = r;
+    packed[out + 2 * ps] = g;
+    packed[out + 3 * ps] = bl;
+    packed[out + 4 * ps] = dens;
+    packed[out + 5 * ps] = opacity;
+}
+
+/// Adds a composited value's gradient `dv = w g` to its interval's inputs (half to each end, all
+/// to the last entry) at `at + q * stride` of `grad`.
+#[cube]
+fn spread_interval(grad: &mut Tensor<f32>, at: usize, stride: usize, i: usize, m: usize, dv: f32) {
+    if i + 1 < m {
+        grad[at + i * stride] += 0.5 * dv;
+        grad[at + (i + 1) * stride] += 0.5 * dv;
+    } else {
+        grad[at + i * stride] += dv;
+    }
+}
+
+/// The backward of [`composite_forward_kernel`], one unit per ray (`m`, comptime, is `M`, the
+/// length of the ray's working arrays): from the packed output's gradient `grad [K, 6 + M]` to
+/// `d t`, `d sdf`, `d densities` `[K, M]`, `d colours` `[K, M, 3]` (all zeroed by the caller)
+/// and the ray's part of `d beta`, `dbeta [K]`. The derivatives are those of
+/// `sslcounter_kernels::composite_backward` (its clamp conventions and closed forms), with the
+/// suffix sum of the transmittance taken in the same reverse order.
+#[cube(launch)]
+#[allow(clippy::too_many_arguments)]
+fn composite_backward_kernel(
+    t: &Tensor<f32>,
+    sdf: &Tensor<f32>,
+    colours: &Tensor<f32>,
+    densities: &Tensor<f32>,
+    beta: &Tensor<f32>,
+    grad: &Tensor<f32>,
+    dt: &mut Tensor<f32>,
+    dsdf: &mut Tensor<f32>,
+    dcolours: &mut Tensor<f32>,
+    ddensities: &mut Tensor<f32>,
+    dbeta: &mut Tensor<f32>,
+    c: &NeusConstants,
+    #[comptime] m: usize,
+) {
+    let k = ABSOLUTE_POS;
+    if k >= t.shape(0) {
+        terminate!();
+    }
+    let b = beta[0];
+    let (ts, ss, cs, ds) =
+        (k * t.stride(0), k * sdf.stride(0), k * colours.stride(0), k * densities.stride(0));
+    let (tq, sq, cq, cc, dq) =
+        (t.stride(1), sdf.stride(1), colours.stride(1), colours.stride(2), densities.stride(1));
+    let gs = k * grad.stride(0);
+    let gp = grad.stride(1);
+    let (g_depth, g_r, g_g, g_b) = (grad[gs], grad[gs + gp], grad[gs + 2 * gp], grad[gs + 3 * gp]);
+    let (g_dens, g_opacity) = (grad[gs + 4 * gp], grad[gs + 5 * gp]);
+
+    let mut phi = Array::<f32>::new(m);
+    let mut ratio = Array::<f32>::new(m);
+    let mut trans = Array::<f32>::new(m);
+    let mut dw = Array::<f32>::new(m);
+    let mut dphi = Array::<f32>::new(m);
+    // `d S_i`, the gradient of the log-transmittance sum: `d w_i w_i`.
+    let mut d_log_t = Array::<f32>::new(m);
+    for j in 0..m {
+        let (p, _e) = sigmoid(sdf[ss + j * sq] * b, c);
+        phi[j] = p;
+        dphi[j] = 0.0;
+    }
+    // The forward again: ratio, alpha, transmittance, weights; d w and the interval inputs'
+    // gradients.
+    let mut log_t = 0.0f32;
+    let mut tr = 1.0f32;
+    for j in 0..m {
+        let mut alpha = 0.0f32;
+        if j + 1 < m {
+            let r = (phi[j] - phi[j + 1] + c.guard) / (phi[j] + c.guard);
+            ratio[j] = r;
+            alpha = clamp(r, 0.0f32, 1.0f32);
+        }
+        trans[j] = tr;
+        let w = tr * alpha;
+        let mut d = g_depth * interval(t, ts, tq, j, m);
+        d += g_r * interval(colours, cs, cq, j, m);
+        d += g_g * interval(colours, cs + cc, cq, j, m);
+        d += g_b * interval(colours, cs + 2 * cc, cq, j, m);
+        d += g_dens * interval(densities, ds, dq, j, m);
+        d += g_opacity;
+        d += grad[gs + (6 + j) * gp];
+        dw[j] = d;
+        d_log_t[j] = d * w;
+        spread_interval(dt, k * dt.stride(0), dt.stride(1), j, m, w * g_depth);
+        let dc = k * dcolours.stride(0);
+        spread_interval(dcolours, dc, dcolours.stride(1), j, m, w * g_r);
+        spread_interval(dcolours, dc + dcolours.stride(2), dcolours.stride(1), j, m, w * g_g);
+        spread_interval(dcolours, dc + 2 * dcolours.stride(2), dcolours.stride(1), j, m, w * g_b);
+        spread_interval(ddensities, k * ddensities.stride(0), ddensities.stride(1), j, m, w * g_dens);
+        log_t += floor_keep(1.0 - alpha, c).ln();
+        tr = log_t.exp();
+    }
+    let mut dbeta_ray = 0.0f32;
+    if m >= 2 {
+        // w = T alpha, T_i = exp(S_i): d alpha_q = d w_q T_q - (sum_{i > q} d w_i w_i) / keep_q.
+        let mut acc = 0.0f32;
+        for step in 0..m - 1 {
+            let q = m - 2 - step;
+            acc += d_log_t[q + 1];
+            let keep = 1.0 - clamp(ratio[q], 0.0f32, 1.0f32);
+            let from_t = select(keep < c.floor, 0.0f32, -acc / keep);
+            dw[q] = dw[q] * trans[q] + from_t;
+        }
+        // alpha_q = clamp(ratio_q) -> d phi.
+        for q in 0..m - 1 {
+            let r = ratio[q];
+            let passes = !(r < 0.0) && !(r > 1.0);
+            let dr = select(passes, dw[q], 0.0f32);
+            let den = phi[q] + c.guard;
+            dphi[q] += dr * phi[q + 1] / (den * den);
+            dphi[q + 1] -= dr / den;
+        }
+        // phi = sigmoid(clamp(beta s)).
+        for j in 0..m {
+            let s = sdf[ss + j * sq];
+            let x = s * b;
+            let (p, e) = sigmoid(x, c);
+            let passes = !(x < -c.limit) && !(x > c.limit);
+            let dx = select(passes, dphi[j] * e * p * p, 0.0f32);
+            dsdf[k * dsdf.stride(0) + j * dsdf.stride(1)] = dx * b;
+            dbeta_ray += dx * s;
+        }
+    }
+    dbeta[k] = dbeta_ray;
+}
+
+/// The tensors of a compositing call: `t`, `sdf`, `densities` `[K, M]`, `colours` `[K, M, 3]`,
+/// `beta` `[1]`.
+pub(crate) struct CompositeTensors<R: CubeRuntime> {
+    pub(crate) t: BurnTensor<Cube<R>, 2>,
+    pub(crate) sdf: BurnTensor<Cube<R>, 2>,
+    pub(crate) colours: BurnTensor<Cube<R>, 3>,
+    pub(crate) densities: BurnTensor<Cube<R>, 2>,
+    pub(crate) beta: BurnTensor<Cube<R>, 1>,
+}
+
+/// The same as contiguous device tensors.
+struct CompositeArgs<R: CubeRuntime> {
+    t: CubeTensor<R>,
+    sdf: CubeTensor<R>,
+    colours: CubeTensor<R>,
+    densities: CubeTensor<R>,
+    beta: CubeTensor<R>,
+}
+
+impl<R: CubeRuntime> CompositeTensors<R> {
+    fn contiguous(self) -> Result<(CompositeArgs<R>, usize, usize)> {
+        check_composite_shapes(&self.t, &self.sdf, &self.colours, &self.densities, &self.beta)?;
+        let [k, m] = self.t.dims();
+        let args = CompositeArgs {
+            t: into_contiguous(primitive(self.t)),
+            sdf: into_contiguous(primitive(self.sdf)),
+            colours: into_contiguous(primitive(self.colours)),
+            densities: into_contiguous(primitive(self.densities)),
+            beta: into_contiguous(primitive(self.beta)),
+        };
+        Ok((args, k, m))
+    }
+}
+
+/// The packed compositing output `[K, 6 + M]` (depth, colour, density, opacity, weights).
+pub(crate) fn composite_forward<R: CubeRuntime>(
+    inputs: CompositeTensors<R>,
+) -> Result<BurnTensor<Cube<R>, 2>> {
+    let (a, k, m) = inputs.contiguous()?;
+    let client = a.t.client.clone();
+    let packed = zeros_client(client.clone(), a.t.device.clone(), Shape::new([k, 6 + m]), DType::F32);
+    if k > 0 && m > 0 {
+        let (dim, count) = launch_shape(&client, k);
+        composite_forward_kernel::launch::<R>(
+            &client,
+            count,
+            dim,
+            a.t.into_tensor_arg(),
+            a.sdf.into_tensor_arg(),
+            a.colours.into_tensor_arg(),
+            a.densities.into_tensor_arg(),
+            a.beta.into_tensor_arg(),
+            packed.clone().into_tensor_arg(),
+            NeusConstants::launch_arg::<R>(),
+        );
+    }
+    Ok(tensor(packed))
+}
+
+/// The gradients of a compositing call's inputs, in the order of [`CompositeTensors`].
+pub(crate) type CompositeGradTensors<R> = (
+    BurnTensor<Cube<R>, 2>,
+    BurnTensor<Cube<R>, 2>,
+    BurnTensor<Cube<R>, 3>,
+    BurnTensor<Cube<R>, 2>,
+    BurnTensor<Cube<R>, 1>,
+);
+
+/// The backward of [`composite_forward`] from the packed output's gradient `grad [K, 6 + M]`:
+/// `(d t, d sdf, d colours, d densities, d beta)`.
+pub(crate) fn composite_backward<R: CubeRuntime>(
+    inputs: CompositeTensors<R>,
+    grad: BurnTensor<Cube<R>, 2>,
+) -> Result<CompositeGradTensors<R>> {
+    let (a, k, m) = inputs.contiguous()?;
+    let client = a.t.client.clone();
+    let device = a.t.device.clone();
+    let zeros = |shape: Shape| zeros_client(client.clone(), device.clone(), shape, DType::F32);
+    let (dt, dsdf, dcolours, ddensities) = (
+        zeros(Shape::new([k, m])),
+        zeros(Shape::new([k, m])),
+        zeros(Shape::new([k, m, 3])),
+        zeros(Shape::new([k, m])),
+    );
+    let dbeta = zeros(Shape::new([k]));
+    if k > 0 && m > 0 {
+        let (dim, count) = launch_shape(&client, k);
+        composite_backward_kernel::launch::<R>(
+            &client,
+            count,
+            dim,
+            a.t.into_tensor_arg(),
+            a.sdf.into_tensor_arg(),
+            a.colours.into_tensor_arg(),
+            a.densities.into_tensor_arg(),
+            a.beta.into_tensor_arg(),
+            into_contiguous(primitive(grad)).into_tensor_arg(),
+            dt.clone().into_tensor_arg(),
+            dsdf.clone().into_tensor_arg(),
+            dcolours.clone().into_tensor_arg(),
+            ddensities.clone().into_tensor_arg(),
+            dbeta.clone().into_tensor_arg(),
+            NeusConstants::launch_arg::<R>(),
+            m,
+        );
+    }
+    let dbeta = tensor::<Cube<R>, 1>(dbeta).sum();
+    Ok((tensor(dt), tensor(dsdf), tensor(dcolours), tensor(ddensities), dbeta))
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
@@ -549,5 +895,119 @@ mod tests {
         assert!(rel_diff(&fused.0, &reference.0) < 1e-5);
         assert!(rel_diff(&fused.1, &reference.1) < 1e-5);
         assert!(rel_diff(&fused.2, &reference.2) < 1e-4);
+    }
+
+    /// `t`, `sdf`, `colours`, `densities` of `k` rays of `m` samples: increasing distances, an
+    /// SDF that falls through zero with noise (so some opacity ratios clamp), values in `[0, 1)`.
+    fn composite_inputs(k: usize, m: usize, seed: u64) -> [Vec<f32>; 4] {
+        let jitter = values(k * m, seed, 0.0, 0.05);
+        let noise = values(k * m, seed + 1, -0.15, 0.15);
+        let t: Vec<f32> = (0..k * m).map(|i| 1.0 + (i % m) as f32 * 0.06 + jitter[i]).collect();
+        let sdf: Vec<f32> = (0..k * m).map(|i| 0.5 - (i % m) as f32 / m as f32 + noise[i]).collect();
+        [t, sdf, values(k * m * 3, seed + 2, 0.0, 1.0), values(k * m, seed + 3, 0.0, 1.0)]
+    }
+
+    #[test]
+    fn the_compositing_kernels_equal_the_cpu_kernel_forward_and_backward() {
+        let Some(device) = device() else { return };
+        let cpu = Default::default();
+        // M = 1 and 2 (the edge cases of the opacity), 32; beta sharp enough to saturate some
+        // sigmoids at 300.
+        for (case, (k, m, beta)) in
+            [(5, 1, 20.0f32), (7, 2, 20.0), (300, 32, 20.0), (64, 32, 300.0)].into_iter().enumerate()
+        {
+            let [t, sdf, col, dens] = composite_inputs(k, m, 50 + case as u64);
+            let grad = values(k * (6 + m), 60 + case as u64, -1.0, 1.0);
+            let host_args = || {
+                (
+                    on::<Host, 2>(&t, [k, m], &cpu),
+                    on::<Host, 2>(&sdf, [k, m], &cpu),
+                    on::<Host, 3>(&col, [k, m, 3], &cpu),
+                    on::<Host, 2>(&dens, [k, m], &cpu),
+                    on::<Host, 1>(&[beta], [1], &cpu),
+                )
+            };
+            let gpu_args = || CompositeTensors::<WgpuRuntime> {
+                t: on(&t, [k, m], &device),
+                sdf: on(&sdf, [k, m], &device),
+                colours: on(&col, [k, m, 3], &device),
+                densities: on(&dens, [k, m], &device),
+                beta: on(&[beta], [1], &device),
+            };
+            let (ht, hs, hc, hd, hb) = host_args();
+            let want = host(Host::neus_composite_packed(ht, hs, hc, hd, hb).unwrap());
+            let got = host(composite_forward(gpu_args()).unwrap());
+            let d = rel_diff(&want, &got);
+            assert!(d < 1e-5, "case {case}: packed output differs by {d}");
+            let (ht, hs, hc, hd, hb) = host_args();
+            let want = Host::neus_composite_packed_backward(ht, hs, hc, hd, hb, on(&grad, [k, 6 + m], &cpu))
+                .unwrap();
+            let got = composite_backward(gpu_args(), on(&grad, [k, 6 + m], &device)).unwrap();
+            let pairs = [
+                ("t", host(want.0), host(got.0)),
+                ("sdf", host(want.1), host(got.1)),
+                ("colours", host(want.2), host(got.2)),
+                ("densities", host(want.3), host(got.3)),
+                ("beta", host(want.4), host(got.4)),
+            ];
+            for (name, w, g) in pairs {
+                let d = rel_diff(&w, &g);
+                assert!(d < 1e-4, "case {case}: d {name} differs by {d}");
+            }
+        }
+    }
+
+    #[test]
+    fn autodiff_composites_on_the_device_with_the_references_gradients() {
+        let Some(device) = device() else { return };
+        type Ad = Autodiff<Wgpu>;
+        const { assert!(<Ad as RenderOps>::DEVICE_COMPOSITE) };
+        let (k, m) = (40, 16);
+        let [t, sdf, col, dens] = composite_inputs(k, m, 70);
+        let weights = values(k * (6 + m), 71, -1.0, 1.0);
+        let run = |fused: bool| {
+            let sdf_t = on::<Ad, 2>(&sdf, [k, m], &device).require_grad();
+            let col_t = on::<Ad, 3>(&col, [k, m, 3], &device).require_grad();
+            let dens_t = on::<Ad, 2>(&dens, [k, m], &device).require_grad();
+            let beta_t = on::<Ad, 1>(&[20.0], [1], &device).require_grad();
+            let args = (
+                on::<Ad, 2>(&t, [k, m], &device),
+                sdf_t.clone(),
+                col_t.clone(),
+                dens_t.clone(),
+                beta_t.clone(),
+            );
+            let out = if fused {
+                Ad::neus_composite(args.0, args.1, args.2, args.3, args.4)
+            } else {
+                crate::composite::composite_reference(args.0, args.1, args.2, args.3, args.4)
+            }
+            .unwrap();
+            let packed = BurnTensor::cat(
+                vec![
+                    out.depth.unsqueeze_dim(1),
+                    out.colour,
+                    out.density.unsqueeze_dim(1),
+                    out.opacity.unsqueeze_dim(1),
+                    out.weights,
+                ],
+                1,
+            );
+            let loss = (packed.clone() * on::<Ad, 2>(&weights, [k, 6 + m], &device)).sum();
+            let grads = loss.backward();
+            let g = |x: BurnTensor<Ad, 2>| host(x.grad(&grads).unwrap());
+            [
+                host(packed),
+                g(sdf_t),
+                host(col_t.grad(&grads).unwrap()),
+                g(dens_t),
+                host(beta_t.grad(&grads).unwrap()),
+            ]
+        };
+        let (fused, reference) = (run(true), run(false));
+        for (i, name) in ["outputs", "d sdf", "d colours", "d densities", "d beta"].iter().enumerate() {
+            let d = rel_diff(&fused[i], &reference[i]);
+            assert!(d < 1e-3, "{name} differs from the reference by {d}");
+        }
     }
 }

@@ -12,7 +12,7 @@
 //! | --- | --- | --- | --- | --- |
 //! | burn-ndarray (f32), burn-flex | the fused CPU kernel of `sslcounter-kernels`, forward and backward | the same | the same | the same |
 //! | `Autodiff<B>` | B's fused kernel as one autodiff node with a hand-written backward, if B has one; else the reference under burn's autodiff | the same | the same | the same |
-//! | burn-wgpu | GPU kernels (`crate::cube`: cubecl, atomic-add backward), one autodiff node with their backward under `Autodiff` ([`RenderOps::DEVICE_TRILINEAR`]) | the reference ([`crate::composite::composite_reference`]) | the reference ([`crate::fields::field_network_reference`]) | the GPU lookup on each map, then [`crate::lifting::view_statistics`] |
+//! | burn-wgpu | GPU kernels (`crate::cube`: cubecl, atomic-add backward), one autodiff node with their backward under `Autodiff` ([`RenderOps::DEVICE_TRILINEAR`]) | a GPU kernel, one unit per ray, the same under `Autodiff` ([`RenderOps::DEVICE_COMPOSITE`]) | the reference ([`crate::fields::field_network_reference`]) | the GPU lookup on each map, then [`crate::lifting::view_statistics`] |
 //! | burn-ndarray (f64) | the reference ([`crate::trilinear::trilinear_gather`]) | the reference | the reference | the reference ([`crate::lifting::lift_views_reference`]) |
 //!
 //! burn's autodiff nodes have one output each, so the compositing node's output packs every
@@ -121,9 +121,46 @@ pub trait RenderOps: Backend {
         if Self::FUSED_COMPOSITE {
             let host = HostComposite::read(t, sdf, colours, densities, beta)?;
             Ok(unpack(host.forward(), host.m))
+        } else if Self::DEVICE_COMPOSITE {
+            let m = t.dims()[1];
+            Ok(unpack(Self::neus_composite_packed(t, sdf, colours, densities, beta)?, m))
         } else {
             composite_reference(t, sdf, colours, densities, beta)
         }
+    }
+
+    /// Whether [`RenderOps::neus_composite_packed`] is a device kernel of the backend itself
+    /// (the GPU kernel of `crate::cube` on burn-wgpu) with the backward
+    /// [`RenderOps::neus_composite_packed_backward`]: [`RenderOps::neus_composite`] then runs it,
+    /// and an `Autodiff<B>` makes one node of it.
+    const DEVICE_COMPOSITE: bool = false;
+
+    /// NeuS compositing (inputs as [`RenderOps::neus_composite`]) packed into one tensor
+    /// `[K, 6 + M]`: depth, colour (3), density, opacity, then the `M` weights. The default runs
+    /// the CPU kernel on host copies.
+    fn neus_composite_packed(
+        t: Tensor<Self, 2>,
+        sdf: Tensor<Self, 2>,
+        colours: Tensor<Self, 3>,
+        densities: Tensor<Self, 2>,
+        beta: Tensor<Self, 1>,
+    ) -> Result<Tensor<Self, 2>> {
+        Ok(HostComposite::read(t, sdf, colours, densities, beta)?.forward())
+    }
+
+    /// The backward of [`RenderOps::neus_composite_packed`] from the packed output's gradient
+    /// `grad` `[K, 6 + M]`: `(d t, d sdf, d colours, d densities, d beta)`. The default runs
+    /// the CPU kernel on host copies.
+    fn neus_composite_packed_backward(
+        t: Tensor<Self, 2>,
+        sdf: Tensor<Self, 2>,
+        colours: Tensor<Self, 3>,
+        densities: Tensor<Self, 2>,
+        beta: Tensor<Self, 1>,
+        grad: Tensor<Self, 2>,
+    ) -> Result<CompositeInputGrads<Self>> {
+        let grad = host_f32("grad", grad.into_data())?;
+        Ok(HostComposite::read(t, sdf, colours, densities, beta)?.backward(&grad))
     }
 
     /// Whether [`RenderOps::field_network`] runs the fused kernel (for an `Autodiff<B>`: whether
@@ -176,6 +213,10 @@ pub trait RenderOps: Backend {
         }
     }
 }
+
+/// The gradients of a compositing call's inputs: `(d t [K, M], d sdf [K, M], d colours
+/// [K, M, 3], d densities [K, M], d beta [1])`.
+pub type CompositeInputGrads<B> = (Tensor<B, 2>, Tensor<B, 2>, Tensor<B, 3>, Tensor<B, 2>, Tensor<B, 1>);
 
 /// What training code bounds on: an autodiff backend whose inner backend (evaluation, the
 /// optimiser's views) has the renderer's operations too.
@@ -438,11 +479,7 @@ impl<B: Backend> HostComposite<B> {
 
     /// The input gradients from the packed output's gradient `[K, 6 + M]` (host, row-major):
     /// `(d t, d sdf, d colours, d densities, d beta)`.
-    #[allow(clippy::type_complexity)]
-    fn backward(
-        &self,
-        grad: &[f32],
-    ) -> (Tensor<B, 2>, Tensor<B, 2>, Tensor<B, 3>, Tensor<B, 2>, Tensor<B, 1>) {
+    fn backward(&self, grad: &[f32]) -> CompositeInputGrads<B> {
         let (k, m) = (self.k, self.m);
         let width = PACKED_HEAD + m;
         let (mut depth, mut colour, mut density, mut opacity) =
@@ -509,6 +546,83 @@ impl<B: Backend> Backward<B, 5> for CompositeBackward {
             }
         }
     }
+}
+
+/// The autodiff node of a device compositing ([`RenderOps::DEVICE_COMPOSITE`]): parents and
+/// packed output as [`CompositeBackward`], state the input device tensors.
+#[derive(Debug)]
+struct DeviceCompositeBackward;
+
+impl<B: RenderOps> Backward<B, 5> for DeviceCompositeBackward {
+    /// `t`, `sdf`, `colours`, `densities`, `beta`.
+    type State = [B::FloatTensorPrimitive; 5];
+
+    fn backward(self, ops: Ops<Self::State, 5>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let grad = Tensor::<B, 2>::from_primitive(TensorPrimitive::Float(grads.consume::<B>(&ops.node)));
+        let [t, sdf, colours, densities, beta] = ops.state;
+        let (dt, dsdf, dcolour, ddensity, dbeta) = kernel_result(
+            "compositing",
+            B::neus_composite_packed_backward(
+                Tensor::from_primitive(TensorPrimitive::Float(t)),
+                Tensor::from_primitive(TensorPrimitive::Float(sdf)),
+                Tensor::from_primitive(TensorPrimitive::Float(colours)),
+                Tensor::from_primitive(TensorPrimitive::Float(densities)),
+                Tensor::from_primitive(TensorPrimitive::Float(beta)),
+                grad,
+            ),
+        );
+        let [t, sdf, colour, density, beta] = ops.parents;
+        for (node, g) in [(t, dt.into_primitive().tensor()), (sdf, dsdf.into_primitive().tensor())]
+            .into_iter()
+            .chain([(colour, dcolour.into_primitive().tensor())])
+            .chain([(density, ddensity.into_primitive().tensor()), (beta, dbeta.into_primitive().tensor())])
+        {
+            if let Some(node) = node {
+                grads.register::<B>(node.id, g);
+            }
+        }
+    }
+}
+
+/// B's device compositing as one autodiff node ([`DeviceCompositeBackward`]).
+fn device_composite<B: RenderOps, C: CheckpointStrategy>(
+    t: Tensor<Autodiff<B, C>, 2>,
+    sdf: Tensor<Autodiff<B, C>, 2>,
+    colours: Tensor<Autodiff<B, C>, 3>,
+    densities: Tensor<Autodiff<B, C>, 2>,
+    beta: Tensor<Autodiff<B, C>, 1>,
+) -> Result<Composited<Autodiff<B, C>>> {
+    check_composite_shapes(&t, &sdf, &colours, &densities, &beta)?;
+    let m = t.dims()[1];
+    let [t, sdf, colours, densities, beta] = [
+        t.into_primitive().tensor(),
+        sdf.into_primitive().tensor(),
+        colours.into_primitive().tensor(),
+        densities.into_primitive().tensor(),
+        beta.into_primitive().tensor(),
+    ];
+    let out = B::neus_composite_packed(
+        Tensor::from_primitive(TensorPrimitive::Float(t.primitive.clone())),
+        Tensor::from_primitive(TensorPrimitive::Float(sdf.primitive.clone())),
+        Tensor::from_primitive(TensorPrimitive::Float(colours.primitive.clone())),
+        Tensor::from_primitive(TensorPrimitive::Float(densities.primitive.clone())),
+        Tensor::from_primitive(TensorPrimitive::Float(beta.primitive.clone())),
+    )?
+    .into_primitive()
+    .tensor();
+    let state = [
+        t.primitive.clone(),
+        sdf.primitive.clone(),
+        colours.primitive.clone(),
+        densities.primitive.clone(),
+        beta.primitive.clone(),
+    ];
+    let nodes = [t.node, sdf.node, colours.node, densities.node, beta.node];
+    let out = match DeviceCompositeBackward.prepare::<C>(nodes).compute_bound().stateful() {
+        OpsKind::Tracked(prep) => prep.finish(state, out),
+        OpsKind::UnTracked(prep) => prep.finish(out),
+    };
+    Ok(unpack(Tensor::from_primitive(TensorPrimitive::Float(out)), m))
 }
 
 /// A field-network call's inputs copied to the host (row-major).
@@ -730,6 +844,9 @@ impl<B: RenderOps, C: CheckpointStrategy> RenderOps for Autodiff<B, C> {
         densities: Tensor<Self, 2>,
         beta: Tensor<Self, 1>,
     ) -> Result<Composited<Self>> {
+        if B::DEVICE_COMPOSITE && !B::FUSED_COMPOSITE {
+            return device_composite::<B, C>(t, sdf, colours, densities, beta);
+        }
         if !B::FUSED_COMPOSITE {
             return composite_reference(t, sdf, colours, densities, beta);
         }
@@ -755,6 +872,8 @@ impl<B: RenderOps, C: CheckpointStrategy> RenderOps for Autodiff<B, C> {
         };
         Ok(unpack(Tensor::from_primitive(TensorPrimitive::Float(out)), m))
     }
+
+    const DEVICE_COMPOSITE: bool = B::DEVICE_COMPOSITE;
 
     const FUSED_FIELDS: bool = B::FUSED_FIELDS;
 
@@ -846,8 +965,8 @@ impl RenderOps for burn::backend::Flex {
     const FUSED_LIFT: bool = true;
 }
 
-/// The trilinear lookup (and with it the lifting's sampling) as GPU kernels (`crate::cube`);
-/// compositing and the fields run the reference.
+/// The trilinear lookup (and with it the lifting's sampling) and the NeuS compositing as GPU
+/// kernels (`crate::cube`); the field network runs the reference.
 #[cfg(feature = "wgpu")]
 impl RenderOps for burn::backend::Wgpu {
     const DEVICE_TRILINEAR: bool = true;
@@ -863,6 +982,32 @@ impl RenderOps for burn::backend::Wgpu {
         want_points: bool,
     ) -> Result<(Tensor<Self, 5>, Option<Tensor<Self, 3>>)> {
         crate::cube::trilinear_backward(volume, points, grad, want_points)
+    }
+
+    const DEVICE_COMPOSITE: bool = true;
+
+    fn neus_composite_packed(
+        t: Tensor<Self, 2>,
+        sdf: Tensor<Self, 2>,
+        colours: Tensor<Self, 3>,
+        densities: Tensor<Self, 2>,
+        beta: Tensor<Self, 1>,
+    ) -> Result<Tensor<Self, 2>> {
+        crate::cube::composite_forward(crate::cube::CompositeTensors { t, sdf, colours, densities, beta })
+    }
+
+    fn neus_composite_packed_backward(
+        t: Tensor<Self, 2>,
+        sdf: Tensor<Self, 2>,
+        colours: Tensor<Self, 3>,
+        densities: Tensor<Self, 2>,
+        beta: Tensor<Self, 1>,
+        grad: Tensor<Self, 2>,
+    ) -> Result<CompositeInputGrads<Self>> {
+        crate::cube::composite_backward(
+            crate::cube::CompositeTensors { t, sdf, colours, densities, beta },
+            grad,
+        )
     }
 }
 
