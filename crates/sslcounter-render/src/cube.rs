@@ -18,8 +18,8 @@
 //! the lower border cell, a single-cell axis has one corner), as spelled out in
 //! `sslcounter_kernels::trilinear`. A single-cell axis is computed here as two corners on the
 //! same cell with weights 1 and 0, which gives the same value and gradients for finite volumes.
-//! The atomics make the volume gradient's summation order vary from run to run (about 1e-7
-//! relative); every other output is deterministic.
+//! The atomics let the volume gradient's summation order, and so its rounding, vary from run to
+//! run (not measured on a GPU); every other output is deterministic.
 
 use burn::tensor::{DType, Shape, Tensor as BurnTensor, TensorPrimitive};
 use burn_cubecl::{

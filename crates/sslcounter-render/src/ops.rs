@@ -43,7 +43,7 @@ use burn::backend::autodiff::{
     checkpoint::{base::Checkpointer, strategy::CheckpointStrategy},
     grads::Gradients,
     ops::{Backward, Ops, OpsKind},
-    Autodiff,
+    Autodiff, NodeId,
 };
 use burn::tensor::{
     backend::{AutodiffBackend, Backend},
@@ -331,16 +331,45 @@ impl<B: Backend> Backward<B, 2> for TrilinearBackward {
     type State = Arc<HostLookup<B>>;
 
     fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
-        let [volume_node, points_node] = ops.parents;
+        let [volume_node, points_node] = ops.parents.map(|n| n.map(|n| n.id));
         let grad = Tensor::<B, 3>::from_primitive(TensorPrimitive::Float(grads.consume::<B>(&ops.node)));
         let host = ops.state;
         let grad = host_gradient(grad.into_data());
         let (d_volume, d_points) = host.backward(&grad, points_node.is_some());
-        if let Some(node) = volume_node {
-            grads.register::<B>(node.id, d_volume.into_primitive().tensor());
-        }
-        if let (Some(node), Some(d_points)) = (points_node, d_points) {
-            grads.register::<B>(node.id, d_points.into_primitive().tensor());
+        register_lookup_grads::<B>(grads, [volume_node, points_node], d_volume, d_points);
+    }
+}
+
+/// Registers a lookup's gradients with the parents `[volume, points]` that are tracked.
+fn register_lookup_grads<B: Backend>(
+    grads: &mut Gradients,
+    [volume_node, points_node]: [Option<NodeId>; 2],
+    d_volume: Tensor<B, 5>,
+    d_points: Option<Tensor<B, 3>>,
+) {
+    if let Some(id) = volume_node {
+        grads.register::<B>(id, d_volume.into_primitive().tensor());
+    }
+    if let (Some(id), Some(d_points)) = (points_node, d_points) {
+        grads.register::<B>(id, d_points.into_primitive().tensor());
+    }
+}
+
+/// Registers a compositing's input gradients with the parents `[t, sdf, colours, densities,
+/// beta]` that are tracked.
+fn register_composite_grads<B: Backend>(
+    grads: &mut Gradients,
+    parents: [Option<NodeId>; 5],
+    (dt, dsdf, dcolour, ddensity, dbeta): CompositeInputGrads<B>,
+) {
+    let [t, sdf, colour, density, beta] = parents;
+    for (node, g) in [(t, dt.into_primitive().tensor()), (sdf, dsdf.into_primitive().tensor())]
+        .into_iter()
+        .chain([(colour, dcolour.into_primitive().tensor())])
+        .chain([(density, ddensity.into_primitive().tensor()), (beta, dbeta.into_primitive().tensor())])
+    {
+        if let Some(id) = node {
+            grads.register::<B>(id, g);
         }
     }
 }
@@ -355,7 +384,7 @@ impl<B: RenderOps> Backward<B, 2> for DeviceTrilinearBackward {
     type State = (B::FloatTensorPrimitive, B::FloatTensorPrimitive);
 
     fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
-        let [volume_node, points_node] = ops.parents;
+        let [volume_node, points_node] = ops.parents.map(|n| n.map(|n| n.id));
         let grad = Tensor::<B, 3>::from_primitive(TensorPrimitive::Float(grads.consume::<B>(&ops.node)));
         let (volume, points) = ops.state;
         let (d_volume, d_points) = kernel_result(
@@ -367,12 +396,7 @@ impl<B: RenderOps> Backward<B, 2> for DeviceTrilinearBackward {
                 points_node.is_some(),
             ),
         );
-        if let Some(node) = volume_node {
-            grads.register::<B>(node.id, d_volume.into_primitive().tensor());
-        }
-        if let (Some(node), Some(d_points)) = (points_node, d_points) {
-            grads.register::<B>(node.id, d_points.into_primitive().tensor());
-        }
+        register_lookup_grads::<B>(grads, [volume_node, points_node], d_volume, d_points);
     }
 }
 
@@ -381,7 +405,7 @@ fn device_lookup<B: RenderOps, C: CheckpointStrategy>(
     volume: Tensor<Autodiff<B, C>, 5>,
     points: Tensor<Autodiff<B, C>, 3>,
 ) -> Result<Tensor<Autodiff<B, C>, 3>> {
-    check_lookup_shapes(&volume, &points)?;
+    // B's lookup checks the shapes before anything runs or any node is made.
     let volume = volume.into_primitive().tensor();
     let points = points.into_primitive().tensor();
     let out = B::trilinear_lookup(
@@ -534,17 +558,7 @@ impl<B: Backend> Backward<B, 5> for CompositeBackward {
     fn backward(self, ops: Ops<Self::State, 5>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
         let grad = Tensor::<B, 2>::from_primitive(TensorPrimitive::Float(grads.consume::<B>(&ops.node)));
         let grad = host_gradient(grad.into_data());
-        let (dt, dsdf, dcolour, ddensity, dbeta) = ops.state.backward(&grad);
-        let [t, sdf, colour, density, beta] = ops.parents;
-        for (node, g) in [(t, dt.into_primitive().tensor()), (sdf, dsdf.into_primitive().tensor())]
-            .into_iter()
-            .chain([(colour, dcolour.into_primitive().tensor())])
-            .chain([(density, ddensity.into_primitive().tensor()), (beta, dbeta.into_primitive().tensor())])
-        {
-            if let Some(node) = node {
-                grads.register::<B>(node.id, g);
-            }
-        }
+        register_composite_grads::<B>(grads, ops.parents.map(|n| n.map(|n| n.id)), ops.state.backward(&grad));
     }
 }
 
@@ -560,7 +574,7 @@ impl<B: RenderOps> Backward<B, 5> for DeviceCompositeBackward {
     fn backward(self, ops: Ops<Self::State, 5>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
         let grad = Tensor::<B, 2>::from_primitive(TensorPrimitive::Float(grads.consume::<B>(&ops.node)));
         let [t, sdf, colours, densities, beta] = ops.state;
-        let (dt, dsdf, dcolour, ddensity, dbeta) = kernel_result(
+        let input_grads = kernel_result(
             "compositing",
             B::neus_composite_packed_backward(
                 Tensor::from_primitive(TensorPrimitive::Float(t)),
@@ -571,16 +585,7 @@ impl<B: RenderOps> Backward<B, 5> for DeviceCompositeBackward {
                 grad,
             ),
         );
-        let [t, sdf, colour, density, beta] = ops.parents;
-        for (node, g) in [(t, dt.into_primitive().tensor()), (sdf, dsdf.into_primitive().tensor())]
-            .into_iter()
-            .chain([(colour, dcolour.into_primitive().tensor())])
-            .chain([(density, ddensity.into_primitive().tensor()), (beta, dbeta.into_primitive().tensor())])
-        {
-            if let Some(node) = node {
-                grads.register::<B>(node.id, g);
-            }
-        }
+        register_composite_grads::<B>(grads, ops.parents.map(|n| n.map(|n| n.id)), input_grads);
     }
 }
 
@@ -592,7 +597,7 @@ fn device_composite<B: RenderOps, C: CheckpointStrategy>(
     densities: Tensor<Autodiff<B, C>, 2>,
     beta: Tensor<Autodiff<B, C>, 1>,
 ) -> Result<Composited<Autodiff<B, C>>> {
-    check_composite_shapes(&t, &sdf, &colours, &densities, &beta)?;
+    // B's compositing checks the shapes before anything runs or any node is made.
     let m = t.dims()[1];
     let [t, sdf, colours, densities, beta] = [
         t.into_primitive().tensor(),
