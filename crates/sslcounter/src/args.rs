@@ -78,10 +78,20 @@ pub(crate) struct SynthArgs {
     /// pets and citystreet only (cvcs splits by scene).
     #[arg(long, value_delimiter = ',', value_name = "TRAIN,VAL,TEST")]
     pub(crate) clips: Option<Vec<usize>>,
+    /// Scenes per split instead of the preset's, as TRAIN,VAL,TEST; cvcs only (its splits are
+    /// disjoint scenes). Scenes are built from --seed and their place in the list (training
+    /// scenes first), so another count changes the validation and test scenes too.
+    #[arg(long, value_delimiter = ',', value_name = "TRAIN,VAL,TEST")]
+    pub(crate) scenes: Option<Vec<usize>>,
+    /// Clips (separately simulated crowds) per scene instead of the preset's; cvcs only. Each
+    /// scene's frames (--frames) are cut into this many clips.
+    #[arg(long, value_name = "N")]
+    pub(crate) clips_per_scene: Option<usize>,
 }
 
 impl SynthArgs {
-    /// The preset's configuration with `--frames` and `--clips` applied.
+    /// The preset's configuration with `--frames`, `--clips`, `--scenes` and `--clips-per-scene`
+    /// applied.
     pub(crate) fn config(&self) -> Result<SynthConfig> {
         let mut config = SynthConfig::preset(self.preset, self.size, self.seed);
         let triple = |flag: &str, v: &[usize]| -> Result<[usize; 3]> {
@@ -97,6 +107,23 @@ impl SynthArgs {
                 SplitMode::Clips { clips: c } => *c = clips,
                 other => anyhow::bail!(
                     "--clips applies to presets split into clips (pets, citystreet); {} splits as {other:?}",
+                    self.preset.name()
+                ),
+            }
+        }
+        if self.scenes.is_some() || self.clips_per_scene.is_some() {
+            let scenes = self.scenes.as_deref().map(|v| triple("scenes", v)).transpose()?;
+            match &mut config.split_mode {
+                SplitMode::CrossScene { scenes: s, clips_per_scene: c } => {
+                    if let Some(scenes) = scenes {
+                        *s = scenes;
+                    }
+                    if let Some(n) = self.clips_per_scene {
+                        *c = n;
+                    }
+                }
+                other => anyhow::bail!(
+                    "--scenes and --clips-per-scene apply to presets split by scene (cvcs); {} splits as {other:?}",
                     self.preset.name()
                 ),
             }

@@ -171,6 +171,65 @@ fn synth_takes_frames_and_clips_per_split() {
 }
 
 #[test]
+fn synth_takes_scenes_and_clips_per_scene_for_cvcs() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let args = ["synth", "--preset", "cvcs", "--size", "tiny", "--scenes", "3,1,1", "--clips-per-scene", "2"];
+    let o = sslcounter(&[&args[..], &["--out", path(&data)]].concat());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(data.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["scenes"].as_array().unwrap().len(), 5, "3 + 1 + 1 scenes");
+    let frames = manifest["frames"].as_array().unwrap();
+    let scene_of = |id: &serde_json::Value| {
+        frames.iter().find(|f| &f["id"] == id).unwrap()["scene"].as_str().unwrap().to_string()
+    };
+    let train: std::collections::BTreeSet<String> =
+        manifest["splits"]["train"].as_array().unwrap().iter().map(scene_of).collect();
+    let test: std::collections::BTreeSet<String> =
+        manifest["splits"]["test"].as_array().unwrap().iter().map(scene_of).collect();
+    assert_eq!(train.len(), 3, "{train:?}");
+    assert!(train.is_disjoint(&test), "{train:?} {test:?}");
+    // The tiny preset's 2 frames per scene in 2 clips: 3 scenes x 2 frames for training.
+    assert_eq!(manifest["splits"]["train"].as_array().unwrap().len(), 6);
+    let source = manifest["source"].as_str().unwrap();
+    assert!(source.contains("scenes: [3, 1, 1], clips_per_scene: 2"), "{source}");
+    // Refused where the preset does not split by scene, or without a training scene; nothing
+    // written.
+    let bad = dir.path().join("bad");
+    let o = sslcounter(&[
+        "synth",
+        "--preset",
+        "pets",
+        "--size",
+        "tiny",
+        "--scenes",
+        "2,1,1",
+        "--out",
+        path(&bad),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("--scenes and --clips-per-scene apply to presets split by scene"),
+        "{}",
+        stderr(&o)
+    );
+    let o = sslcounter(&[
+        "synth",
+        "--preset",
+        "cvcs",
+        "--size",
+        "tiny",
+        "--scenes",
+        "0,1,1",
+        "--out",
+        path(&bad),
+    ]);
+    assert!(!o.status.success() && stderr(&o).contains("split_mode.scenes"), "{}", stderr(&o));
+    assert!(!bad.exists(), "nothing written for a refused configuration");
+}
+
+#[test]
 fn refuses_bad_input_with_clear_errors() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");

@@ -382,6 +382,12 @@ impl SynthConfig {
         if let SplitMode::CrossScene { clips_per_scene: 0, .. } = self.split_mode {
             return Err(DataError::config("split_mode.clips_per_scene", "must be at least 1"));
         }
+        if let SplitMode::CrossScene { scenes: [0, ..], .. } = self.split_mode {
+            return Err(DataError::config(
+                "split_mode.scenes",
+                "the training split needs at least one scene",
+            ));
+        }
         Ok(())
     }
 
