@@ -38,43 +38,22 @@ CELLS = os.path.join(ROOT, "results", "cpu", "cells")
 
 
 def pearson(x, y):
-    mx, my = st.mean(x), st.mean(y)
-    sxy = sum((a - mx) * (b - my) for a, b in zip(x, y))
-    sxx = sum((a - mx) ** 2 for a in x)
-    syy = sum((b - my) ** 2 for b in y)
-    return sxy / math.sqrt(sxx * syy) if sxx > 0 and syy > 0 else float("nan")
+    try:
+        return st.correlation(x, y)
+    except st.StatisticsError:  # a constant series
+        return float("nan")
 
 
-def ols(columns, y):
-    """Least squares of y on [1, columns...]; returns (coefficients, R^2)."""
-    n = len(y)
-    xs = [[1.0] * n] + columns
-    k = len(xs)
-    a = [[sum(xs[i][t] * xs[j][t] for t in range(n)) for j in range(k)] for i in range(k)]
-    b = [sum(xs[i][t] * y[t] for t in range(n)) for i in range(k)]
-    # Gauss-Jordan with partial pivoting (k <= 4).
-    for c in range(k):
-        p = max(range(c, k), key=lambda r: abs(a[r][c]))
-        a[c], a[p], b[c], b[p] = a[p], a[c], b[p], b[c]
-        for r in range(k):
-            if r != c and a[c][c] != 0:
-                f = a[r][c] / a[c][c]
-                a[r] = [u - f * v for u, v in zip(a[r], a[c])]
-                b[r] -= f * b[c]
-    coef = [b[i] / a[i][i] for i in range(k)]
-    fit = [sum(coef[i] * xs[i][t] for i in range(k)) for t in range(n)]
-    my = st.mean(y)
-    ss_res = sum((u - v) ** 2 for u, v in zip(y, fit))
-    ss_tot = sum((u - my) ** 2 for u in y)
-    return coef, 1.0 - ss_res / ss_tot
+def line(x, y):
+    """Least-squares intercept and slope of y on x."""
+    slope, intercept = st.linear_regression(x, y)
+    return intercept, slope
 
 
 def cells(benchmark, variant):
-    out = []
-    for f in sorted(glob.glob(os.path.join(CELLS, f"{benchmark}-*-f100-{variant}-s*.json"))):
-        cell = json.load(open(f))
-        out.append((cell["seed"], cell["eval"]["scene_counts"]))
-    return out
+    """Each seed's test scene counts, [[predicted, true], ...], in seed order."""
+    pattern = os.path.join(CELLS, f"{benchmark}-*-f100-{variant}-s*.json")
+    return [json.load(open(f))["eval"]["scene_counts"] for f in sorted(glob.glob(pattern))]
 
 
 def covariates(data_dir, truth):
@@ -85,7 +64,8 @@ def covariates(data_dir, truth):
     m = json.load(open(os.path.join(data_dir, "manifest.json")))
     frames = {f["id"]: f for f in m["frames"]}
     boxes = {s["name"]: s["scene_box"] for s in m["scenes"]}
-    cvcs = m["scenes"][0]["scene_box"]["max"][0] > 40  # the cvcs twin's 90 x 80 m box
+    # The cvcs twin counts only the heads that the frame's views have in their images.
+    cvcs = "preset cvcs" in m["source"]
     out = {"hidden": [], "single": [], "edge": [], "crowded": []}
     for fid, g in zip(m["splits"]["test"], truth):
         f = frames[fid]
@@ -138,14 +118,14 @@ def main():
             runs = cells(benchmark, variant)
             if not runs:
                 continue
-            truth = [g for _, g in runs[0][1]]
-            preds = [[p for p, _ in sc] for _, sc in runs]
+            truth = [g for _, g in runs[0]]
+            preds = [[p for p, _ in sc] for sc in runs]
             res = [[p - g for p, g in zip(ps, truth)] for ps in preds]
             mae = [st.mean(abs(e) for e in r) for r in res]
             unbiased = [st.mean(abs(e - st.mean(r)) for e in r) for r in res]
             oracle, calibrated = [], []
             for ps in preds:
-                (a, b), _ = ols([ps], truth)
+                a, b = line(ps, truth)
                 calibrated.append([a + b * p - g for p, g in zip(ps, truth)])
                 oracle.append(st.mean(abs(e) for e in calibrated[-1]))
             ens = [st.mean(col) for col in zip(*preds)]
@@ -170,7 +150,7 @@ def main():
                 # What the ensemble misses once its shrinkage is mapped out (truth minus the best
                 # linear map of the ensemble prediction), against each covariate as a share of the
                 # frame's heads (shares, so that a covariate does not stand in for the count).
-                (a, b), _ = ols([ens], truth)
+                a, b = line(ens, truth)
                 missed = [g - (a + b * p) for p, g in zip(ens, truth)]
                 parts = []
                 for n, xs in cov.items():
@@ -179,6 +159,7 @@ def main():
                     t = r * math.sqrt((len(missed) - 2) / max(1e-12, 1 - r * r))
                     parts.append(f"{n} {st.mean(share):.3f} (r {r:+.2f}, t {t:+.1f})")
                 print(f"{'':21}share of heads, and r with what the calibrated ensemble misses: " + ", ".join(parts))
+
 
 if __name__ == "__main__":
     main()
