@@ -527,8 +527,8 @@ fn pipeline_report(p: &Value) -> String {
         _ => out.push_str(" Nominal CPU peak: not known.\n\n"),
     }
     out.push_str(
-        "| backend | train step ms | the same, reference fields | the same, reference lifting | frames / s | GFLOP/s | % of CPU peak | inference ms | inference GFLOP/s |\n\
-         |---|---|---|---|---|---|---|---|---|\n",
+        "| backend | train step ms | the same, reference fields | the same, reference lifting | the same, slice columns | frames / s | GFLOP/s | % of CPU peak | inference ms | inference GFLOP/s |\n\
+         |---|---|---|---|---|---|---|---|---|---|\n",
     );
     for run in &runs {
         let t = &run["train_step"];
@@ -537,11 +537,12 @@ fn pipeline_report(p: &Value) -> String {
             _ => "n/a".into(),
         };
         out.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {} | {share} | {} | {} |\n",
+            "| {} | {} | {} | {} | {} | {} | {} | {share} | {} | {} |\n",
             run["backend"].as_str().unwrap_or("?"),
             f(&t["median_ms"], 1),
             f(&run["train_step_reference_fields"]["median_ms"], 1),
             f(&run["train_step_reference_lifting"]["median_ms"], 1),
+            f(&run["train_step_reference_columns"]["median_ms"], 1),
             f(&t["frames_per_s"], 2),
             f(&t["achieved_gflops"], 2),
             f(&run["inference"]["median_ms"], 1),

@@ -30,7 +30,7 @@ use sslcounter_bench::{bench_args, loglog_slope, time_runs, utc_now, BenchError,
 use sslcounter_data::{generate, Dataset, Frame, Labels, Preset, Size, Split, SynthConfig};
 use sslcounter_geometry::{Camera, VoxelGrid};
 use sslcounter_model::encoder::pyramid_sizes;
-use sslcounter_model::{FeatureSampler, LiftingConfig, LiftingPlan};
+use sslcounter_model::{ConvKernel, FeatureSampler, LiftingConfig, LiftingPlan};
 use sslcounter_render::fields::FieldMethod;
 use sslcounter_render::lifting::LiftMethod;
 use sslcounter_render::RenderAutodiff;
@@ -120,6 +120,9 @@ struct BackendRun {
     /// The same training step with the lifting run by burn's tensor ops
     /// (`LiftMethod::Reference`) instead of the fused kernel (fields fused).
     train_step_reference_lifting: Timing,
+    /// The same training step with the convolutions' column matrices gathered by burn's strided
+    /// slices (`ConvKernel::Im2colSlices`) instead of the fused kernel.
+    train_step_reference_columns: Timing,
     inference: InferenceTiming,
     image_sweep: Vec<ImagePoint>,
     image_sweep_loglog_slope: Option<f64>,
@@ -231,10 +234,12 @@ struct StepSetup<B: AutodiffBackend> {
 struct Methods {
     fields: FieldMethod,
     lifting: LiftMethod,
+    conv: ConvKernel,
 }
 
 /// Every operation fused (the defaults).
-const FUSED: Methods = Methods { fields: FieldMethod::Fused, lifting: LiftMethod::Fused };
+const FUSED: Methods =
+    Methods { fields: FieldMethod::Fused, lifting: LiftMethod::Fused, conv: ConvKernel::Im2col };
 
 /// The `small` training setup on two synthetic CityStreet frames, images scaled by `scale`, the
 /// fields and the lifting run with `methods`.
@@ -249,7 +254,7 @@ fn small_setup<B: RenderAutodiff>(
     cfg.height = ((f64::from(cfg.height) * scale) as u32).max(16);
     let dataset = generate(&cfg)?;
     let config = TrainConfig::small().resolved_for(dataset.depth_prior)?;
-    let network = model_config(&config, &dataset)?;
+    let network = model_config(&config, &dataset)?.with_conv_kernel(methods.conv);
     let mut system = init_system::<B>(&network, 0, device)?;
     system.network.fields.method = methods.fields;
     system.network.lifting.method = methods.lifting;
@@ -476,6 +481,12 @@ fn run<B: RenderAutodiff>(
         plan,
         &device,
     )?;
+    let train_step_reference_columns = reference_train_step::<B>(
+        Methods { conv: ConvKernel::Im2colSlices, ..FUSED },
+        "convolution columns",
+        plan,
+        &device,
+    )?;
     let inference = inference(&setup, flops_per_frame, plan, &device)?;
     let (image_sweep, image_sweep_loglog_slope) = image_sweep::<B>(plan, &device)?;
     Ok(serde_json::to_value(BackendRun {
@@ -488,6 +499,7 @@ fn run<B: RenderAutodiff>(
         train_step,
         train_step_reference_fields,
         train_step_reference_lifting,
+        train_step_reference_columns,
         inference,
         image_sweep_loglog_slope,
         image_sweep,

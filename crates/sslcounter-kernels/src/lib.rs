@@ -13,6 +13,10 @@
 //! - [`lifting`]: one pyramid level of the lifting (bilinear samples of every view, masked mean
 //!   and variance over the views, the empty feature where none sees a voxel; [`lift_forward`],
 //!   [`lift_backward`]), the semantics of `sslcounter_render::lifting::lift_views_reference`.
+//! - [`columns`]: the column matrix of a 2D convolution (im2col, [`columns_forward`]) and its
+//!   adjoint (col2im, [`columns_backward`]), the semantics of
+//!   `sslcounter_render::columns::conv_columns_reference`; the model's convolutions multiply it
+//!   with their weights.
 //!
 //! Why hand-written: with burn's CPU backends each of these is a long chain of small tensor
 //! operations (the trilinear lookup alone is 8 row selects, the weight products and sums, each
@@ -50,6 +54,8 @@
 //!   their lower corner, and every gradient row sums the contributions of the point rows that
 //!   reach it in a fixed order (see [`trilinear_backward`]). This needs no per-thread copy of
 //!   the volume gradient;
+//! - the convolution columns' input gradient is owned by input planes (`(b, c)`), each summed in
+//!   tap order;
 //! - the field network's parameter gradient is accumulated per block of points and the blocks'
 //!   gradients are summed in block order;
 //! - `d beta` is summed in f64 ray by ray within each chunk of [`composite::RAYS_PER_CHUNK`]
@@ -107,12 +113,14 @@
 
 #![deny(unsafe_code)]
 
+pub mod columns;
 pub mod composite;
 pub mod error;
 pub mod fields;
 pub mod lifting;
 pub mod trilinear;
 
+pub use columns::{columns_backward, columns_forward, ColumnsShape};
 pub use composite::{
     composite_backward, composite_forward, CompositeGrads, CompositeInputs, CompositeOutputGrads, Composited,
 };

@@ -9,8 +9,10 @@ use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig, PaddingConfig2d
 use burn::tensor::activation::relu;
 use burn::tensor::backend::Backend;
 use burn::tensor::ops::PadMode;
-use burn::tensor::{Slice, Tensor};
+use burn::tensor::Tensor;
 use serde::{Deserialize, Serialize};
+use sslcounter_render::columns::{conv_columns_reference, ColumnSpec};
+use sslcounter_render::RenderOps;
 
 /// The number of normalisation groups for `channels`: the largest divisor of `channels` that is at
 /// most `preferred` (at least 1), so every channel count gets a valid [`GroupNorm`].
@@ -51,34 +53,32 @@ pub fn upsample2x_nearest<B: Backend>(x: Tensor<B, 4>, size: [usize; 2]) -> Tens
 
 /// How the convolutions of the network are computed.
 ///
-/// Both read the same weights (burn's `Conv2d` / `Conv3d` layout), so records load into either.
+/// All read the same weights (burn's `Conv2d` / `Conv3d` layout), so records load into any.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub enum ConvKernel {
-    /// Gather the kernel taps with (strided) slices into columns and multiply with one matrix
-    /// product ([`conv2d_im2col`], [`conv3d_im2col`]). Forward and backward are slices, a
-    /// concatenation and a GEMM, which is what CPU backends do fast: burn-ndarray computes the
-    /// backward of its native convolution with direct loops (a transposed convolution for the
-    /// input and a full-image kernel for the weights).
+    /// The input's column matrix times the weights in one matrix product ([`conv2d_im2col`],
+    /// [`conv3d_im2col`]), which is what CPU backends do fast: burn-ndarray computes the backward
+    /// of its native convolution with direct loops (a transposed convolution for the input and a
+    /// full-image kernel for the weights). The 2D columns come from
+    /// [`RenderOps::conv_columns`] (a fused kernel, forward and backward, on the CPU backends;
+    /// strided slices elsewhere), the 3D columns from strided slices.
     #[default]
     Im2col,
+    /// [`ConvKernel::Im2col`] with the 2D columns always gathered by burn's strided slices
+    /// ([`conv_columns_reference`]): the fused columns' reference, for benchmarks and parity
+    /// tests.
+    Im2colSlices,
     /// The backend's own convolution ops (the choice on GPU backends).
     Native,
-}
-
-/// One kernel tap along an axis: `out` positions starting at `start` with step `stride`.
-fn tap(start: usize, out: usize, stride: usize) -> Slice {
-    let end = start + (out - 1) * stride + 1;
-    Slice::new(start as isize, Some(end as isize), stride as isize)
-}
-
-/// Output size of a convolution along one axis.
-fn conv_out(size: usize, kernel: usize, stride: usize, padding: usize, dilation: usize) -> usize {
-    (size + 2 * padding - dilation * (kernel - 1) - 1) / stride + 1
 }
 
 /// 2D convolution (one group, square kernel, symmetric zero padding) as im2col and a GEMM.
 ///
 /// - `x`: `[B, C_in, H, W]`; `weight`: `[C_out, C_in, k, k]`; `bias`: `[C_out]`.
+/// - `columns`: the column matrix, `[B, C_in, H, W]` to `[B, C_in k k, H_out W_out]`:
+///   [`RenderOps::conv_columns`] (fused where the backend has the kernel) or
+///   [`conv_columns_reference`] (burn's slices); not called for a 1x1 kernel of stride 1 without
+///   padding, whose columns are the input itself.
 /// - returns `[B, C_out, H_out, W_out]` with `H_out = (H + 2 p - d (k - 1) - 1) / s + 1`, equal to
 ///   burn's `conv2d` with the same options.
 pub fn conv2d_im2col<B: Backend>(
@@ -88,31 +88,16 @@ pub fn conv2d_im2col<B: Backend>(
     stride: usize,
     padding: usize,
     dilation: usize,
+    columns: impl FnOnce(Tensor<B, 4>, ColumnSpec) -> Tensor<B, 3>,
 ) -> Tensor<B, 4> {
     let [b, c_in, h, w] = x.dims();
     let [c_out, _, k, _] = weight.dims();
-    let (ho, wo) = (conv_out(h, k, stride, padding, dilation), conv_out(w, k, stride, padding, dilation));
+    let spec = ColumnSpec { kernel: k, stride, padding, dilation };
+    let (ho, wo) = (spec.out_len(h), spec.out_len(w));
     let cols = if k == 1 && stride == 1 && padding == 0 {
         x.reshape([b, c_in, h * w]) // [B, C_in, H W]
     } else {
-        let xp = if padding > 0 {
-            x.pad([(padding, padding), (padding, padding)], PadMode::Constant(0.0))
-        } else {
-            x
-        };
-        let mut taps = Vec::with_capacity(k * k);
-        for kh in 0..k {
-            for kw in 0..k {
-                let t = xp.clone().slice([
-                    Slice::from(0..b),
-                    Slice::from(0..c_in),
-                    tap(kh * dilation, ho, stride),
-                    tap(kw * dilation, wo, stride),
-                ]); // [B, C_in, H_out, W_out]
-                taps.push(t.reshape([b, c_in, 1, ho * wo]));
-            }
-        }
-        Tensor::cat(taps, 2).reshape([b, c_in * k * k, ho * wo]) // [B, C_in k k, H_out W_out]
+        columns(x, spec) // [B, C_in k k, H_out W_out]
     };
     let wm = weight.reshape([1, c_out, c_in * k * k]).expand([b, c_out, c_in * k * k]);
     let mut out = wm.matmul(cols); // [B, C_out, H_out W_out]
@@ -135,8 +120,8 @@ pub fn conv3d_im2col<B: Backend>(
 ) -> Tensor<B, 5> {
     let [b, c_in, z, y, xs] = x.dims();
     let [c_out, _, k, _, _] = weight.dims();
-    let (zo, yo, xo) =
-        (conv_out(z, k, 1, padding, 1), conv_out(y, k, 1, padding, 1), conv_out(xs, k, 1, padding, 1));
+    let spec = ColumnSpec { kernel: k, stride: 1, padding, dilation: 1 };
+    let (zo, yo, xo) = (spec.out_len(z), spec.out_len(y), spec.out_len(xs));
     let xp = if padding > 0 {
         let p = (padding, padding);
         x.pad([p, p, p], PadMode::Constant(0.0))
@@ -175,20 +160,19 @@ fn symmetric_padding(padding: &PaddingConfig2d) -> Option<usize> {
 /// Runs a burn [`Conv2d`] with the chosen kernel; `x [B, C_in, H, W]` to `[B, C_out, H', W']`.
 /// Layers im2col cannot express (groups, non-square kernels or strides, asymmetric or `Same`
 /// padding) use the native op.
-pub fn apply_conv2d<B: Backend>(conv: &Conv2d<B>, x: Tensor<B, 4>, kernel: ConvKernel) -> Tensor<B, 4> {
+pub fn apply_conv2d<B: RenderOps>(conv: &Conv2d<B>, x: Tensor<B, 4>, kernel: ConvKernel) -> Tensor<B, 4> {
     let square = conv.kernel_size[0] == conv.kernel_size[1]
         && conv.stride[0] == conv.stride[1]
         && conv.dilation[0] == conv.dilation[1]
         && conv.groups == 1;
+    let im2col = |columns: fn(Tensor<B, 4>, ColumnSpec) -> Tensor<B, 3>, padding: usize| {
+        let bias = conv.bias.as_ref().map(|b| b.val());
+        let (stride, dilation) = (conv.stride[0], conv.dilation[0]);
+        conv2d_im2col(x.clone(), conv.weight.val(), bias, stride, padding, dilation, columns)
+    };
     match (kernel, symmetric_padding(&conv.padding)) {
-        (ConvKernel::Im2col, Some(p)) if square => conv2d_im2col(
-            x,
-            conv.weight.val(),
-            conv.bias.as_ref().map(|b| b.val()),
-            conv.stride[0],
-            p,
-            conv.dilation[0],
-        ),
+        (ConvKernel::Im2col, Some(p)) if square => im2col(B::conv_columns, p),
+        (ConvKernel::Im2colSlices, Some(p)) if square => im2col(conv_columns_reference::<B>, p),
         _ => conv.forward(x),
     }
 }
@@ -267,7 +251,7 @@ impl ConvNormConfig {
     }
 }
 
-impl<B: Backend> ConvNorm<B> {
+impl<B: RenderOps> ConvNorm<B> {
     /// `x [B, C_in, H, W]` to `[B, C_out, ceil(H / s), ceil(W / s)]`.
     pub fn forward(&self, x: Tensor<B, 4>) -> Tensor<B, 4> {
         let y = self.norm.forward(apply_conv2d(&self.conv, x, self.kernel));
@@ -325,7 +309,7 @@ impl ResidualConfig {
     }
 }
 
-impl<B: Backend> Residual<B> {
+impl<B: RenderOps> Residual<B> {
     /// `x [B, C, H, W]` to `[B, C, H, W]`.
     pub fn forward(&self, x: Tensor<B, 4>) -> Tensor<B, 4> {
         let y = self.second.forward(self.first.forward(x.clone()));
@@ -388,7 +372,7 @@ impl<B: Backend> Residual3d<B> {
     /// `x [B, C, Z, Y, X]` to `[B, C, Z, Y, X]`.
     pub fn forward(&self, x: Tensor<B, 5>) -> Tensor<B, 5> {
         let y = match self.kernel {
-            ConvKernel::Im2col => {
+            ConvKernel::Im2col | ConvKernel::Im2colSlices => {
                 conv3d_im2col(x.clone(), self.conv.weight.val(), self.conv.bias.as_ref().map(|b| b.val()), 1)
             }
             ConvKernel::Native => self.conv.forward(x.clone()),
@@ -506,19 +490,22 @@ mod tests {
             let x = Tensor::<Ad, 4>::random([2, 3, size[0], size[1]], Distribution::Normal(0.0, 1.0), &d)
                 .require_grad();
             let native = conv.forward(x.clone());
-            let ours = apply_conv2d(&conv, x.clone(), ConvKernel::Im2col);
-            assert_eq!(native.dims(), ours.dims());
             let target = native.clone().detach() * 0.5 + 0.1;
             let g_native = (native.clone() - target.clone()).powi_scalar(2).sum().backward();
-            let g_ours = (ours.clone() - target).powi_scalar(2).sum().backward();
-            assert!(max_diff(values(native.inner()), values(ours.inner())) < 1e-4);
             let gx =
                 |g: &<Ad as burn::tensor::backend::AutodiffBackend>::Gradients| values(x.grad(g).unwrap());
             let gw = |g: &<Ad as burn::tensor::backend::AutodiffBackend>::Gradients| {
                 values(conv.weight.val().grad(g).unwrap())
             };
-            assert!(max_diff(gx(&g_native), gx(&g_ours)) < 1e-3, "k {k} s {stride}");
-            assert!(max_diff(gw(&g_native), gw(&g_ours)) < 1e-3, "k {k} s {stride}");
+            // The fused columns (ndarray f32 has the CPU kernel) and burn's slices.
+            for kernel in [ConvKernel::Im2col, ConvKernel::Im2colSlices] {
+                let ours = apply_conv2d(&conv, x.clone(), kernel);
+                assert_eq!(native.dims(), ours.dims());
+                let g_ours = (ours.clone() - target.clone()).powi_scalar(2).sum().backward();
+                assert!(max_diff(values(native.clone().inner()), values(ours.inner())) < 1e-4);
+                assert!(max_diff(gx(&g_native), gx(&g_ours)) < 1e-3, "{kernel:?} k {k} s {stride}");
+                assert!(max_diff(gw(&g_native), gw(&g_ours)) < 1e-3, "{kernel:?} k {k} s {stride}");
+            }
         }
     }
 

@@ -11,6 +11,7 @@ use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::tensor::backend::Backend;
 use burn::tensor::Tensor;
+use sslcounter_render::RenderOps;
 
 use crate::blocks::{
     apply_conv2d, inverse_softplus, softplus, strided_size, upsample2x_nearest, ConvKernel, ConvNorm,
@@ -166,7 +167,7 @@ impl BackboneConfig {
     }
 }
 
-impl<B: Backend> Backbone<B> {
+impl<B: RenderOps> Backbone<B> {
     /// Images `[V, 3, H, W]` (RGB in `[0, 1]`; normalised here with [`IMAGE_MEAN`] and
     /// [`IMAGE_STD`]) to the stage outputs `[V, C_l, ceil(H / s_l), ceil(W / s_l)]` for `s_l` in
     /// [`STRIDES`].
@@ -246,7 +247,7 @@ impl FpnConfig {
     }
 }
 
-impl<B: Backend> Fpn<B> {
+impl<B: RenderOps> Fpn<B> {
     /// Backbone maps `[V, C_l, H_l, W_l]` to pyramid features `[V, F, H_l, W_l]`, finest first.
     pub fn forward(&self, levels: [Tensor<B, 4>; LEVELS]) -> [Tensor<B, 4>; LEVELS] {
         let [f4, f8, f16] = levels;
@@ -345,7 +346,7 @@ impl DensityHeadConfig {
     }
 }
 
-impl<B: Backend> DensityHead<B> {
+impl<B: RenderOps> DensityHead<B> {
     /// Stride-4 features `[V, F, H/4, W/4]` to density maps `[V, 1, H/4, W/4]`, non-negative, in
     /// people per map cell (a map sums to the view's count).
     pub fn forward(&self, features: Tensor<B, 4>) -> Tensor<B, 4> {
@@ -443,7 +444,7 @@ impl EncoderConfig {
     }
 }
 
-impl<B: Backend> Encoder<B> {
+impl<B: RenderOps> Encoder<B> {
     /// Images `[V, 3, H, W]` (RGB in `[0, 1]`, `H, W >= 16`) to pyramid features and image
     /// density maps.
     pub fn forward(&self, images: Tensor<B, 4>) -> ModelResult<EncoderOutput<B>> {

@@ -140,6 +140,16 @@ impl PresetSizes {
 }
 
 impl SslCounterConfig {
+    /// The same network with every convolution (encoder and volume network) computed as `conv`
+    /// says; the weights' shapes do not change, so records load either way.
+    pub fn with_conv_kernel(mut self, conv: ConvKernel) -> Self {
+        self.encoder.backbone.conv = conv;
+        self.encoder.fpn.conv = conv;
+        self.encoder.density.conv = conv;
+        self.volume.conv = conv;
+        self
+    }
+
     /// Test scale: 48x64 images, a 16x16x4 grid, channel counts of 4 to 16; im2col convolutions
     /// and the height-stacked volume network (the fast combination on CPU).
     pub fn tiny() -> Self {

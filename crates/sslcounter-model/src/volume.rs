@@ -22,6 +22,7 @@ use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::tensor::backend::Backend;
 use burn::tensor::Tensor;
 use serde::{Deserialize, Serialize};
+use sslcounter_render::RenderOps;
 
 use crate::blocks::{apply_conv2d, ConvKernel, ConvNorm, ConvNormConfig, Residual3d, Residual3dConfig};
 use crate::error::{invalid, ModelError, ModelResult};
@@ -157,7 +158,7 @@ impl VolumeNetConfig {
     }
 }
 
-impl<B: Backend> VolumeNet<B> {
+impl<B: RenderOps> VolumeNet<B> {
     /// Fused voxel features `[B, C_in, N]` (`N = Z Y X`, `[Z, Y, X]` row-major) for a grid of
     /// `dims = [nx, ny, nz]` cells to the volume `[B, C_out, Z, Y, X]`.
     pub fn forward(&self, fused: Tensor<B, 3>, dims: [usize; 3]) -> ModelResult<Tensor<B, 5>> {

@@ -18,7 +18,9 @@
 //!
 //! The model's lifting of the views' feature pyramid into the scene volume runs one
 //! [`lifting::lift_views`] per level (an operation of the same backend extension, so that it
-//! can be fused with the lookups it is made of).
+//! can be fused with the lookups it is made of), and its encoder's convolutions read their
+//! column matrices with [`columns`]' [`ops::RenderOps::conv_columns`] (fused on the CPU
+//! backends).
 //!
 //! Everything is generic over `B: Backend`, except what reads the volume, which is generic over
 //! [`ops::RenderOps`], the crate's backend extension (fused kernels where a backend has them:
@@ -27,6 +29,7 @@
 //! Randomness (pixels, sample offsets) comes from seeded host streams uploaded with `from_data`,
 //! so a seed means the same samples on every backend.
 
+pub mod columns;
 pub mod composite;
 #[cfg(feature = "wgpu")]
 mod cube;
@@ -40,6 +43,7 @@ pub mod rays;
 pub mod sampling;
 pub mod trilinear;
 
+pub use columns::ColumnSpec;
 pub use composite::{composite, Composited};
 pub use error::{RenderError, Result};
 pub use neus::{neus_alpha, Sharpness, SharpnessConfig};

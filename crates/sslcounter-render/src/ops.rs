@@ -8,12 +8,12 @@
 //!
 //! What runs where:
 //!
-//! | backend | [`RenderOps::trilinear_lookup`] | [`RenderOps::neus_composite`] | [`RenderOps::field_network`] | [`RenderOps::lift_views`] |
-//! | --- | --- | --- | --- | --- |
-//! | burn-ndarray (f32), burn-flex | the fused CPU kernel of `sslcounter-kernels`, forward and backward | the same | the same | the same |
-//! | `Autodiff<B>` | B's fused kernel as one autodiff node with a hand-written backward, if B has one; else the reference under burn's autodiff | the same | the same | the same |
-//! | burn-wgpu | GPU kernels (`crate::cube`: cubecl, atomic-add backward), one autodiff node with their backward under `Autodiff` ([`RenderOps::DEVICE_TRILINEAR`]) | a GPU kernel, one unit per ray, the same under `Autodiff` ([`RenderOps::DEVICE_COMPOSITE`]) | the reference ([`crate::fields::field_network_reference`]) | the GPU lookup on each map, then [`crate::lifting::view_statistics`] |
-//! | burn-ndarray (f64) | the reference ([`crate::trilinear::trilinear_gather`]) | the reference | the reference | the reference ([`crate::lifting::lift_views_reference`]) |
+//! | backend | [`RenderOps::trilinear_lookup`] | [`RenderOps::neus_composite`] | [`RenderOps::field_network`] | [`RenderOps::lift_views`] | [`RenderOps::conv_columns`] |
+//! | --- | --- | --- | --- | --- | --- |
+//! | burn-ndarray (f32), burn-flex | the fused CPU kernel of `sslcounter-kernels`, forward and backward | the same | the same | the same | the same |
+//! | `Autodiff<B>` | B's fused kernel as one autodiff node with a hand-written backward, if B has one; else the reference under burn's autodiff | the same | the same | the same | the same |
+//! | burn-wgpu | GPU kernels (`crate::cube`: cubecl, atomic-add backward), one autodiff node with their backward under `Autodiff` ([`RenderOps::DEVICE_TRILINEAR`]) | a GPU kernel, one unit per ray, the same under `Autodiff` ([`RenderOps::DEVICE_COMPOSITE`]) | the reference ([`crate::fields::field_network_reference`]) | the GPU lookup on each map, then [`crate::lifting::view_statistics`] | the reference ([`crate::columns::conv_columns_reference`]) |
+//! | burn-ndarray (f64) | the reference ([`crate::trilinear::trilinear_gather`]) | the reference | the reference | the reference ([`crate::lifting::lift_views_reference`]) | the reference |
 //!
 //! burn's autodiff nodes have one output each, so the compositing node's output packs every
 //! per-ray result into `[K, 6 + M]` (depth, colour, density, opacity, then the weights); the
@@ -50,10 +50,12 @@ use burn::tensor::{
     Tensor, TensorData, TensorPrimitive,
 };
 use sslcounter_kernels::{
-    composite_backward, composite_forward, fields_backward, fields_forward, lift_backward, lift_forward,
-    trilinear_backward, trilinear_forward, CompositeInputs, CompositeOutputGrads, FieldInputs, FieldNetShape,
-    LiftInputs, LiftShape, VolumeShape,
+    columns_backward, columns_forward, composite_backward, composite_forward, fields_backward,
+    fields_forward, lift_backward, lift_forward, trilinear_backward, trilinear_forward, ColumnsShape,
+    CompositeInputs, CompositeOutputGrads, FieldInputs, FieldNetShape, LiftInputs, LiftShape, VolumeShape,
 };
+
+use crate::columns::{conv_columns_reference, ColumnSpec};
 
 use crate::composite::{check_composite_shapes, composite_reference, Composited};
 use crate::error::{RenderError, Result};
@@ -212,6 +214,26 @@ pub trait RenderOps: Backend {
             lift_views_reference(features, points, mask, empty)
         }
     }
+
+    /// Whether [`RenderOps::conv_columns`] runs the fused kernel (for an `Autodiff<B>`: whether B
+    /// does).
+    const FUSED_COLUMNS: bool = false;
+
+    /// The column matrix of a 2D convolution (semantics of
+    /// [`crate::columns::conv_columns_reference`]), differentiable in `x`.
+    ///
+    /// - `x`: `[B, C, H, W]`.
+    /// - returns `[B, C k k, H_out W_out]` (`H_out = spec.out_len(H)`).
+    ///
+    /// # Panics
+    /// If the dilated kernel does not fit the padded input (as burn's `conv2d` does).
+    fn conv_columns(x: Tensor<Self, 4>, spec: ColumnSpec) -> Tensor<Self, 3> {
+        if Self::FUSED_COLUMNS {
+            HostColumns::new(x.dims(), spec, x.device()).forward(x)
+        } else {
+            conv_columns_reference(x, spec)
+        }
+    }
 }
 
 /// The gradients of a compositing call's inputs: `(d t [K, M], d sdf [K, M], d colours
@@ -321,6 +343,13 @@ fn kernel_result<T, E: std::fmt::Display>(kernel: &str, result: std::result::Res
 #[allow(clippy::expect_used)]
 fn host_gradient(data: TensorData) -> Vec<f32> {
     host_f32("grad", data).expect("sslcounter-render: a fused operation's gradient is a float tensor")
+}
+
+/// A float tensor's values on the host (`what` names it in the panic message, which a float
+/// tensor never reaches: its values always convert to f32).
+#[allow(clippy::expect_used)]
+fn host_values(what: &'static str, data: TensorData) -> Vec<f32> {
+    host_f32(what, data).expect("sslcounter-render: a float tensor's values convert to f32")
 }
 
 /// The autodiff node of the fused lookup: parents `[volume, points]`, state the host inputs.
@@ -809,6 +838,60 @@ impl<B: Backend> Backward<B, 2> for LiftBackward {
     }
 }
 
+/// A column-matrix call's shape; the backward needs nothing else (it is linear in the gradient).
+#[derive(Debug)]
+struct HostColumns<B: Backend> {
+    shape: ColumnsShape,
+    device: B::Device,
+}
+
+impl<B: Backend> HostColumns<B> {
+    /// The call on an input of `dims` `[B, C, H, W]`.
+    ///
+    /// # Panics
+    /// If the dilated kernel does not fit the padded input.
+    fn new([batch, channels, height, width]: [usize; 4], spec: ColumnSpec, device: B::Device) -> Self {
+        // `out_len` panics, as the reference does, where the kernel does not fit.
+        let _ = (spec.out_len(height), spec.out_len(width));
+        let ColumnSpec { kernel, stride, padding, dilation } = spec;
+        let shape = ColumnsShape { batch, channels, height, width, kernel, stride, padding, dilation };
+        Self { shape, device }
+    }
+
+    /// The columns `[B, C k k, H_out W_out]` of `x` `[B, C, H, W]`.
+    fn forward(&self, x: Tensor<B, 4>) -> Tensor<B, 3> {
+        let x = host_values("x", x.into_data());
+        let cols = kernel_result("columns", columns_forward(&self.shape, &x));
+        let ColumnsShape { batch, channels, kernel, .. } = self.shape;
+        let dims = [batch, channels * kernel * kernel, self.shape.out_height() * self.shape.out_width()];
+        Tensor::from_data(TensorData::new(cols, dims), &self.device)
+    }
+
+    /// `d x` `[B, C, H, W]` from `grad` `[B, C k k, H_out W_out]` (host, row-major).
+    fn backward(&self, grad: &[f32]) -> Tensor<B, 4> {
+        let d_x = kernel_result("columns", columns_backward(&self.shape, grad));
+        let ColumnsShape { batch, channels, height, width, .. } = self.shape;
+        Tensor::from_data(TensorData::new(d_x, [batch, channels, height, width]), &self.device)
+    }
+}
+
+/// The autodiff node of the fused columns: parent `[x]`, state the call's shape.
+#[derive(Debug)]
+struct ColumnsBackward;
+
+impl<B: Backend> Backward<B, 1> for ColumnsBackward {
+    type State = Arc<HostColumns<B>>;
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let grad = Tensor::<B, 3>::from_primitive(TensorPrimitive::Float(grads.consume::<B>(&ops.node)));
+        let grad = host_gradient(grad.into_data());
+        let [x] = ops.parents;
+        if let Some(node) = x {
+            grads.register::<B>(node.id, ops.state.backward(&grad).into_primitive().tensor());
+        }
+    }
+}
+
 impl<B: RenderOps, C: CheckpointStrategy> RenderOps for Autodiff<B, C> {
     const FUSED_TRILINEAR: bool = B::FUSED_TRILINEAR;
 
@@ -948,6 +1031,23 @@ impl<B: RenderOps, C: CheckpointStrategy> RenderOps for Autodiff<B, C> {
         };
         Ok(Tensor::from_primitive(TensorPrimitive::Float(out)))
     }
+
+    const FUSED_COLUMNS: bool = B::FUSED_COLUMNS;
+
+    fn conv_columns(x: Tensor<Self, 4>, spec: ColumnSpec) -> Tensor<Self, 3> {
+        if !B::FUSED_COLUMNS {
+            return conv_columns_reference(x, spec);
+        }
+        let inner = x.clone().inner();
+        let host = HostColumns::<B>::new(inner.dims(), spec, inner.device());
+        let out = host.forward(inner).into_primitive().tensor();
+        let x = x.into_primitive().tensor();
+        let out = match ColumnsBackward.prepare::<C>([x.node]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish(Arc::new(host), out),
+            OpsKind::UnTracked(prep) => prep.finish(out),
+        };
+        Tensor::from_primitive(TensorPrimitive::Float(out))
+    }
 }
 
 #[cfg(any(feature = "ndarray", test))]
@@ -956,6 +1056,7 @@ impl RenderOps for burn::backend::NdArray<f32> {
     const FUSED_COMPOSITE: bool = true;
     const FUSED_FIELDS: bool = true;
     const FUSED_LIFT: bool = true;
+    const FUSED_COLUMNS: bool = true;
 }
 
 /// The reference: the f64 finite-difference tests check it, and the kernels are f32.
@@ -968,6 +1069,7 @@ impl RenderOps for burn::backend::Flex {
     const FUSED_COMPOSITE: bool = true;
     const FUSED_FIELDS: bool = true;
     const FUSED_LIFT: bool = true;
+    const FUSED_COLUMNS: bool = true;
 }
 
 /// The trilinear lookup (and with it the lifting's sampling) and the NeuS compositing as GPU
@@ -1435,5 +1537,55 @@ mod tests {
             Cpu::lift_views(features, points, wrong, empty),
             Err(RenderError::Shape { what: "mask", .. })
         ));
+    }
+
+    #[test]
+    fn fused_columns_equal_the_reference_forward_and_backward() {
+        // The encoder's cases: 3x3 stride 1 and 2 with padding 1, a dilated kernel, a 1x1
+        // stride-2 kernel, and an input smaller than the kernel span in one axis (padding only).
+        let cases = [
+            ([2, 3, 7, 9], ColumnSpec { kernel: 3, stride: 1, padding: 1, dilation: 1 }),
+            ([2, 3, 7, 10], ColumnSpec { kernel: 3, stride: 2, padding: 1, dilation: 1 }),
+            ([1, 2, 8, 8], ColumnSpec { kernel: 3, stride: 1, padding: 2, dilation: 2 }),
+            ([3, 4, 5, 6], ColumnSpec { kernel: 1, stride: 2, padding: 0, dilation: 1 }),
+            ([1, 2, 1, 5], ColumnSpec { kernel: 3, stride: 1, padding: 1, dilation: 1 }),
+        ];
+        let device = Default::default();
+        for (seed, (dims, spec)) in cases.into_iter().enumerate() {
+            Cpu::seed(&device, seed as u64);
+            let x = Tensor::<Cpu, 4>::random(dims, Distribution::Normal(0.0, 1.0), &device);
+            let fused = Cpu::conv_columns(x.clone(), spec);
+            let reference = conv_columns_reference(x.clone(), spec);
+            assert_eq!(fused.dims(), reference.dims(), "{spec:?}");
+            assert!(rel_diff(fused.clone(), reference) == 0.0, "{spec:?}: the columns are copies");
+            let probe = Tensor::<Ad, 3>::from_inner(Tensor::random(
+                fused.dims(),
+                Distribution::Normal(0.0, 1.0),
+                &device,
+            ));
+            let grad = |fused: bool| {
+                let xa = Tensor::<Ad, 4>::from_inner(x.clone()).require_grad();
+                let out = if fused {
+                    Ad::conv_columns(xa.clone(), spec)
+                } else {
+                    conv_columns_reference(xa.clone(), spec)
+                };
+                let g = (out * probe.clone()).sum().backward();
+                xa.grad(&g).unwrap()
+            };
+            assert!(rel_diff(grad(true), grad(false)) < 1e-6, "{spec:?}: input gradient");
+        }
+        // Untracked input: a plain forward with the same values.
+        let x = Tensor::<Cpu, 4>::random([1, 2, 4, 4], Distribution::Normal(0.0, 1.0), &device);
+        let spec = ColumnSpec { kernel: 3, stride: 1, padding: 1, dilation: 1 };
+        let out = Ad::conv_columns(Tensor::from_inner(x.clone()), spec).inner();
+        assert!(rel_diff(out, Cpu::conv_columns(x, spec)) == 0.0);
+    }
+
+    #[test]
+    #[should_panic(expected = "does not fit")]
+    fn fused_columns_refuse_a_kernel_larger_than_the_padded_input() {
+        let x = Tensor::<Cpu, 4>::zeros([1, 1, 2, 2], &Default::default());
+        let _ = Cpu::conv_columns(x, ColumnSpec { kernel: 5, stride: 1, padding: 0, dilation: 1 });
     }
 }
