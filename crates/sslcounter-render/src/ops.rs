@@ -56,7 +56,6 @@ use sslcounter_kernels::{
 };
 
 use crate::columns::{conv_columns_reference, ColumnSpec};
-
 use crate::composite::{check_composite_shapes, composite_reference, Composited};
 use crate::error::{RenderError, Result};
 use crate::fields::{check_field_shapes, field_network_reference};
