@@ -50,13 +50,27 @@ pub struct ColumnsShape {
     pub dilation: usize,
 }
 
+/// A convolution's output size along an axis of `size` input cells,
+/// `(size + 2 padding - dilation (kernel - 1) - 1) / stride + 1`; `None` if the dilated kernel
+/// does not fit the padded axis, `kernel` is 0 or a product overflows (`stride` must be at least
+/// 1).
+pub fn conv_out_len(
+    size: usize,
+    kernel: usize,
+    stride: usize,
+    padding: usize,
+    dilation: usize,
+) -> Option<usize> {
+    let span = dilation.checked_mul(kernel.checked_sub(1)?)?.checked_add(1)?;
+    let padded = size.checked_add(padding.checked_mul(2)?)?;
+    padded.checked_sub(span).map(|r| r / stride + 1)
+}
+
 impl ColumnsShape {
     /// Output size along an axis of `size` input cells, if the dilated kernel fits the padded
     /// axis.
     fn out_len(&self, size: usize) -> Option<usize> {
-        let span = self.dilation.checked_mul(self.kernel.checked_sub(1)?)?.checked_add(1)?;
-        let padded = size.checked_add(self.padding.checked_mul(2)?)?;
-        padded.checked_sub(span).map(|r| r / self.stride + 1)
+        conv_out_len(size, self.kernel, self.stride, self.padding, self.dilation)
     }
 
     /// `H_out`; 0 if the dilated kernel is taller than the padded input.

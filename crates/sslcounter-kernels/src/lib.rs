@@ -120,7 +120,7 @@ pub mod fields;
 pub mod lifting;
 pub mod trilinear;
 
-pub use columns::{columns_backward, columns_forward, ColumnsShape};
+pub use columns::{columns_backward, columns_forward, conv_out_len, ColumnsShape};
 pub use composite::{
     composite_backward, composite_forward, CompositeGrads, CompositeInputs, CompositeOutputGrads, Composited,
 };

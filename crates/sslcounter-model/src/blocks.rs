@@ -157,6 +157,9 @@ fn symmetric_padding(padding: &PaddingConfig2d) -> Option<usize> {
     }
 }
 
+/// A column-matrix operation, `[B, C_in, H, W]` to `[B, C_in k k, H_out W_out]`.
+type ColumnsFn<B> = fn(Tensor<B, 4>, ColumnSpec) -> Tensor<B, 3>;
+
 /// Runs a burn [`Conv2d`] with the chosen kernel; `x [B, C_in, H, W]` to `[B, C_out, H', W']`.
 /// Layers im2col cannot express (groups, non-square kernels or strides, asymmetric or `Same`
 /// padding) use the native op.
@@ -165,14 +168,16 @@ pub fn apply_conv2d<B: RenderOps>(conv: &Conv2d<B>, x: Tensor<B, 4>, kernel: Con
         && conv.stride[0] == conv.stride[1]
         && conv.dilation[0] == conv.dilation[1]
         && conv.groups == 1;
-    let im2col = |columns: fn(Tensor<B, 4>, ColumnSpec) -> Tensor<B, 3>, padding: usize| {
-        let bias = conv.bias.as_ref().map(|b| b.val());
-        let (stride, dilation) = (conv.stride[0], conv.dilation[0]);
-        conv2d_im2col(x.clone(), conv.weight.val(), bias, stride, padding, dilation, columns)
+    let columns: Option<ColumnsFn<B>> = match kernel {
+        ConvKernel::Im2col => Some(B::conv_columns),
+        ConvKernel::Im2colSlices => Some(conv_columns_reference::<B>),
+        ConvKernel::Native => None,
     };
-    match (kernel, symmetric_padding(&conv.padding)) {
-        (ConvKernel::Im2col, Some(p)) if square => im2col(B::conv_columns, p),
-        (ConvKernel::Im2colSlices, Some(p)) if square => im2col(conv_columns_reference::<B>, p),
+    match (columns, symmetric_padding(&conv.padding)) {
+        (Some(columns), Some(p)) if square => {
+            let bias = conv.bias.as_ref().map(|b| b.val());
+            conv2d_im2col(x, conv.weight.val(), bias, conv.stride[0], p, conv.dilation[0], columns)
+        }
         _ => conv.forward(x),
     }
 }

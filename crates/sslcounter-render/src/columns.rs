@@ -6,6 +6,7 @@
 //! fused operations because [`crate::ops::RenderOps`] is the project's one backend extension.
 
 use burn::tensor::{backend::Backend, ops::PadMode, Slice, Tensor};
+use sslcounter_kernels::conv_out_len;
 
 /// The options of a square 2D convolution kernel, as the column matrix needs them.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -26,16 +27,10 @@ impl ColumnSpec {
     /// # Panics
     /// If the dilated kernel is larger than the padded axis (as burn's `conv2d` does).
     pub fn out_len(&self, size: usize) -> usize {
-        let span = self.dilation * (self.kernel - 1) + 1;
-        let padded = size + 2 * self.padding;
-        assert!(
-            padded >= span,
-            "a {k}x{k} kernel of dilation {d} does not fit an axis of {size} cells padded by {p}",
-            k = self.kernel,
-            d = self.dilation,
-            p = self.padding
-        );
-        (padded - span) / self.stride + 1
+        let ColumnSpec { kernel: k, stride, padding: p, dilation: d } = *self;
+        conv_out_len(size, k, stride, p, d).unwrap_or_else(|| {
+            panic!("a {k}x{k} kernel of dilation {d} does not fit an axis of {size} cells padded by {p}")
+        })
     }
 }
 
