@@ -8,6 +8,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
+use sslcounter_data::{Preset, Size, SynthConfig};
 use sslcounter_train::{config::fnv1a_hex as fnv1a, Evaluation, TrainConfig};
 
 use super::profile::{Profile, Variant};
@@ -143,6 +144,12 @@ pub(crate) struct DataIdentity {
     pub(crate) manifest_hash: String,
     /// The splits' count distributions, as the manifest records them.
     pub(crate) count_stats: serde_json::Value,
+    /// The generator configuration the twin was made from ([`SynthConfig::preset`] of the
+    /// benchmark at the profile's size, seed 0, as JSON); null in a record written before it
+    /// was kept, which no preset matches. A preset that changes makes the record stale, so
+    /// its cells are not used on twins the code no longer generates.
+    #[serde(default)]
+    pub(crate) generator: serde_json::Value,
 }
 
 pub(crate) struct Context_ {
@@ -269,14 +276,39 @@ impl Context_ {
         {
             return self.ensure_data(benchmark);
         }
-        // A report on a fresh clone: the recorded identity of the twins the cells were made on.
-        let identity = self.identity_path(benchmark);
-        let hash = if identity.exists() {
-            read_json::<DataIdentity>(&identity)?.manifest_hash
-        } else {
-            String::new()
+        // A report on a fresh clone: the recorded identity of the twins the cells were made on,
+        // if the current preset still generates them.
+        let hash = match self.recorded_identity(benchmark)? {
+            Some(identity) if identity.generator == self.preset_config(benchmark)? => identity.manifest_hash,
+            Some(_) => {
+                eprintln!(
+                    "{}: recorded for another `{benchmark}` preset than the current one; its cells are \
+                     not used",
+                    self.identity_path(benchmark).display()
+                );
+                String::new()
+            }
+            None => String::new(),
         };
         Ok(DataSet { dir, hash, real: None })
+    }
+
+    /// The recorded identity of the benchmark's synthetic twin (`data-<benchmark>.json`), if any.
+    fn recorded_identity(&self, benchmark: &str) -> Result<Option<DataIdentity>> {
+        let path = self.identity_path(benchmark);
+        if path.exists() {
+            Ok(Some(read_json(&path)?))
+        } else {
+            Ok(None)
+        }
+    }
+
+    /// The generator configuration of the benchmark's synthetic twin at this profile's size, as
+    /// `sslcounter synth --preset BENCHMARK --size SIZE --seed 0` makes it, as JSON.
+    pub(crate) fn preset_config(&self, benchmark: &str) -> Result<serde_json::Value> {
+        let preset: Preset = benchmark.parse()?;
+        let size: Size = self.profile.size.parse()?;
+        Ok(serde_json::to_value(SynthConfig::preset(preset, size, 0))?)
     }
 
     /// The benchmark's dataset, generated (synthetic preset) or imported (`--data-root`) on
@@ -285,6 +317,21 @@ impl Context_ {
         let dir = self.data(benchmark);
         let manifest = dir.join("manifest.json");
         let real_root = self.real_roots.get(benchmark);
+        if real_root.is_none() && manifest.exists() {
+            let current = self.preset_config(benchmark)?;
+            if !self.recorded_identity(benchmark)?.is_some_and(|id| id.generator == current) {
+                if self.check {
+                    bail!(
+                        "{}: made by another `{benchmark}` preset than the current one (or not recorded \
+                         in {}), and --check generates nothing: run the report once without --check",
+                        dir.display(),
+                        self.identity_path(benchmark).display()
+                    );
+                }
+                eprintln!("{}: made by another `{benchmark}` preset; generating it again", dir.display());
+                std::fs::remove_dir_all(&dir).with_context(|| format!("clearing {}", dir.display()))?;
+            }
+        }
         if !manifest.exists() {
             if self.check {
                 bail!(
@@ -335,6 +382,7 @@ impl Context_ {
                     size: self.profile.size.into(),
                     manifest_hash: hash.clone(),
                     count_stats: value["count_stats"].clone(),
+                    generator: self.preset_config(benchmark)?,
                 };
                 if !self.check {
                     write_file(&self.identity_path(benchmark), &serde_json::to_string_pretty(&identity)?)?;

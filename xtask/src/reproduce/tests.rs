@@ -222,6 +222,7 @@ fn report_only_needs_no_binary_and_trains_nothing() {
         size: "small".into(),
         manifest_hash: hash,
         count_stats: serde_json::Value::Null,
+        generator: ctx.preset_config("pets").unwrap(),
     };
     write_file(&ctx.identity_path("pets"), &serde_json::to_string(&identity).unwrap()).unwrap();
     let figure = dir.join("figures/pets/birds-eye.png");
@@ -253,6 +254,43 @@ fn report_only_needs_no_binary_and_trains_nothing() {
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("tables.json")).unwrap()).unwrap();
     assert_eq!(json["cells"].as_array().unwrap().len(), written, "the other twins' cell is left out");
+}
+
+#[test]
+fn twins_of_another_preset_and_their_cells_are_not_used() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ctx = report_context(tmp.path(), false);
+    let mut identity = DataIdentity {
+        benchmark: "cvcs".into(),
+        size: "small".into(),
+        manifest_hash: fnv1a(b"cvcs twins"),
+        count_stats: serde_json::Value::Null,
+        generator: ctx.preset_config("cvcs").unwrap(),
+    };
+    let record = |identity: &DataIdentity| {
+        write_file(&ctx.identity_path("cvcs"), &serde_json::to_string(identity).unwrap()).unwrap()
+    };
+    // A fresh clone: the record of twins the current preset makes names their cells' data.
+    record(&identity);
+    assert_eq!(ctx.dataset("cvcs").unwrap().hash, identity.manifest_hash);
+    // A record of an older preset (here one training frame more per scene), or one from before
+    // the generator was kept: no cell of it is used.
+    let mut older =
+        sslcounter_data::SynthConfig::preset(sslcounter_data::Preset::Cvcs, sslcounter_data::Size::Small, 0);
+    older.frames[0] += 1;
+    for generator in [serde_json::to_value(older).unwrap(), serde_json::Value::Null] {
+        identity.generator = generator;
+        record(&identity);
+        assert_eq!(ctx.dataset("cvcs").unwrap().hash, "");
+    }
+    // Twins generated here by another preset: a check, which generates nothing, refuses them
+    // and removes nothing.
+    let manifest = ctx.data("cvcs").join("manifest.json");
+    std::fs::create_dir_all(manifest.parent().unwrap()).unwrap();
+    std::fs::write(&manifest, b"{}").unwrap();
+    let err = report_context(tmp.path(), true).dataset("cvcs").err().unwrap();
+    assert!(err.to_string().contains("made by another `cvcs` preset"), "{err:#}");
+    assert!(manifest.exists());
 }
 
 #[test]

@@ -312,12 +312,16 @@ impl SynthConfig {
                 },
                 distortion: false,
                 occluders: OccluderCounts { boxes: 8, poles: 12, trees: 8 },
-                // `small`: 8 training scenes of 4 clips (32 crowds), for the reason given for `pets`.
+                // `small`: 32 training scenes of one clip of 5 frames (32 crowds, 160 frames):
+                // at the same frames and crowds, 32 scenes tested better on unseen scenes than 8
+                // scenes of 4 clips (docs/experiments.md, section 26). Validation and test: 8
+                // scenes each, as many as the real CVCS's test scenes, so that the cross-scene
+                // error is an average over 8 scenes, not 2.
                 split_mode: SplitMode::CrossScene {
-                    scenes: [[1, 1, 1], [8, 2, 2], [20, 3, 8]][si],
-                    clips_per_scene: [1, 4, 10][si],
+                    scenes: [[1, 1, 1], [32, 8, 8], [20, 3, 8]][si],
+                    clips_per_scene: [1, 1, 10][si],
                 },
-                frames: [[2, 2, 2], [20, 20, 20], [100, 100, 100]][si],
+                frames: [[2, 2, 2], [5, 5, 5], [100, 100, 100]][si],
                 frame_interval_s: 1.0,
                 ..base
             },
