@@ -282,6 +282,9 @@ fn bench(plan: &BenchPlan) -> Result<()> {
         if all {
             cargo_bench("sslcounter-bench", "decoder", &features, &decoder_json, plan.quick, &[])?;
         }
+        // The generator uses no backend: built with the decoder's features, it needs no build of
+        // its own.
+        let generator_features = features.clone();
         if wgpu {
             features.push("wgpu");
         }
@@ -295,7 +298,14 @@ fn bench(plan: &BenchPlan) -> Result<()> {
             &only,
         )?;
         if all {
-            cargo_bench("sslcounter-bench", "generator", &[], &dir.join("generator.json"), plan.quick, &[])?;
+            cargo_bench(
+                "sslcounter-bench",
+                "generator",
+                &generator_features,
+                &dir.join("generator.json"),
+                plan.quick,
+                &[],
+            )?;
             // Recorded when the numbers are measured, so a later report names the right machine
             // (pipeline runs also carry their own date, as a partial re-run keeps older ones).
             std::fs::write(dir.join("machine.txt"), machine())?;
