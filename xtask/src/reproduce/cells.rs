@@ -272,18 +272,17 @@ impl Context_ {
     /// now: its identity is the imported manifest's hash).
     pub(crate) fn dataset(&self, benchmark: &str) -> Result<DataSet> {
         let dir = self.data(benchmark);
-        if self.real_roots.contains_key(benchmark) || !self.report_only || dir.join("manifest.json").exists()
-        {
+        if !self.reads_records(benchmark)? {
             return self.ensure_data(benchmark);
         }
-        // A report on a fresh clone: the recorded identity of the twins the cells were made on,
-        // if the current preset still generates them.
+        // A report on a fresh clone (or beside a stale twin it cannot regenerate): the recorded
+        // identity of the twins the cells were made on, if the current preset still makes them.
         let hash = match self.recorded_identity(benchmark)? {
             Some(identity) if identity.generator == self.preset_config(benchmark)? => identity.manifest_hash,
             Some(_) => {
                 eprintln!(
-                    "{}: recorded for another `{benchmark}` preset than the current one; its cells are \
-                     not used",
+                    "{}: recorded for another `{benchmark}` preset than the current one (or with no \
+                     generator configuration); its cells are not used",
                     self.identity_path(benchmark).display()
                 );
                 String::new()
@@ -291,6 +290,59 @@ impl Context_ {
             None => String::new(),
         };
         Ok(DataSet { dir, hash, real: None })
+    }
+
+    /// Whether the benchmark's recorded identity names the generator configuration of the
+    /// current preset.
+    fn record_is_current(&self, benchmark: &str) -> Result<bool> {
+        let current = self.preset_config(benchmark)?;
+        Ok(self.recorded_identity(benchmark)?.is_some_and(|id| id.generator == current))
+    }
+
+    /// Whether a report reads the benchmark's recorded identity and constant instead of its
+    /// data: a report-only run on synthetic data with no usable twin here (none, or a stale one
+    /// and no binary to generate it again).
+    fn reads_records(&self, benchmark: &str) -> Result<bool> {
+        if !self.report_only || self.real_roots.contains_key(benchmark) {
+            return Ok(false);
+        }
+        if !self.data(benchmark).join("manifest.json").exists() {
+            return Ok(true);
+        }
+        Ok(self.stale_twin(benchmark)?.is_some() && self.binary.is_none())
+    }
+
+    /// Why the synthetic twin generated here cannot stand for the current preset's, if it
+    /// cannot: its record is missing, has no generator configuration or another one than the
+    /// current preset's, or names another manifest. `None` for real data and where no twin is.
+    fn stale_twin(&self, benchmark: &str) -> Result<Option<String>> {
+        let manifest = self.data(benchmark).join("manifest.json");
+        if self.real_roots.contains_key(benchmark) || !manifest.exists() {
+            return Ok(None);
+        }
+        let record = self.identity_path(benchmark);
+        let Some(identity) = self.recorded_identity(benchmark)? else {
+            return Ok(Some(format!("not recorded in {}", record.display())));
+        };
+        if identity.generator.is_null() {
+            return Ok(Some(format!("{} records no generator configuration", record.display())));
+        }
+        if identity.generator != self.preset_config(benchmark)? {
+            return Ok(Some(format!(
+                "{} records another `{benchmark}` preset than the current one",
+                record.display()
+            )));
+        }
+        let bytes = std::fs::read(&manifest).with_context(|| format!("reading {}", manifest.display()))?;
+        let hash = fnv1a(&bytes);
+        if hash != identity.manifest_hash {
+            return Ok(Some(format!(
+                "its manifest's hash is {hash}, not the {} that {} records",
+                identity.manifest_hash,
+                record.display()
+            )));
+        }
+        Ok(None)
     }
 
     /// The recorded identity of the benchmark's synthetic twin (`data-<benchmark>.json`), if any.
@@ -317,20 +369,21 @@ impl Context_ {
         let dir = self.data(benchmark);
         let manifest = dir.join("manifest.json");
         let real_root = self.real_roots.get(benchmark);
-        if real_root.is_none() && manifest.exists() {
-            let current = self.preset_config(benchmark)?;
-            if !self.recorded_identity(benchmark)?.is_some_and(|id| id.generator == current) {
-                if self.check {
-                    bail!(
-                        "{}: made by another `{benchmark}` preset than the current one (or not recorded \
-                         in {}), and --check generates nothing: run the report once without --check",
-                        dir.display(),
-                        self.identity_path(benchmark).display()
-                    );
-                }
-                eprintln!("{}: made by another `{benchmark}` preset; generating it again", dir.display());
-                std::fs::remove_dir_all(&dir).with_context(|| format!("clearing {}", dir.display()))?;
+        if let Some(reason) = self.stale_twin(benchmark)? {
+            if self.check {
+                bail!(
+                    "{}: {reason}, and --check generates nothing: run the report once without --check",
+                    dir.display()
+                );
             }
+            if self.binary.is_none() {
+                bail!(
+                    "{}: {reason}; generating it again needs an `sslcounter` binary (--binary)",
+                    dir.display()
+                );
+            }
+            eprintln!("{}: {reason}; generating it again", dir.display());
+            std::fs::remove_dir_all(&dir).with_context(|| format!("clearing {}", dir.display()))?;
         }
         if !manifest.exists() {
             if self.check {
@@ -570,8 +623,21 @@ impl Context_ {
     /// written beside the committed cells instead.
     pub(crate) fn constant(&self, benchmark: &str) -> Result<Evaluation> {
         let path = self.dir().join(format!("constant-{benchmark}.json"));
-        let generated = self.data(benchmark).join("manifest.json").exists();
-        if self.report_only && !generated && path.exists() {
+        let real = self.real_roots.contains_key(benchmark);
+        let from_file = if real {
+            self.report_only && !self.data(benchmark).join("manifest.json").exists()
+        } else {
+            self.reads_records(benchmark)?
+        };
+        if from_file && path.exists() {
+            if !real && !self.record_is_current(benchmark)? {
+                bail!(
+                    "{}: computed on twins that {} does not record as the current `{benchmark}` \
+                     preset's; give --binary to generate them and compute it again",
+                    path.display(),
+                    self.identity_path(benchmark).display()
+                );
+            }
             return read_json(&path);
         }
         let eval = self.constant_on(benchmark, sslcounter_data::Split::Test)?;

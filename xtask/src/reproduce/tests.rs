@@ -283,14 +283,33 @@ fn twins_of_another_preset_and_their_cells_are_not_used() {
         record(&identity);
         assert_eq!(ctx.dataset("cvcs").unwrap().hash, "");
     }
-    // Twins generated here by another preset: a check, which generates nothing, refuses them
-    // and removes nothing.
+    // A constant written beside cells of twins the record does not name as current is refused.
+    let constant = fake_cell("cvcs", &Variant::no_ssl(1.0), 0, &identity.manifest_hash, 5.0).eval;
+    write_file(&ctx.dir().join("constant-cvcs.json"), &serde_json::to_string(&constant).unwrap()).unwrap();
+    let err = ctx.constant("cvcs").err().unwrap();
+    assert!(err.to_string().contains("does not record as the current `cvcs` preset's"), "{err:#}");
+    // Twins here whose manifest is not the one a current record names (here: a pull brought a
+    // new preset and its record, the twins are the old preset's): without a binary the report
+    // reads the record, a check refuses the twins, and nothing is removed.
+    identity.generator = ctx.preset_config("cvcs").unwrap();
+    record(&identity);
+    assert_eq!(ctx.constant("cvcs").unwrap().scene.mae, constant.scene.mae);
     let manifest = ctx.data("cvcs").join("manifest.json");
     std::fs::create_dir_all(manifest.parent().unwrap()).unwrap();
     std::fs::write(&manifest, b"{}").unwrap();
-    let err = report_context(tmp.path(), true).dataset("cvcs").err().unwrap();
-    assert!(err.to_string().contains("made by another `cvcs` preset"), "{err:#}");
+    assert_eq!(ctx.dataset("cvcs").unwrap().hash, identity.manifest_hash);
+    let err = report_context(tmp.path(), true).ensure_data("cvcs").err().unwrap();
+    assert!(
+        err.to_string().contains("its manifest's hash is") && err.to_string().contains("--check"),
+        "{err:#}"
+    );
+    let err = ctx.ensure_data("cvcs").err().unwrap();
+    assert!(err.to_string().contains("needs an `sslcounter` binary"), "{err:#}");
     assert!(manifest.exists());
+    // The same twins, recorded as they are, are current: used, not regenerated.
+    identity.manifest_hash = fnv1a(b"{}");
+    record(&identity);
+    assert_eq!(report_context(tmp.path(), true).dataset("cvcs").unwrap().hash, identity.manifest_hash);
 }
 
 #[test]
