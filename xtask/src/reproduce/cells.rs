@@ -277,26 +277,28 @@ impl Context_ {
         }
         // A report on a fresh clone (or beside a stale twin it cannot regenerate): the recorded
         // identity of the twins the cells were made on, if the current preset still makes them.
-        let hash = match self.recorded_identity(benchmark)? {
-            Some(identity) if identity.generator == self.preset_config(benchmark)? => identity.manifest_hash,
-            Some(_) => {
-                eprintln!(
-                    "{}: recorded for another `{benchmark}` preset than the current one (or with no \
-                     generator configuration); its cells are not used",
-                    self.identity_path(benchmark).display()
-                );
+        let hash = match self.current_record(benchmark)? {
+            Some(identity) => identity.manifest_hash,
+            None => {
+                let record = self.identity_path(benchmark);
+                if record.exists() {
+                    eprintln!(
+                        "{}: recorded for another `{benchmark}` preset than the current one (or with \
+                         no generator configuration); its cells are not used",
+                        record.display()
+                    );
+                }
                 String::new()
             }
-            None => String::new(),
         };
         Ok(DataSet { dir, hash, real: None })
     }
 
-    /// Whether the benchmark's recorded identity names the generator configuration of the
+    /// The benchmark's recorded identity if it names the generator configuration of the
     /// current preset.
-    fn record_is_current(&self, benchmark: &str) -> Result<bool> {
+    fn current_record(&self, benchmark: &str) -> Result<Option<DataIdentity>> {
         let current = self.preset_config(benchmark)?;
-        Ok(self.recorded_identity(benchmark)?.is_some_and(|id| id.generator == current))
+        Ok(self.recorded_identity(benchmark)?.filter(|id| id.generator == current))
     }
 
     /// Whether a report reads the benchmark's recorded identity and constant instead of its
@@ -309,7 +311,7 @@ impl Context_ {
         if !self.data(benchmark).join("manifest.json").exists() {
             return Ok(true);
         }
-        Ok(self.stale_twin(benchmark)?.is_some() && self.binary.is_none())
+        Ok(self.binary.is_none() && self.stale_twin(benchmark)?.is_some())
     }
 
     /// Why the synthetic twin generated here cannot stand for the current preset's, if it
@@ -320,6 +322,11 @@ impl Context_ {
         if self.real_roots.contains_key(benchmark) || !manifest.exists() {
             return Ok(None);
         }
+        self.stale_reason(benchmark, &fnv1a(&read_bytes(&manifest)?))
+    }
+
+    /// [`Self::stale_twin`] for a twin whose manifest hashes to `manifest_hash`.
+    fn stale_reason(&self, benchmark: &str, manifest_hash: &str) -> Result<Option<String>> {
         let record = self.identity_path(benchmark);
         let Some(identity) = self.recorded_identity(benchmark)? else {
             return Ok(Some(format!("not recorded in {}", record.display())));
@@ -333,11 +340,9 @@ impl Context_ {
                 record.display()
             )));
         }
-        let bytes = std::fs::read(&manifest).with_context(|| format!("reading {}", manifest.display()))?;
-        let hash = fnv1a(&bytes);
-        if hash != identity.manifest_hash {
+        if manifest_hash != identity.manifest_hash {
             return Ok(Some(format!(
-                "its manifest's hash is {hash}, not the {} that {} records",
+                "its manifest's hash is {manifest_hash}, not the {} that {} records",
                 identity.manifest_hash,
                 record.display()
             )));
@@ -369,7 +374,19 @@ impl Context_ {
         let dir = self.data(benchmark);
         let manifest = dir.join("manifest.json");
         let real_root = self.real_roots.get(benchmark);
-        if let Some(reason) = self.stale_twin(benchmark)? {
+        // The manifest is read once (tens of MB): for the staleness check and the identity.
+        let mut read = if real_root.is_none() && manifest.exists() {
+            let bytes = read_bytes(&manifest)?;
+            let hash = fnv1a(&bytes);
+            Some((bytes, hash))
+        } else {
+            None
+        };
+        let stale = match &read {
+            Some((_, hash)) => self.stale_reason(benchmark, hash)?,
+            None => None,
+        };
+        if let Some(reason) = stale {
             if self.check {
                 bail!(
                     "{}: {reason}, and --check generates nothing: run the report once without --check",
@@ -384,6 +401,7 @@ impl Context_ {
             }
             eprintln!("{}: {reason}; generating it again", dir.display());
             std::fs::remove_dir_all(&dir).with_context(|| format!("clearing {}", dir.display()))?;
+            read = None;
         }
         if !manifest.exists() {
             if self.check {
@@ -424,8 +442,14 @@ impl Context_ {
                 }
             }
         }
-        let bytes = std::fs::read(&manifest).with_context(|| format!("reading {}", manifest.display()))?;
-        let hash = fnv1a(&bytes);
+        let (bytes, hash) = match read {
+            Some(read) => read,
+            None => {
+                let bytes = read_bytes(&manifest)?;
+                let hash = fnv1a(&bytes);
+                (bytes, hash)
+            }
+        };
         let value: serde_json::Value =
             serde_json::from_slice(&bytes).with_context(|| format!("parsing {}", manifest.display()))?;
         let real = match real_root {
@@ -630,7 +654,7 @@ impl Context_ {
             self.reads_records(benchmark)?
         };
         if from_file && path.exists() {
-            if !real && !self.record_is_current(benchmark)? {
+            if !real && self.current_record(benchmark)?.is_none() {
                 bail!(
                     "{}: computed on twins that {} does not record as the current `{benchmark}` \
                      preset's; give --binary to generate them and compute it again",
@@ -653,4 +677,9 @@ impl Context_ {
         let dataset = sslcounter_data::read_dataset(&data.dir)?;
         Ok(sslcounter_train::constant_baseline(&dataset, 1.0, 0, split)?)
     }
+}
+
+/// The bytes of `path`, with an error that names it.
+fn read_bytes(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).with_context(|| format!("reading {}", path.display()))
 }
