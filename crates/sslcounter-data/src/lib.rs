@@ -41,6 +41,7 @@
 //! ```text
 //! DIR/
 //!   manifest.json
+//!   generator.json                       synthetic datasets only: the SynthConfig they came from
 //!   priors/<set name>/                   optional prior sets (see "Prior sets" below)
 //!   frames/<frame id>/
 //!     ground_density.npy                 float32 [ny, nx]
@@ -169,7 +170,7 @@ pub use density::DensitySpec;
 pub use error::DataError;
 pub use format::{
     activate_prior_set, read_dataset, write_dataset, write_synthetic, DatasetReader, DatasetWriter,
-    FORMAT_VERSION,
+    FORMAT_VERSION, GENERATOR,
 };
 pub use loaders::{
     load_benchmark, load_citystreet, load_cvcs, load_mvdet, load_pets, LoadOptions, MvdetDataset,

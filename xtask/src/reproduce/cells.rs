@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
-use sslcounter_data::{Preset, Size, SynthConfig};
+use sslcounter_data::{Preset, Size, SynthConfig, GENERATOR};
 use sslcounter_train::{config::fnv1a_hex as fnv1a, Evaluation, TrainConfig};
 
 use super::profile::{Profile, Variant};
@@ -368,6 +368,32 @@ impl Context_ {
         Ok(serde_json::to_value(SynthConfig::preset(preset, size, 0))?)
     }
 
+    /// Checks that the twin the binary just wrote in `dir` came from this xtask's preset (its
+    /// [`GENERATOR`] file), so that the recorded generator is the one that made the data: a
+    /// binary built from another checkout may make another preset. A twin that fails is removed.
+    pub(crate) fn check_generator(&self, benchmark: &str, dir: &Path) -> Result<()> {
+        let file = dir.join(GENERATOR);
+        let binary = self.binary.as_deref().map_or_else(|| "sslcounter".into(), |b| b.display().to_string());
+        let problem = if !file.exists() {
+            Some(format!("{binary} wrote no {GENERATOR} (it is older than this xtask)"))
+        } else if read_json::<serde_json::Value>(&file)? != self.preset_config(benchmark)? {
+            Some(format!(
+                "{binary} made it from another configuration than this xtask's `{benchmark}` preset"
+            ))
+        } else {
+            None
+        };
+        if let Some(problem) = problem {
+            std::fs::remove_dir_all(dir).with_context(|| format!("clearing {}", dir.display()))?;
+            bail!(
+                "{}: {problem}; removed it: build the binary from this checkout \
+                 (`cargo build --release -p sslcounter`) or leave out --binary",
+                dir.display()
+            );
+        }
+        Ok(())
+    }
+
     /// The benchmark's dataset, generated (synthetic preset) or imported (`--data-root`) on
     /// first use.
     pub(crate) fn ensure_data(&self, benchmark: &str) -> Result<DataSet> {
@@ -416,10 +442,12 @@ impl Context_ {
             }
             let d = path_str(&dir)?;
             match real_root {
-                None => self.sslcounter(
-                    &["synth", "--preset", benchmark, "--size", self.profile.size, "--seed", "0", "--out", d],
-                    false,
-                )?,
+                None => {
+                    let size = self.profile.size;
+                    let args = ["synth", "--preset", benchmark, "--size", size, "--seed", "0", "--out", d];
+                    self.sslcounter(&args, false)?;
+                    self.check_generator(benchmark, &dir)?;
+                }
                 Some(root) => {
                     eprintln!("importing {benchmark} from {} into {d}", root.display());
                     let val = real_val_count(benchmark).to_string();

@@ -313,6 +313,35 @@ fn twins_of_another_preset_and_their_cells_are_not_used() {
 }
 
 #[test]
+fn twins_a_binary_made_from_another_preset_are_refused_and_removed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ctx = Context_ { binary: Some(tmp.path().join("sslcounter")), ..report_context(tmp.path(), false) };
+    let dir = ctx.data("pets");
+    let file = dir.join(sslcounter_data::GENERATOR);
+    let mut other =
+        sslcounter_data::SynthConfig::preset(sslcounter_data::Preset::Pets, sslcounter_data::Size::Small, 0);
+    other.frames[0] += 1;
+    // An older binary writes no generator file; another checkout's binary another preset.
+    for written in [None, Some(serde_json::to_string_pretty(&other).unwrap())] {
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("manifest.json"), b"{}").unwrap();
+        if let Some(text) = &written {
+            std::fs::write(&file, text).unwrap();
+        }
+        let err = ctx.check_generator("pets", &dir).unwrap_err().to_string();
+        let says = if written.is_none() { "wrote no generator.json" } else { "another configuration" };
+        assert!(err.contains(says) && err.contains("removed it"), "{err}");
+        assert!(!dir.exists(), "the wrong twin is removed");
+    }
+    // The preset this xtask knows, written as `sslcounter synth` writes it: kept.
+    std::fs::create_dir_all(&dir).unwrap();
+    let current = serde_json::to_string_pretty(&ctx.preset_config("pets").unwrap()).unwrap();
+    std::fs::write(&file, current).unwrap();
+    ctx.check_generator("pets", &dir).unwrap();
+    assert!(file.exists());
+}
+
+#[test]
 fn the_generated_region_is_replaced_and_the_rest_kept() {
     let tmp = tempfile::tempdir().unwrap();
     let doc = tmp.path().join("reproduction.md");

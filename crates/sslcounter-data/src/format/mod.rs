@@ -34,6 +34,10 @@ pub const FORMAT_VERSION: u64 = 2;
 pub const OLDEST_FORMAT_VERSION: u64 = 1;
 /// The manifest's file name inside a dataset directory.
 pub const MANIFEST: &str = "manifest.json";
+/// The file beside the manifest of a synthetic dataset that holds the [`crate::SynthConfig`] it
+/// was generated from, as JSON ([`write_synthetic`] writes it; readers ignore it). It is not
+/// part of the manifest, so a dataset's manifest (and any hash of it) does not depend on it.
+pub const GENERATOR: &str = "generator.json";
 
 /// Whether any sampled point of the scene box (a 9 x 9 grid on its bottom and top faces, a
 /// 9-point vertical line through its centre, and its corners) projects into the camera's image.

@@ -87,6 +87,10 @@ fn streaming_synthetic_writer_matches_in_memory_generation() {
     // Scenes hold all candidate cameras that any frame used.
     let reader = DatasetReader::open(dir.path()).unwrap();
     assert!(reader.manifest().scenes.iter().all(|s| s.cameras.len() >= 5));
+    // The configuration it came from is recorded beside the manifest, exactly.
+    let recorded = std::fs::read_to_string(dir.path().join(super::GENERATOR)).unwrap();
+    let recorded: serde_json::Value = serde_json::from_str(&recorded).unwrap();
+    assert_eq!(recorded, serde_json::to_value(&cfg).unwrap());
 }
 
 #[test]

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use super::images::{write_png_rgb, write_png_u16};
 use super::manifest::*;
 use super::paths::safe_component;
-use super::{FORMAT_VERSION, MANIFEST};
+use super::{FORMAT_VERSION, GENERATOR, MANIFEST};
 use crate::density::DensitySpec;
 use crate::error::DataError;
 use crate::npy;
@@ -228,7 +228,9 @@ pub fn write_dataset(dataset: &Dataset, dir: &Path) -> Result<PathBuf, DataError
 }
 
 /// Generates a synthetic dataset straight to `dir`, rendering `chunk` frames at a time in
-/// parallel (memory stays bounded for the `full` sizes).
+/// parallel (memory stays bounded for the `full` sizes), and records the configuration it was
+/// made from in [`GENERATOR`] beside the manifest (so a tool can tell which generator made a
+/// directory without trusting its own copy of the presets). Returns the manifest's path.
 pub fn write_synthetic(config: &crate::synth::SynthConfig, dir: &Path) -> Result<PathBuf, DataError> {
     use rayon::prelude::*;
     let generator = crate::synth::Generator::new(config)?;
@@ -245,5 +247,10 @@ pub fn write_synthetic(config: &crate::synth::SynthConfig, dir: &Path) -> Result
         }
         start = end;
     }
-    writer.finish()
+    let manifest = writer.finish()?;
+    let path = dir.join(GENERATOR);
+    let text = serde_json::to_string_pretty(config)
+        .map_err(|e| DataError::Json { path: path.clone(), source: e })?;
+    std::fs::write(&path, text).map_err(|e| DataError::io(&path, e))?;
+    Ok(manifest)
 }
