@@ -3,7 +3,8 @@
 //! Writes the JSON report described in `sslcounter_bench::decoder` to `OUT.json` (default
 //! `bench/decoder.json` at the workspace root) and prints it. `--quick` shrinks repetitions and
 //! the sweep for a smoke run. Backends: burn's ndarray (f32, SIMD and threads) under autodiff,
-//! and burn-flex too under `--features flex`.
+//! and burn-flex too under `--features flex`, each measured in a process of its own
+//! (`--backends=ndarray` or `--backends=flex` measures one, in this process).
 #![allow(missing_docs)]
 
 use serde::Serialize;
@@ -11,7 +12,9 @@ use sslcounter_bench::decoder::{
     bench_inputs, decoder_step, decoder_step_chunked, lookup_step, random_points, random_volume,
     BenchDecoder, DecoderShape,
 };
-use sslcounter_bench::{bench_args, loglog_slope, time_runs, Timing};
+use sslcounter_bench::{
+    bench_args, loglog_slope, runs_in_own_processes, selected_backends, time_runs, write_report, Timing,
+};
 use sslcounter_render::fields::FieldMethod;
 use sslcounter_render::trilinear::TrilinearMethod;
 
@@ -76,8 +79,11 @@ struct Report {
     optimised: bool,
     available_parallelism: usize,
     shape: DecoderShape,
-    runs: Vec<BackendRun>,
+    runs: Vec<serde_json::Value>,
 }
+
+/// The backends this binary can measure, in report order (flex only under `--features flex`).
+const BACKENDS: [&str; 2] = ["ndarray", "flex"];
 
 const METHODS: [TrilinearMethod; 3] =
     [TrilinearMethod::Fused, TrilinearMethod::Gather, TrilinearMethod::GridSampleSlices];
@@ -234,15 +240,32 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
     };
     let shape = DecoderShape::default();
-    let ndarray_name = "ndarray (simd, multi-threads): Autodiff<NdArray<f32>>";
-    let ndarray = run::<burn::backend::Autodiff<burn::backend::NdArray>>(ndarray_name, shape, &plan)?;
-    #[cfg(not(feature = "flex"))]
-    let runs = vec![ndarray];
+    let selected: Vec<&str> = selected_backends(&BACKENDS)?
+        .into_iter()
+        .filter(|&key| {
+            let compiled = key != "flex" || cfg!(feature = "flex");
+            if !compiled {
+                eprintln!("*** {key}: not compiled in (--features {key}), skipped ***");
+            }
+            compiled
+        })
+        .collect();
+    let mut runs = Vec::new();
+    if selected.len() > 1 {
+        runs = runs_in_own_processes(&out, quick, &selected)?;
+    } else if selected.contains(&"ndarray") {
+        let name = "ndarray (simd, multi-threads): Autodiff<NdArray<f32>>";
+        runs.push(serde_json::to_value(run::<burn::backend::Autodiff<burn::backend::NdArray>>(
+            name, shape, &plan,
+        )?)?);
+    }
     #[cfg(feature = "flex")]
-    let runs = vec![
-        ndarray,
-        run::<burn::backend::Autodiff<burn::backend::Flex>>("flex: Autodiff<Flex<f32>>", shape, &plan)?,
-    ];
+    if selected == ["flex"] {
+        let name = "flex: Autodiff<Flex<f32>>";
+        runs.push(serde_json::to_value(run::<burn::backend::Autodiff<burn::backend::Flex>>(
+            name, shape, &plan,
+        )?)?);
+    }
     let report = Report {
         schema: "sslcounter-bench/decoder-bench/v4",
         optimised: !cfg!(debug_assertions),
@@ -250,12 +273,6 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         shape,
         runs,
     };
-    let json = serde_json::to_string_pretty(&report)?;
-    if let Some(dir) = out.parent() {
-        std::fs::create_dir_all(dir)?;
-    }
-    std::fs::write(&out, format!("{json}\n"))?;
-    println!("{json}");
-    eprintln!("wrote {}", out.display());
+    write_report(&out, &report)?;
     Ok(())
 }

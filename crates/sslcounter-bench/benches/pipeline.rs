@@ -26,7 +26,10 @@ use burn::optim::{AdamWConfig, GradientsParams, Optimizer};
 use burn::tensor::backend::AutodiffBackend;
 use burn::tensor::{Distribution, ElementConversion, Tensor};
 use serde::Serialize;
-use sslcounter_bench::{bench_args, loglog_slope, time_runs, utc_now, BenchError, Timing};
+use sslcounter_bench::{
+    bench_args, loglog_slope, runs_in_own_processes, selected_backends, time_runs, utc_now, write_report,
+    BenchError, Timing,
+};
 use sslcounter_data::{generate, Dataset, Frame, Labels, Preset, Size, Split, SynthConfig};
 use sslcounter_geometry::{Camera, VoxelGrid};
 use sslcounter_model::encoder::pyramid_sizes;
@@ -146,22 +149,6 @@ struct Report {
 
 /// The backends this binary can measure, in report order.
 const BACKENDS: [&str; 3] = ["ndarray", "flex", "wgpu"];
-
-/// The backends named by `--backends=a,b` (all when absent); an unknown name is an error.
-fn selected_backends() -> Result<Vec<&'static str>, Error> {
-    let Some(list) = std::env::args().find_map(|a| a.strip_prefix("--backends=").map(str::to_string)) else {
-        return Ok(BACKENDS.to_vec());
-    };
-    list.split(',')
-        .map(|name| {
-            BACKENDS
-                .iter()
-                .copied()
-                .find(|b| *b == name.trim())
-                .ok_or_else(|| format!("--backends: unknown backend '{name}' (ndarray, flex, wgpu)").into())
-        })
-        .collect()
-}
 
 /// A run's backend key; runs written before the key existed are named by the first word of
 /// their backend label.
@@ -597,14 +584,33 @@ fn merge_with_earlier(
 fn main() -> Result<(), Error> {
     let (out, quick) = bench_args(concat!(env!("CARGO_MANIFEST_DIR"), "/../../bench/pipeline.json"));
     let plan = Plan::new(quick);
-    let selected = selected_backends()?;
+    let selected = selected_backends(&BACKENDS)?;
+    let measured = if selected.len() > 1 {
+        runs_in_own_processes(&out, quick, &selected)?
+    } else {
+        measure(&plan, &selected)?
+    };
+    let runs = merge_with_earlier(&out, &selected, measured)?;
+    let report = Report {
+        schema: "sslcounter-train/pipeline-bench/v2",
+        optimised: !cfg!(debug_assertions),
+        available_parallelism: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        cpu_peak: cpu_peak(),
+        runs,
+    };
+    write_report(&out, &report)?;
+    Ok(())
+}
+
+/// Every backend of `selected` compiled in, measured in this process, in report order.
+fn measure(plan: &Plan, selected: &[&str]) -> Result<Vec<serde_json::Value>, Error> {
     let ndarray_name = "ndarray (simd, multi-threads): Autodiff<NdArray<f32>>";
     let mut measured: Vec<serde_json::Value> = Vec::new();
     if selected.contains(&"ndarray") {
         measured.push(run::<burn::backend::Autodiff<burn::backend::NdArray<f32>>>(
             "ndarray",
             ndarray_name,
-            &plan,
+            plan,
             Default::default(),
         )?);
     }
@@ -613,7 +619,7 @@ fn main() -> Result<(), Error> {
         measured.push(run::<burn::backend::Autodiff<burn::backend::Flex>>(
             "flex",
             "flex (simd, rayon): Autodiff<Flex<f32>>",
-            &plan,
+            plan,
             Default::default(),
         )?);
     }
@@ -628,25 +634,10 @@ fn main() -> Result<(), Error> {
             Some((device, adapter)) => {
                 let name = format!("wgpu ({adapter}): Autodiff<Wgpu<f32>>");
                 measured
-                    .push(run::<burn::backend::Autodiff<burn::backend::Wgpu>>("wgpu", &name, &plan, device)?)
+                    .push(run::<burn::backend::Autodiff<burn::backend::Wgpu>>("wgpu", &name, plan, device)?)
             }
             None => eprintln!("*** wgpu: no usable adapter, skipped ***"),
         }
     }
-    let runs = merge_with_earlier(&out, &selected, measured)?;
-    let report = Report {
-        schema: "sslcounter-train/pipeline-bench/v2",
-        optimised: !cfg!(debug_assertions),
-        available_parallelism: std::thread::available_parallelism().map_or(1, |n| n.get()),
-        cpu_peak: cpu_peak(),
-        runs,
-    };
-    let json = serde_json::to_string_pretty(&report)?;
-    if let Some(dir) = out.parent() {
-        std::fs::create_dir_all(dir)?;
-    }
-    std::fs::write(&out, format!("{json}\n"))?;
-    println!("{json}");
-    eprintln!("wrote {}", out.display());
-    Ok(())
+    Ok(measured)
 }

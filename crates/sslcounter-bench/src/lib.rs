@@ -6,8 +6,8 @@
 //!   trilinear lookup, positional encodings, three MLP heads, NeuS compositing, forward and
 //!   backward, generic over the backend.
 //! - [`generator`]: the synthetic generator's throughput (`benches/generator.rs`).
-//! - [`timing`]: repeated timed runs and their statistics, the benchmarks' command line, log-log
-//!   slopes of sweeps and report timestamps.
+//! - [`timing`]: repeated timed runs and their statistics, the benchmarks' command line, one
+//!   process per backend, log-log slopes of sweeps and report timestamps.
 //!
 //! `benches/pipeline.rs` (the lifting step and full training and inference steps of the `small`
 //! model) uses the model and training crates directly.
@@ -19,4 +19,7 @@ pub mod generator;
 pub mod timing;
 
 pub use error::{BenchError, Result};
-pub use timing::{bench_args, loglog_slope, time_runs, utc_now, Timing};
+pub use timing::{
+    bench_args, loglog_slope, runs_in_own_processes, selected_backends, time_runs, utc_now, write_report,
+    Timing,
+};

@@ -68,6 +68,72 @@ pub fn bench_args(default_out: &str) -> (std::path::PathBuf, bool) {
     (out, quick)
 }
 
+/// The backends named by a `--backends=a,b` argument among `known` (every one of `known`, in
+/// order, when the argument is absent); an unknown name is an error that lists `known`.
+pub fn selected_backends(known: &[&'static str]) -> Result<Vec<&'static str>> {
+    let Some(list) = std::env::args().find_map(|a| a.strip_prefix("--backends=").map(str::to_string)) else {
+        return Ok(known.to_vec());
+    };
+    list.split(',')
+        .map(|name| {
+            known.iter().copied().find(|b| *b == name.trim()).ok_or_else(|| BenchError::Invalid {
+                name: "--backends",
+                detail: format!("unknown backend '{name}' ({})", known.join(", ")),
+            })
+        })
+        .collect()
+}
+
+/// Measures each backend of `keys` in a process of its own: runs this benchmark binary again
+/// as `OUT.KEY.part.json --backends=KEY [--quick]` per key, one after another, and returns the
+/// `runs` of the reports they write, in order (the part files are removed).
+///
+/// A backend measured after another in the same process runs on the heap the first one left;
+/// a training run is a process with one backend. Measured with the pipeline harness on the
+/// 2-core AMD EPYC (2026-12-24, quiet): the flex `small` training step took 296 ms after the
+/// ndarray runs in one process, 270 and 271 ms alone.
+pub fn runs_in_own_processes(
+    out: &std::path::Path,
+    quick: bool,
+    keys: &[&str],
+) -> Result<Vec<serde_json::Value>> {
+    let failed = |detail: String| BenchError::Invalid { name: "backend process", detail };
+    let exe = std::env::current_exe().map_err(|e| failed(format!("cannot find this binary: {e}")))?;
+    let mut runs = Vec::new();
+    for key in keys {
+        let part = out.with_extension(format!("{key}.part.json"));
+        let mut command = std::process::Command::new(&exe);
+        command.arg(&part).arg(format!("--backends={key}")).stdout(std::process::Stdio::null());
+        if quick {
+            command.arg("--quick");
+        }
+        let status = command.status().map_err(|e| failed(format!("running {}: {e}", exe.display())))?;
+        if !status.success() {
+            return Err(failed(format!("measuring {key} in its own process failed ({status})")));
+        }
+        let text = std::fs::read_to_string(&part).map_err(|e| failed(format!("{}: {e}", part.display())))?;
+        let report: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| failed(format!("{}: {e}", part.display())))?;
+        std::fs::remove_file(&part).map_err(|e| failed(format!("removing {}: {e}", part.display())))?;
+        runs.extend(report["runs"].as_array().cloned().unwrap_or_default());
+    }
+    Ok(runs)
+}
+
+/// Writes `report` as pretty JSON to `out` (creating its directory), prints it on stdout and
+/// says where it went on stderr.
+pub fn write_report<T: Serialize>(out: &std::path::Path, report: &T) -> Result<()> {
+    let failed = |detail: String| BenchError::Invalid { name: "report", detail };
+    let json = serde_json::to_string_pretty(report).map_err(|e| failed(e.to_string()))?;
+    if let Some(dir) = out.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| failed(format!("{}: {e}", dir.display())))?;
+    }
+    std::fs::write(out, format!("{json}\n")).map_err(|e| failed(format!("{}: {e}", out.display())))?;
+    println!("{json}");
+    eprintln!("wrote {}", out.display());
+    Ok(())
+}
+
 /// The current UTC time as `YYYY-MM-DD HH:MM UTC`, for stamping a report with when it was
 /// measured or written.
 pub fn utc_now() -> String {
