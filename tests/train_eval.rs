@@ -289,8 +289,17 @@ fn resume_after_an_interruption_matches_an_uninterrupted_run() {
     let straight = run(&config, &data, a.path(), TrainOptions::default());
     run(&config, &data, b.path(), TrainOptions { resume: false, stop_after: Some(4) });
     assert_eq!(losses(b.path()).len(), 4, "interrupted after 4 steps");
+    let seconds = |step: usize| {
+        let path = b.path().join(format!("checkpoints/step-{step:06}/state.json"));
+        let state: sslcounter_train::trainer::CheckpointState =
+            serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        state.train_seconds
+    };
+    let before = seconds(4);
     let resumed = run(&config, &data, b.path(), TrainOptions { resume: true, stop_after: None });
     assert_close(&losses(a.path()), &losses(b.path()));
+    // The training time adds up over the two invocations.
+    assert!(before > 0.0 && seconds(8) > before, "{before} then {}", seconds(8));
     use burn::module::AutodiffModule;
     let device = Default::default();
     let ea = evaluate::<TestBackend>(&straight.valid(), &data, Split::Test, 1.0, &device).unwrap();

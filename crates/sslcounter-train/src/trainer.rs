@@ -121,6 +121,11 @@ pub struct CheckpointState {
     pub config_hash: String,
     /// The model preset.
     pub model: ModelPreset,
+    /// Wall-clock seconds of training up to this checkpoint, summed over the invocations that
+    /// made it (each from its first step; the steps an interrupted invocation made after its last
+    /// checkpoint are not counted, as they are made again). 0 in checkpoints of earlier versions.
+    #[serde(default)]
+    pub train_seconds: f64,
 }
 
 /// The network config of a run: the named preset, fitted to the dataset.
@@ -472,7 +477,8 @@ pub(crate) fn run_peer<B: RenderAutodiff>(
     }
     let checkpoints = run.root().join("checkpoints");
     let network = open_network(config, dataset, run, &checkpoints, options)?;
-    let (mut model, mut optim, start) =
+    let started = std::time::Instant::now();
+    let (mut model, mut optim, start, seconds_before) =
         resume_state::<B>(config, &network, run, &checkpoints, options, device)?;
     let samples = schedule_of(&pool, config);
     let plan = samples.plan(config);
@@ -516,7 +522,8 @@ pub(crate) fn run_peer<B: RenderAutodiff>(
         }
         if let Some(run) = writer {
             if (step + 1) % config.checkpoint_every == 0 || step + 1 == total_steps {
-                save_checkpoint(run, config, step + 1, &model, &optim)?;
+                let seconds = seconds_before + started.elapsed().as_secs_f64();
+                save_checkpoint(run, config, step + 1, seconds, &model, &optim)?;
             }
         }
     }
@@ -593,8 +600,9 @@ fn open_network(
 }
 
 /// The initial system and optimiser (seeded by `config.seed`), replaced by the last checkpoint's
-/// when resuming one; and the first step to run. A resumed run's log loses the steps after that
-/// checkpoint (they are run again).
+/// when resuming one; the first step to run, and the training seconds the checkpoint records
+/// (0 for a fresh start). A resumed run's log loses the steps after that checkpoint (they are
+/// run again).
 fn resume_state<B: RenderAutodiff>(
     config: &TrainConfig,
     network: &SslCounterConfig,
@@ -602,7 +610,7 @@ fn resume_state<B: RenderAutodiff>(
     checkpoints: &Path,
     options: &TrainOptions,
     device: &B::Device,
-) -> Result<(System<B>, Optim<B>, usize), TrainError> {
+) -> Result<(System<B>, Optim<B>, usize, f64), TrainError> {
     let mut model: System<B> = init_system::<B>(network, config.seed, device)?;
     let mut optim = AdamWConfig::new()
         .with_weight_decay(config.weight_decay as f32)
@@ -611,10 +619,11 @@ fn resume_state<B: RenderAutodiff>(
                 .then_some(burn::grad_clipping::GradientClippingConfig::Norm(config.grad_clip as f32)),
         )
         .init::<B, System<B>>();
-    let mut start = 0;
+    let (mut start, mut seconds) = (0, 0.0);
     if options.resume {
         if let Some((step, dir)) = latest_checkpoint_in(checkpoints)? {
             model = load_model::<B>(&dir, config, network, device)?;
+            seconds = read_json::<CheckpointState>(&dir.join("state.json"))?.train_seconds;
             let record = recorder()
                 .load(dir.join("optim"), device)
                 .map_err(|e| TrainError::Checkpoint { path: dir.join("optim.mpk"), detail: e.to_string() })?;
@@ -626,7 +635,7 @@ fn resume_state<B: RenderAutodiff>(
             run.truncate_metrics(start)?;
         }
     }
-    Ok((model, optim, start))
+    Ok((model, optim, start, seconds))
 }
 
 /// Joins the other peers and checks that all start alike: peer count, batch, first and last
@@ -768,6 +777,7 @@ fn save_checkpoint<B: AutodiffBackend, O: Optimizer<System<B>, B>>(
     run: &RunDir,
     config: &TrainConfig,
     step: usize,
+    train_seconds: f64,
     model: &System<B>,
     optim: &O,
 ) -> Result<(), TrainError> {
@@ -783,7 +793,7 @@ fn save_checkpoint<B: AutodiffBackend, O: Optimizer<System<B>, B>>(
     recorder().record(optim.to_record(), tmp.join("optim")).map_err(ck)?;
     write_json_atomic(
         &tmp.join("state.json"),
-        &CheckpointState { step, config_hash: config.hash(), model: config.model },
+        &CheckpointState { step, config_hash: config.hash(), model: config.model, train_seconds },
     )?;
     let dest = root.join(&name);
     if dest.exists() {

@@ -29,6 +29,9 @@ pub(crate) struct CellResult {
     pub(crate) eval: Evaluation,
     /// Test-split evaluation of the late-fusion baseline on this run (supervised-only cells).
     pub(crate) late_fusion: Option<Evaluation>,
+    /// Seconds of training: as the run's last checkpoint records them (summed over the
+    /// invocations that trained it, so a resumed cell counts its earlier part too), else (older
+    /// binaries) the wall time of the invocation that finished it.
     pub(crate) train_seconds: f64,
     pub(crate) eval_seconds: f64,
     pub(crate) backend: String,
@@ -566,7 +569,7 @@ impl Context_ {
         eprintln!("cell {benchmark} {} seed {seed}: training {} steps", variant.label(), config.steps);
         let start = Instant::now();
         let run = self.train(benchmark, data, variant, seed)?;
-        let train_seconds = start.elapsed().as_secs_f64();
+        let train_seconds = recorded_train_seconds(&run).unwrap_or_else(|| start.elapsed().as_secs_f64());
         let start = Instant::now();
         let eval = self.eval(data, &run, "test", !variant.any_ssl())?;
         let eval_seconds = start.elapsed().as_secs_f64();
@@ -710,4 +713,21 @@ impl Context_ {
 /// The bytes of `path`, with an error that names it.
 fn read_bytes(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).with_context(|| format!("reading {}", path.display()))
+}
+
+/// The training seconds that the last checkpoint of `run` records (`train_seconds` in its
+/// `state.json`, summed by `sslcounter train` over the invocations that made it); `None` when
+/// there is no checkpoint or it records none (binaries from before it did).
+pub(crate) fn recorded_train_seconds(run: &Path) -> Option<f64> {
+    let last = std::fs::read_dir(run.join("checkpoints"))
+        .ok()?
+        .filter_map(Result::ok)
+        .filter_map(|e| {
+            let step = e.file_name().to_str()?.strip_prefix("step-")?.parse::<usize>().ok()?;
+            Some((step, e.path()))
+        })
+        .max_by_key(|(step, _)| *step)?
+        .1;
+    let state: serde_json::Value = read_json(&last.join("state.json")).ok()?;
+    state["train_seconds"].as_f64().filter(|s| *s > 0.0)
 }

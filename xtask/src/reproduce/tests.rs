@@ -342,6 +342,24 @@ fn twins_a_binary_made_from_another_preset_are_refused_and_removed() {
 }
 
 #[test]
+fn a_cells_training_time_is_the_one_its_last_checkpoint_records() {
+    let tmp = tempfile::tempdir().unwrap();
+    assert_eq!(recorded_train_seconds(tmp.path()), None, "no checkpoints");
+    let state = |step: usize, text: &str| {
+        let dir = tmp.path().join(format!("checkpoints/step-{step:06}"));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("state.json"), text).unwrap();
+    };
+    // A binary from before the field: none recorded.
+    state(500, r#"{"step": 500, "config_hash": "x", "model": "small"}"#);
+    assert_eq!(recorded_train_seconds(tmp.path()), None);
+    // The newest checkpoint's, not the first one listed.
+    state(1000, r#"{"step": 1000, "config_hash": "x", "model": "small", "train_seconds": 812.5}"#);
+    state(900, r#"{"step": 900, "config_hash": "x", "model": "small", "train_seconds": 700.0}"#);
+    assert_eq!(recorded_train_seconds(tmp.path()), Some(812.5));
+}
+
+#[test]
 fn the_generated_region_is_replaced_and_the_rest_kept() {
     let tmp = tempfile::tempdir().unwrap();
     let doc = tmp.path().join("reproduction.md");
