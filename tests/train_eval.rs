@@ -290,10 +290,10 @@ fn resume_after_an_interruption_matches_an_uninterrupted_run() {
     run(&config, &data, b.path(), TrainOptions { resume: false, stop_after: Some(4) });
     assert_eq!(losses(b.path()).len(), 4, "interrupted after 4 steps");
     let seconds = |step: usize| {
-        let path = b.path().join(format!("checkpoints/step-{step:06}/state.json"));
-        let state: sslcounter_train::trainer::CheckpointState =
+        let path = b.path().join(format!("checkpoints/step-{step:06}/timing.json"));
+        let timing: sslcounter_train::trainer::CheckpointTiming =
             serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
-        state.train_seconds
+        timing.train_seconds
     };
     let before = seconds(4);
     let resumed = run(&config, &data, b.path(), TrainOptions { resume: true, stop_after: None });

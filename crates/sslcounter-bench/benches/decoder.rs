@@ -250,6 +250,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             compiled
         })
         .collect();
+    if selected.is_empty() {
+        return Err("--backends: none of the backends named is compiled in; nothing measured".into());
+    }
     let mut runs = Vec::new();
     if selected.len() > 1 {
         runs = runs_in_own_processes(&out, quick, &selected)?;

@@ -69,29 +69,35 @@ pub fn bench_args(default_out: &str) -> (std::path::PathBuf, bool) {
 }
 
 /// The backends named by a `--backends=a,b` argument among `known` (every one of `known`, in
-/// order, when the argument is absent); an unknown name is an error that lists `known`.
+/// order, when the argument is absent), each once; an unknown name is an error that lists
+/// `known`.
 pub fn selected_backends(known: &[&'static str]) -> Result<Vec<&'static str>> {
     let Some(list) = std::env::args().find_map(|a| a.strip_prefix("--backends=").map(str::to_string)) else {
         return Ok(known.to_vec());
     };
-    list.split(',')
-        .map(|name| {
-            known.iter().copied().find(|b| *b == name.trim()).ok_or_else(|| BenchError::Invalid {
-                name: "--backends",
-                detail: format!("unknown backend '{name}' ({})", known.join(", ")),
-            })
-        })
-        .collect()
+    let mut selected = Vec::new();
+    for name in list.split(',') {
+        let key = known.iter().copied().find(|b| *b == name.trim()).ok_or_else(|| BenchError::Invalid {
+            name: "--backends",
+            detail: format!("unknown backend '{name}' ({})", known.join(", ")),
+        })?;
+        if !selected.contains(&key) {
+            selected.push(key);
+        }
+    }
+    Ok(selected)
 }
 
 /// Measures each backend of `keys` in a process of its own: runs this benchmark binary again
 /// as `OUT.KEY.part.json --backends=KEY [--quick]` per key, one after another, and returns the
 /// `runs` of the reports they write, in order (the part files are removed).
 ///
-/// A backend measured after another in the same process runs on the heap the first one left;
-/// a training run is a process with one backend. Measured with the pipeline harness on the
-/// 2-core AMD EPYC (2026-12-24, quiet): the flex `small` training step took 296 ms after the
-/// ndarray runs in one process, 270 and 271 ms alone.
+/// A backend measured after another in the same process runs on the heap the first one left,
+/// while a training run is a process with one backend. (Once, on the 2-core AMD EPYC of
+/// 2026-12-24, flex's `small` training step took 296 ms after the ndarray runs in one process
+/// and 270 and 271 ms alone, but runs alone spread from 247 to 313 ms that hour: one sample,
+/// not a measured effect.) A part file is left behind only if this process is stopped while a
+/// child runs; `bench/*.part.json` is ignored by git.
 pub fn runs_in_own_processes(
     out: &std::path::Path,
     quick: bool,

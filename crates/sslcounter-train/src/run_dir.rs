@@ -9,6 +9,7 @@
 //!   checkpoints/
 //!     step-000200/      written as .tmp-step-000200 and renamed when complete
 //!       model.mpk  optim.mpk  state.json
+//!       timing.json     the training seconds up to it (when every invocation's are known)
 //!   eval.json           the evaluation, written atomically
 //! ```
 //!

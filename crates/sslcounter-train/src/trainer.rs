@@ -121,10 +121,17 @@ pub struct CheckpointState {
     pub config_hash: String,
     /// The model preset.
     pub model: ModelPreset,
-    /// Wall-clock seconds of training up to this checkpoint, summed over the invocations that
-    /// made it (each from its first step; the steps an interrupted invocation made after its last
-    /// checkpoint are not counted, as they are made again). 0 in checkpoints of earlier versions.
-    #[serde(default)]
+}
+
+/// A checkpoint's `timing.json`: the training time that led to it. A file of its own, not a
+/// field of `state.json`, whose readers refuse unknown fields (so binaries from before it still
+/// read and resume these checkpoints).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointTiming {
+    /// Wall-clock seconds of the training loop up to this checkpoint, summed over the
+    /// invocations that made it (the steps an interrupted invocation made after its last
+    /// checkpoint are not counted: they are made again). Only written when every invocation's
+    /// time is known: a run resumed from a checkpoint without this file writes none.
     pub train_seconds: f64,
 }
 
@@ -477,8 +484,7 @@ pub(crate) fn run_peer<B: RenderAutodiff>(
     }
     let checkpoints = run.root().join("checkpoints");
     let network = open_network(config, dataset, run, &checkpoints, options)?;
-    let started = std::time::Instant::now();
-    let (mut model, mut optim, start, seconds_before) =
+    let Resumed { mut model, mut optim, start, seconds: seconds_before } =
         resume_state::<B>(config, &network, run, &checkpoints, options, device)?;
     let samples = schedule_of(&pool, config);
     let plan = samples.plan(config);
@@ -493,6 +499,7 @@ pub(crate) fn run_peer<B: RenderAutodiff>(
     if let Some(sync) = &peer.sync {
         agree_on_start(sync, config, &model, peer, start, end, device)?;
     }
+    let started = std::time::Instant::now();
     let writer = match run {
         RunAccess::Writer(run) if peer.rank == 0 => Some(run),
         _ => None,
@@ -522,7 +529,7 @@ pub(crate) fn run_peer<B: RenderAutodiff>(
         }
         if let Some(run) = writer {
             if (step + 1) % config.checkpoint_every == 0 || step + 1 == total_steps {
-                let seconds = seconds_before + started.elapsed().as_secs_f64();
+                let seconds = seconds_before.map(|s| s + started.elapsed().as_secs_f64());
                 save_checkpoint(run, config, step + 1, seconds, &model, &optim)?;
             }
         }
@@ -599,10 +606,20 @@ fn open_network(
     Ok(network)
 }
 
+/// Where a run's training loop starts: [`resume_state`]'s result.
+struct Resumed<B: RenderAutodiff> {
+    model: System<B>,
+    optim: Optim<B>,
+    /// The first step to run.
+    start: usize,
+    /// The training seconds the checkpoint records (0 for a fresh start; `None` when it records
+    /// none).
+    seconds: Option<f64>,
+}
+
 /// The initial system and optimiser (seeded by `config.seed`), replaced by the last checkpoint's
-/// when resuming one; the first step to run, and the training seconds the checkpoint records
-/// (0 for a fresh start). A resumed run's log loses the steps after that checkpoint (they are
-/// run again).
+/// when resuming one, with the first step to run and the training time so far. A resumed run's
+/// log loses the steps after that checkpoint (they are run again).
 fn resume_state<B: RenderAutodiff>(
     config: &TrainConfig,
     network: &SslCounterConfig,
@@ -610,7 +627,7 @@ fn resume_state<B: RenderAutodiff>(
     checkpoints: &Path,
     options: &TrainOptions,
     device: &B::Device,
-) -> Result<(System<B>, Optim<B>, usize, f64), TrainError> {
+) -> Result<Resumed<B>, TrainError> {
     let mut model: System<B> = init_system::<B>(network, config.seed, device)?;
     let mut optim = AdamWConfig::new()
         .with_weight_decay(config.weight_decay as f32)
@@ -619,11 +636,16 @@ fn resume_state<B: RenderAutodiff>(
                 .then_some(burn::grad_clipping::GradientClippingConfig::Norm(config.grad_clip as f32)),
         )
         .init::<B, System<B>>();
-    let (mut start, mut seconds) = (0, 0.0);
+    let (mut start, mut seconds) = (0, Some(0.0));
     if options.resume {
         if let Some((step, dir)) = latest_checkpoint_in(checkpoints)? {
             model = load_model::<B>(&dir, config, network, device)?;
-            seconds = read_json::<CheckpointState>(&dir.join("state.json"))?.train_seconds;
+            let timing = dir.join("timing.json");
+            seconds = if timing.exists() {
+                Some(read_json::<CheckpointTiming>(&timing)?.train_seconds)
+            } else {
+                None
+            };
             let record = recorder()
                 .load(dir.join("optim"), device)
                 .map_err(|e| TrainError::Checkpoint { path: dir.join("optim.mpk"), detail: e.to_string() })?;
@@ -635,7 +657,7 @@ fn resume_state<B: RenderAutodiff>(
             run.truncate_metrics(start)?;
         }
     }
-    Ok((model, optim, start, seconds))
+    Ok(Resumed { model, optim, start, seconds })
 }
 
 /// Joins the other peers and checks that all start alike: peer count, batch, first and last
@@ -777,7 +799,7 @@ fn save_checkpoint<B: AutodiffBackend, O: Optimizer<System<B>, B>>(
     run: &RunDir,
     config: &TrainConfig,
     step: usize,
-    train_seconds: f64,
+    train_seconds: Option<f64>,
     model: &System<B>,
     optim: &O,
 ) -> Result<(), TrainError> {
@@ -793,8 +815,11 @@ fn save_checkpoint<B: AutodiffBackend, O: Optimizer<System<B>, B>>(
     recorder().record(optim.to_record(), tmp.join("optim")).map_err(ck)?;
     write_json_atomic(
         &tmp.join("state.json"),
-        &CheckpointState { step, config_hash: config.hash(), model: config.model, train_seconds },
+        &CheckpointState { step, config_hash: config.hash(), model: config.model },
     )?;
+    if let Some(train_seconds) = train_seconds {
+        write_json_atomic(&tmp.join("timing.json"), &CheckpointTiming { train_seconds })?;
+    }
     let dest = root.join(&name);
     if dest.exists() {
         // Moved aside first: a crash while deleting never leaves a partial `step-*`.

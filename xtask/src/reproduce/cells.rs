@@ -377,6 +377,8 @@ impl Context_ {
     pub(crate) fn check_generator(&self, benchmark: &str, dir: &Path) -> Result<()> {
         let file = dir.join(GENERATOR);
         let binary = self.binary.as_deref().map_or_else(|| "sslcounter".into(), |b| b.display().to_string());
+        // Compared as JSON values: exact for the f64 fields because serde_json's
+        // `float_roundtrip` (enabled by sslcounter-data) parses what it wrote back to the same bits.
         let problem = if !file.exists() {
             Some(format!("{binary} wrote no {GENERATOR} (it is older than this xtask)"))
         } else if read_json::<serde_json::Value>(&file)? != self.preset_config(benchmark)? {
@@ -716,8 +718,9 @@ fn read_bytes(path: &Path) -> Result<Vec<u8>> {
 }
 
 /// The training seconds that the last checkpoint of `run` records (`train_seconds` in its
-/// `state.json`, summed by `sslcounter train` over the invocations that made it); `None` when
-/// there is no checkpoint or it records none (binaries from before it did).
+/// `timing.json`, summed by `sslcounter train` over the invocations that made it); `None` when
+/// there is no checkpoint or it records none (binaries from before it did, or a run resumed from
+/// such a checkpoint).
 pub(crate) fn recorded_train_seconds(run: &Path) -> Option<f64> {
     let last = std::fs::read_dir(run.join("checkpoints"))
         .ok()?
@@ -728,6 +731,6 @@ pub(crate) fn recorded_train_seconds(run: &Path) -> Option<f64> {
         })
         .max_by_key(|(step, _)| *step)?
         .1;
-    let state: serde_json::Value = read_json(&last.join("state.json")).ok()?;
-    state["train_seconds"].as_f64().filter(|s| *s > 0.0)
+    let timing: serde_json::Value = read_json(&last.join("timing.json")).ok()?;
+    timing["train_seconds"].as_f64().filter(|s| *s > 0.0)
 }

@@ -333,7 +333,8 @@ fn twins_a_binary_made_from_another_preset_are_refused_and_removed() {
         assert!(err.contains(says) && err.contains("removed it"), "{err}");
         assert!(!dir.exists(), "the wrong twin is removed");
     }
-    // The preset this xtask knows, written as `sslcounter synth` writes it: kept.
+    // The preset this xtask knows (as JSON; `sslcounter synth` itself is covered by the data
+    // crate's writer test): kept.
     std::fs::create_dir_all(&dir).unwrap();
     let current = serde_json::to_string_pretty(&ctx.preset_config("pets").unwrap()).unwrap();
     std::fs::write(&file, current).unwrap();
@@ -345,18 +346,25 @@ fn twins_a_binary_made_from_another_preset_are_refused_and_removed() {
 fn a_cells_training_time_is_the_one_its_last_checkpoint_records() {
     let tmp = tempfile::tempdir().unwrap();
     assert_eq!(recorded_train_seconds(tmp.path()), None, "no checkpoints");
-    let state = |step: usize, text: &str| {
+    let checkpoint = |step: usize, timing: Option<&str>| {
         let dir = tmp.path().join(format!("checkpoints/step-{step:06}"));
         std::fs::create_dir_all(&dir).unwrap();
-        std::fs::write(dir.join("state.json"), text).unwrap();
+        std::fs::write(dir.join("state.json"), r#"{"step": 1, "config_hash": "x", "model": "small"}"#)
+            .unwrap();
+        if let Some(text) = timing {
+            std::fs::write(dir.join("timing.json"), text).unwrap();
+        }
     };
-    // A binary from before the field: none recorded.
-    state(500, r#"{"step": 500, "config_hash": "x", "model": "small"}"#);
+    // A binary from before the timing file: none recorded.
+    checkpoint(500, None);
     assert_eq!(recorded_train_seconds(tmp.path()), None);
     // The newest checkpoint's, not the first one listed.
-    state(1000, r#"{"step": 1000, "config_hash": "x", "model": "small", "train_seconds": 812.5}"#);
-    state(900, r#"{"step": 900, "config_hash": "x", "model": "small", "train_seconds": 700.0}"#);
+    checkpoint(1000, Some(r#"{"train_seconds": 812.5}"#));
+    checkpoint(900, Some(r#"{"train_seconds": 700.0}"#));
     assert_eq!(recorded_train_seconds(tmp.path()), Some(812.5));
+    // The newest one records none (resumed from a checkpoint without it): none, not an older one.
+    checkpoint(1500, None);
+    assert_eq!(recorded_train_seconds(tmp.path()), None);
 }
 
 #[test]
