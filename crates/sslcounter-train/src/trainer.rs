@@ -360,7 +360,7 @@ pub fn latest_checkpoint(run: &RunDir) -> Result<Option<(usize, PathBuf)>, Train
 }
 
 /// The latest complete `step-*` directory in a run's `checkpoints` directory, if any.
-fn latest_checkpoint_in(dir: &Path) -> Result<Option<(usize, PathBuf)>, TrainError> {
+pub fn latest_checkpoint_in(dir: &Path) -> Result<Option<(usize, PathBuf)>, TrainError> {
     let dir = dir.to_path_buf();
     if !dir.exists() {
         return Ok(None);
@@ -376,6 +376,16 @@ fn latest_checkpoint_in(dir: &Path) -> Result<Option<(usize, PathBuf)>, TrainErr
         }
     }
     Ok(best)
+}
+
+/// The training seconds a checkpoint directory's `timing.json` records ([`CheckpointTiming`]);
+/// `None` when it has none (written by an earlier version, or resumed from such a checkpoint).
+pub fn checkpoint_train_seconds(checkpoint: &Path) -> Result<Option<f64>, TrainError> {
+    let timing = checkpoint.join("timing.json");
+    if !timing.exists() {
+        return Ok(None);
+    }
+    Ok(Some(read_json::<CheckpointTiming>(&timing)?.train_seconds))
 }
 
 /// Loads a system from a checkpoint directory, checking that it was written for `config`
@@ -640,12 +650,7 @@ fn resume_state<B: RenderAutodiff>(
     if options.resume {
         if let Some((step, dir)) = latest_checkpoint_in(checkpoints)? {
             model = load_model::<B>(&dir, config, network, device)?;
-            let timing = dir.join("timing.json");
-            seconds = if timing.exists() {
-                Some(read_json::<CheckpointTiming>(&timing)?.train_seconds)
-            } else {
-                None
-            };
+            seconds = checkpoint_train_seconds(&dir)?;
             let record = recorder()
                 .load(dir.join("optim"), device)
                 .map_err(|e| TrainError::Checkpoint { path: dir.join("optim.mpk"), detail: e.to_string() })?;

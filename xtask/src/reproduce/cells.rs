@@ -722,15 +722,7 @@ fn read_bytes(path: &Path) -> Result<Vec<u8>> {
 /// there is no checkpoint or it records none (binaries from before it did, or a run resumed from
 /// such a checkpoint).
 pub(crate) fn recorded_train_seconds(run: &Path) -> Option<f64> {
-    let last = std::fs::read_dir(run.join("checkpoints"))
-        .ok()?
-        .filter_map(Result::ok)
-        .filter_map(|e| {
-            let step = e.file_name().to_str()?.strip_prefix("step-")?.parse::<usize>().ok()?;
-            Some((step, e.path()))
-        })
-        .max_by_key(|(step, _)| *step)?
-        .1;
-    let timing: serde_json::Value = read_json(&last.join("timing.json")).ok()?;
-    timing["train_seconds"].as_f64().filter(|s| *s > 0.0)
+    use sslcounter_train::trainer::{checkpoint_train_seconds, latest_checkpoint_in};
+    let (_, last) = latest_checkpoint_in(&run.join("checkpoints")).ok()??;
+    checkpoint_train_seconds(&last).ok()?.filter(|s| *s > 0.0)
 }
