@@ -21,14 +21,23 @@
 //! `d s_v = m_v g_m / denom + 2 m_v (s_v - mean) g_v / denom - 2 a g_v m_v / denom^2`;
 //!
 //! unseen voxels pass their output gradient to `e` (`d e = sum` over them, in f64, by chunks of
-//! [`POINTS_PER_CHUNK`] points in order) and none to the samples. The sample gradients then go
-//! through [`trilinear_backward`] view by view (its owner-row sums are deterministic). The
-//! sampling points are constant data (the lifting plan): they get no gradient.
+//! [`POINTS_PER_CHUNK`] points in order) and none to the samples. Each sample gradient goes to
+//! its view's map as the adjoint of the bilinear lookup (`d s_v` times each corner's weight, to
+//! that corner), scattered by work items of [`SCATTER_POINTS`] voxels into map-sized buffers of
+//! their own, which are then summed in item order: a map is small (a few hundred KiB at the
+//! `small` size) against the voxels that sample it, so the buffers stay in cache and the voxels
+//! are read once, in order. The split depends on the shape alone, so any number of threads gives
+//! the same bits. The sampling points are constant data (the lifting plan): they get no gradient.
+//!
+//! Why not [`crate::trilinear::trilinear_backward`] per view (the kernel before): its owner-row
+//! gather sorts the points by map row and revisits each voxel's gradient out of order, which
+//! costs more than the scatter and grows faster than the voxel count (`[V, N, F]` intermediates
+//! of 9 MiB per view at 96 x 96 x 8 voxels fall out of cache).
 
 use rayon::prelude::*;
 
 use crate::error::{check_len, checked_product, KernelError, Result};
-use crate::trilinear::{trilinear_backward, trilinear_forward, VolumeShape};
+use crate::trilinear::{lookup_point, point_axes, scatter_point, Axis, VolumeShape};
 
 /// Voxels per parallel work item of the statistics. Results do not depend on it except through
 /// the order of the empty feature's gradient sum, which is fixed by it.
@@ -105,33 +114,84 @@ fn check_inputs(shape: &LiftShape, inputs: &LiftInputs<'_>) -> Result<()> {
     check_len("empty", inputs.empty.len(), 2 * channels, || format!("[2 F] with {}", describe()))
 }
 
-/// Every view's samples, `V` buffers of `[N, F]`.
-fn samples(shape: &LiftShape, inputs: &LiftInputs<'_>) -> Result<Vec<Vec<f32>>> {
-    let volume = shape.volume();
-    let per_view = shape.height * shape.width * shape.channels;
-    (0..shape.views)
-        .map(|v| {
-            let map = &inputs.features[v * per_view..(v + 1) * per_view];
-            let points = &inputs.points[v * shape.points * 3..(v + 1) * shape.points * 3];
-            trilinear_forward(map, volume, points)
-        })
-        .collect()
+/// Voxels per work item of the backward pass's gradient scatter: each item adds its voxels'
+/// sample gradients into a zeroed map-sized buffer of its own, and the buffers are summed in item
+/// order, so the split (which depends on the shape alone, see [`scatter_points`]) fixes every
+/// sum's order whatever the number of threads. A multiple of [`POINTS_PER_CHUNK`].
+pub const SCATTER_POINTS: usize = 4 * POINTS_PER_CHUNK;
+
+/// The most values the backward's per-item map buffers may hold together (64 MiB of `f32`):
+/// with large maps the items grow (fewer, longer) to stay within it.
+pub const SCATTER_BUDGET: usize = 16 << 20;
+
+/// Voxels per work item of the backward scatter for `points` voxels and maps of `maps_len`
+/// values (`V H_l W_l F`): [`SCATTER_POINTS`], or more when that many items' buffers would pass
+/// [`SCATTER_BUDGET`]; always a multiple of [`POINTS_PER_CHUNK`].
+fn scatter_points(points: usize, maps_len: usize) -> usize {
+    let wanted = points.div_ceil(SCATTER_POINTS).max(1);
+    let items = wanted.min((SCATTER_BUDGET / maps_len.max(1)).max(1));
+    points.div_ceil(items).div_ceil(POINTS_PER_CHUNK).max(1) * POINTS_PER_CHUNK
 }
 
-/// `(count, denom)` of voxel `n`: `sum_v m_v` and `max(count, 1)`.
-#[inline]
-fn view_count(mask: &[f32], views: usize, points: usize, n: usize) -> (f32, f32) {
-    let count = (0..views).fold(0.0f32, |acc, v| acc + mask[v * points + n]);
-    (count, count.max(1.0))
+/// The views' maps and sampling points of one level, read voxel by voxel.
+struct Maps<'a> {
+    shape: LiftShape,
+    volume: VolumeShape,
+    inputs: &'a LiftInputs<'a>,
 }
 
-/// Writes voxel `n`'s masked mean over the views into `mean` (`[F]`, zeroed).
+impl<'a> Maps<'a> {
+    fn new(shape: &LiftShape, inputs: &'a LiftInputs<'a>) -> Self {
+        Self { shape: *shape, volume: shape.volume(), inputs }
+    }
+
+    /// Values in one view's map, `H_l W_l F`.
+    fn per_view(&self) -> usize {
+        self.shape.height * self.shape.width * self.shape.channels
+    }
+
+    /// View `v`'s map, `[H_l, W_l, F]`.
+    fn map(&self, v: usize) -> &'a [f32] {
+        let len = self.per_view();
+        &self.inputs.features[v * len..(v + 1) * len]
+    }
+
+    /// The map corners of voxel `n` in view `v`.
+    #[inline]
+    fn axes(&self, v: usize, n: usize) -> [Axis; 3] {
+        point_axes(&self.inputs.points[(v * self.shape.points + n) * 3..][..3], &self.volume)
+    }
+
+    /// Voxel `n`'s visibility in every view into `m` (`[V]`); returns `(count, denom)`:
+    /// `sum_v m_v` and `max(count, 1)`.
+    #[inline]
+    fn visibility(&self, n: usize, m: &mut [f32]) -> (f32, f32) {
+        let mut count = 0.0f32;
+        for (v, m) in m.iter_mut().enumerate() {
+            *m = self.inputs.mask[v * self.shape.points + n];
+            count += *m;
+        }
+        (count, count.max(1.0))
+    }
+
+    /// Voxel `n`'s sample in every view into `samples` (`[V, F]`): the trilinear kernel's
+    /// lookup of the view's map as a one-cell-high volume.
+    #[inline]
+    fn sample(&self, n: usize, samples: &mut [f32]) {
+        let f = self.shape.channels;
+        for (v, s) in samples.chunks_exact_mut(f).enumerate() {
+            lookup_point(self.map(v), &self.volume, &self.axes(v, n), s);
+        }
+    }
+}
+
+/// Writes the masked mean over the views of `samples` (`[V, F]`, visibility `m`, `[V]`) into
+/// `mean` (`[F]`).
 #[inline]
-fn masked_mean(samples: &[Vec<f32>], mask: &[f32], points: usize, n: usize, denom: f32, mean: &mut [f32]) {
-    let f = mean.len();
-    for (v, s) in samples.iter().enumerate() {
-        let m = mask[v * points + n];
-        for (acc, x) in mean.iter_mut().zip(&s[n * f..(n + 1) * f]) {
+fn masked_mean(samples: &[f32], m: &[f32], denom: f32, mean: &mut [f32]) {
+    mean.fill(0.0);
+    for (s, m) in samples.chunks_exact(mean.len()).zip(m) {
+        for (acc, x) in mean.iter_mut().zip(s) {
             *acc += x * m;
         }
     }
@@ -140,15 +200,15 @@ fn masked_mean(samples: &[Vec<f32>], mask: &[f32], points: usize, n: usize, deno
     }
 }
 
-/// Writes voxel `n`'s `[mean, var]` into `row` (`[2 F]`, zeroed) from the views' samples.
+/// Writes `[mean, var]` of `samples` (`[V, F]`, visibility `m`) into `row` (`[2 F]`).
 #[inline]
-fn statistics(samples: &[Vec<f32>], mask: &[f32], points: usize, n: usize, denom: f32, row: &mut [f32]) {
+fn statistics(samples: &[f32], m: &[f32], denom: f32, row: &mut [f32]) {
     let f = row.len() / 2;
     let (mean, var) = row.split_at_mut(f);
-    masked_mean(samples, mask, points, n, denom, mean);
-    for (v, s) in samples.iter().enumerate() {
-        let m = mask[v * points + n];
-        for ((acc, x), mu) in var.iter_mut().zip(&s[n * f..(n + 1) * f]).zip(mean.iter()) {
+    masked_mean(samples, m, denom, mean);
+    var.fill(0.0);
+    for (s, m) in samples.chunks_exact(f).zip(m) {
+        for ((acc, x), mu) in var.iter_mut().zip(s).zip(mean.iter()) {
             let c = x - mu;
             *acc += c * c * m;
         }
@@ -159,23 +219,27 @@ fn statistics(samples: &[Vec<f32>], mask: &[f32], points: usize, n: usize, denom
 }
 
 /// One level's lifting: `[N, 2 F]`, per voxel the masked mean then the masked variance of the
-/// views' samples, or the empty feature where no view sees it (see the module docs).
+/// views' samples, or the empty feature where no view sees it (see the module docs). Each voxel
+/// samples the views' maps itself (a map is small and stays in cache), so no `[V, N, F]`
+/// intermediate is written.
 ///
 /// Errors: no views, an empty map, a slice whose length does not match `shape`.
 pub fn lift_forward(shape: &LiftShape, inputs: &LiftInputs<'_>) -> Result<Vec<f32>> {
     check_inputs(shape, inputs)?;
-    let (n, f) = (shape.points, shape.channels);
-    let samples = samples(shape, inputs)?;
+    let (v_count, n, f) = (shape.views, shape.points, shape.channels);
     let mut out = vec![0.0f32; n * 2 * f];
     if f == 0 {
         return Ok(out);
     }
+    let maps = Maps::new(shape, inputs);
     out.par_chunks_mut(POINTS_PER_CHUNK * 2 * f).enumerate().for_each(|(chunk, rows)| {
+        let (mut samples, mut m) = (vec![0.0f32; v_count * f], vec![0.0f32; v_count]);
         for (i, row) in rows.chunks_exact_mut(2 * f).enumerate() {
             let p = chunk * POINTS_PER_CHUNK + i;
-            let (count, denom) = view_count(inputs.mask, shape.views, n, p);
+            let (count, denom) = maps.visibility(p, &mut m);
             if count > 0.5 {
-                statistics(&samples, inputs.mask, n, p, denom, row);
+                maps.sample(p, &mut samples);
+                statistics(&samples, &m, denom, row);
             } else {
                 row.copy_from_slice(inputs.empty);
             }
@@ -193,74 +257,84 @@ pub fn lift_backward(shape: &LiftShape, inputs: &LiftInputs<'_>, grad_out: &[f32
     check_inputs(shape, inputs)?;
     let (v_count, n, f) = (shape.views, shape.points, shape.channels);
     check_len("grad_out", grad_out.len(), n * 2 * f, || format!("[N, 2 F] with {}", shape.describe()))?;
-    let samples = samples(shape, inputs)?;
     if f == 0 {
         return Ok(LiftGrads { features: vec![0.0; inputs.features.len()], empty: Vec::new() });
     }
-    // Per chunk of voxels: the sample gradients `[V, chunk, F]` and the chunk's share of `d e`.
-    let chunks: Vec<(Vec<f32>, Vec<f64>)> = grad_out
-        .par_chunks(POINTS_PER_CHUNK * 2 * f)
+    let maps = Maps::new(shape, inputs);
+    let item_points = scatter_points(n, inputs.features.len());
+    // Per work item: its voxels' share of `d features` (`[V, H_l, W_l, F]`) and its
+    // `POINTS_PER_CHUNK`-voxel chunks' shares of `d e` (`[chunks, 2 F]`).
+    let items: Vec<(Vec<f32>, Vec<f64>)> = grad_out
+        .par_chunks(item_points * 2 * f)
         .enumerate()
-        .map(|(chunk, grads)| {
-            let first = chunk * POINTS_PER_CHUNK;
-            let len = grads.len() / (2 * f);
-            let mut d_samples = vec![0.0f32; v_count * len * f];
-            let mut d_empty = vec![0.0f64; 2 * f];
-            let mut mean = vec![0.0f32; f];
-            let mut a = vec![0.0f32; f];
-            for (i, g) in grads.chunks_exact(2 * f).enumerate() {
-                let p = first + i;
-                let (count, denom) = view_count(inputs.mask, v_count, n, p);
-                if count <= 0.5 {
-                    for (acc, x) in d_empty.iter_mut().zip(g) {
-                        *acc += f64::from(*x);
+        .map(|(item, grads)| {
+            let first = item * item_points;
+            let mut d_maps = vec![0.0f32; inputs.features.len()];
+            let mut d_empty = Vec::with_capacity(grads.len().div_ceil(POINTS_PER_CHUNK * 2 * f) * 2 * f);
+            let (mut samples, mut d_samples) = (vec![0.0f32; v_count * f], vec![0.0f32; v_count * f]);
+            let (mut m, mut mean, mut a) = (vec![0.0f32; v_count], vec![0.0f32; f], vec![0.0f32; f]);
+            for (chunk, grads) in grads.chunks(POINTS_PER_CHUNK * 2 * f).enumerate() {
+                let mut chunk_empty = vec![0.0f64; 2 * f];
+                for (i, g) in grads.chunks_exact(2 * f).enumerate() {
+                    let p = first + chunk * POINTS_PER_CHUNK + i;
+                    let (count, denom) = maps.visibility(p, &mut m);
+                    if count <= 0.5 {
+                        for (acc, x) in chunk_empty.iter_mut().zip(g) {
+                            *acc += f64::from(*x);
+                        }
+                        continue;
                     }
-                    continue;
-                }
-                // The backward needs the mean only (the variance's gradient is in closed form).
-                mean.fill(0.0);
-                masked_mean(&samples, inputs.mask, n, p, denom, &mut mean);
-                let (g_mean, g_var) = g.split_at(f);
-                a.fill(0.0);
-                for (v, s) in samples.iter().enumerate() {
-                    let m = inputs.mask[v * n + p];
-                    for ((acc, x), mu) in a.iter_mut().zip(&s[p * f..(p + 1) * f]).zip(&mean) {
-                        *acc += (x - mu) * m;
+                    // The backward needs the mean only (the variance's gradient is in closed
+                    // form).
+                    maps.sample(p, &mut samples);
+                    masked_mean(&samples, &m, denom, &mut mean);
+                    let (g_mean, g_var) = g.split_at(f);
+                    a.fill(0.0);
+                    for (s, m) in samples.chunks_exact(f).zip(&m) {
+                        for ((acc, x), mu) in a.iter_mut().zip(s).zip(&mean) {
+                            *acc += (x - mu) * m;
+                        }
+                    }
+                    let views = samples.chunks_exact(f).zip(d_samples.chunks_exact_mut(f)).zip(&m);
+                    for (v, ((s, out), &m)) in views.enumerate() {
+                        if m == 0.0 {
+                            // Its sample gradient is zero: nothing to scatter.
+                            continue;
+                        }
+                        let terms = out.iter_mut().zip(s).zip(&mean).zip(g_mean).zip(g_var);
+                        for (((((d, x), mu), gm), gv), av) in terms.zip(&a) {
+                            let (gm, gv) = (gm / denom, gv / denom);
+                            *d = m * gm + 2.0 * m * (x - mu) * gv - 2.0 * av * gv * m / denom;
+                        }
+                        let len = maps.per_view();
+                        scatter_point(
+                            &maps.volume,
+                            &maps.axes(v, p),
+                            out,
+                            &mut d_maps[v * len..(v + 1) * len],
+                        );
                     }
                 }
-                for (v, s) in samples.iter().enumerate() {
-                    let m = inputs.mask[v * n + p];
-                    let out = &mut d_samples[(v * len + i) * f..(v * len + i + 1) * f];
-                    let terms = out.iter_mut().zip(&s[p * f..(p + 1) * f]).zip(&mean).zip(g_mean).zip(g_var);
-                    for (((((d, x), mu), gm), gv), av) in terms.zip(&a) {
-                        let (gm, gv) = (gm / denom, gv / denom);
-                        *d = m * gm + 2.0 * m * (x - mu) * gv - 2.0 * av * gv * m / denom;
-                    }
-                }
+                d_empty.extend(chunk_empty);
             }
-            (d_samples, d_empty)
+            (d_maps, d_empty)
         })
         .collect();
-    // Reassemble `[V, N, F]` and sum `d e` over the chunks in order.
-    let mut d_samples = vec![vec![0.0f32; n * f]; v_count];
-    let mut d_empty = vec![0.0f64; 2 * f];
-    for (chunk, (part, part_empty)) in chunks.iter().enumerate() {
-        let first = chunk * POINTS_PER_CHUNK;
-        let len = part.len() / (v_count * f);
-        for (v, view) in d_samples.iter_mut().enumerate() {
-            view[first * f..(first + len) * f].copy_from_slice(&part[v * len * f..(v + 1) * len * f]);
+    // Sum the items' map gradients in item order, and `d e` over the chunks in order.
+    let mut features = vec![0.0f32; inputs.features.len()];
+    features.par_chunks_mut(POINTS_PER_CHUNK * f).enumerate().for_each(|(block, out)| {
+        let at = block * POINTS_PER_CHUNK * f;
+        for (item, _) in &items {
+            for (acc, x) in out.iter_mut().zip(&item[at..]) {
+                *acc += x;
+            }
         }
-        for (acc, x) in d_empty.iter_mut().zip(part_empty) {
+    });
+    let mut d_empty = vec![0.0f64; 2 * f];
+    for part in items.iter().flat_map(|(_, e)| e.chunks_exact(2 * f)) {
+        for (acc, x) in d_empty.iter_mut().zip(part) {
             *acc += x;
         }
-    }
-    let volume = shape.volume();
-    let per_view = shape.height * shape.width * f;
-    let mut features = Vec::with_capacity(inputs.features.len());
-    for (v, d) in d_samples.iter().enumerate() {
-        let map = &inputs.features[v * per_view..(v + 1) * per_view];
-        let points = &inputs.points[v * n * 3..(v + 1) * n * 3];
-        features.extend(trilinear_backward(map, volume, points, d, false)?.volume);
     }
     Ok(LiftGrads { features, empty: d_empty.into_iter().map(|x| x as f32).collect() })
 }
@@ -282,20 +356,40 @@ mod tests {
         (features, pts, mask, empty)
     }
 
-    /// Bilinear lookup in f64 (the trilinear kernel's conventions on a one-cell-high map).
-    fn sample64(map: &[f64], shape: &LiftShape, x: f32, y: f32, c: usize) -> f64 {
-        let axis = |u: f32, n: usize| {
-            let pos = ((f64::from(u) + 1.0) * n as f64 / 2.0 - 0.5).clamp(0.0, (n - 1) as f64);
-            let lo = pos.floor() as usize;
-            (lo, (lo + 1).min(n - 1), pos - lo as f64)
-        };
-        let (x0, x1, fx) = axis(x, shape.width);
-        let (y0, y1, fy) = axis(y, shape.height);
-        let at = |yy: usize, xx: usize| map[(yy * shape.width + xx) * shape.channels + c];
-        at(y0, x0) * (1.0 - fy) * (1.0 - fx)
-            + at(y0, x1) * (1.0 - fy) * fx
-            + at(y1, x0) * fy * (1.0 - fx)
-            + at(y1, x1) * fy * fx
+    /// The corners `(lo, hi)` and the fraction towards `hi` of coordinate `u` on an axis of `n`
+    /// cells, in f64 (the trilinear kernel's conventions).
+    fn axis64(u: f32, n: usize) -> (usize, usize, f64) {
+        let pos = ((f64::from(u) + 1.0) * n as f64 / 2.0 - 0.5).clamp(0.0, (n - 1) as f64);
+        let lo = pos.floor() as usize;
+        (lo, (lo + 1).min(n - 1), pos - lo as f64)
+    }
+
+    /// The four corners `(y, x)` of map point `(x, y)` with their bilinear weights, in f64.
+    fn corners64(shape: &LiftShape, x: f32, y: f32) -> [((usize, usize), f64); 4] {
+        let (x0, x1, fx) = axis64(x, shape.width);
+        let (y0, y1, fy) = axis64(y, shape.height);
+        [
+            ((y0, x0), (1.0 - fy) * (1.0 - fx)),
+            ((y0, x1), (1.0 - fy) * fx),
+            ((y1, x0), fy * (1.0 - fx)),
+            ((y1, x1), fy * fx),
+        ]
+    }
+
+    /// Channel `c` of voxel `p`'s sample in every view, in f64: `[V]`.
+    fn samples64(shape: &LiftShape, features: &[f64], points: &[f32], p: usize, c: usize) -> Vec<f64> {
+        let LiftShape { views, points: n, channels: f, height, width } = *shape;
+        let per_view = height * width * f;
+        (0..views)
+            .map(|v| {
+                let q = &points[(v * n + p) * 3..];
+                let map = &features[v * per_view..(v + 1) * per_view];
+                corners64(shape, q[0], q[1])
+                    .iter()
+                    .map(|&((yy, xx), w)| map[(yy * width + xx) * f + c] * w)
+                    .sum()
+            })
+            .collect()
     }
 
     /// The module docs' formulas in f64: `[N, 2 F]`.
@@ -306,8 +400,7 @@ mod tests {
         mask: &[f32],
         empty: &[f64],
     ) -> Vec<f64> {
-        let LiftShape { views, points: n, channels: f, height, width } = *shape;
-        let per_view = height * width * f;
+        let LiftShape { views, points: n, channels: f, .. } = *shape;
         let mut out = vec![0.0; n * 2 * f];
         for p in 0..n {
             let count: f64 = (0..views).map(|v| f64::from(mask[v * n + p])).sum();
@@ -316,12 +409,7 @@ mod tests {
                 continue;
             }
             for c in 0..f {
-                let s: Vec<f64> = (0..views)
-                    .map(|v| {
-                        let q = &points[(v * n + p) * 3..];
-                        sample64(&features[v * per_view..(v + 1) * per_view], shape, q[0], q[1], c)
-                    })
-                    .collect();
+                let s = samples64(shape, features, points, p, c);
                 let m = |v: usize| f64::from(mask[v * n + p]);
                 let mean = (0..views).map(|v| s[v] * m(v)).sum::<f64>() / count;
                 let var = (0..views).map(|v| (s[v] - mean).powi(2) * m(v)).sum::<f64>() / count;
@@ -351,6 +439,37 @@ mod tests {
         assert!(unseen > 10 && unseen < shape.points / 2, "{unseen} unseen voxels");
         for (i, (a, b)) in out.iter().zip(&reference).enumerate() {
             assert!((f64::from(*a) - b).abs() < 1e-5, "entry {i}: {a} vs {b}");
+        }
+    }
+
+    /// The per-voxel samples are the trilinear kernel's lookups, bit for bit: the forward equals
+    /// `trilinear_forward` per view followed by the statistics in the module docs' order.
+    #[test]
+    fn forward_is_the_trilinear_kernel_then_the_statistics_bit_for_bit() {
+        let shape = LiftShape { views: 3, points: POINTS_PER_CHUNK + 300, channels: 6, height: 5, width: 9 };
+        let (features, points, mask, empty) = inputs(&shape, 8);
+        let inputs = LiftInputs { features: &features, points: &points, mask: &mask, empty: &empty };
+        let out = lift_forward(&shape, &inputs).unwrap();
+        let LiftShape { views, points: n, channels: f, height, width } = shape;
+        let per_view = height * width * f;
+        let samples: Vec<Vec<f32>> = (0..views)
+            .map(|v| {
+                let map = &features[v * per_view..(v + 1) * per_view];
+                let pts = &points[v * n * 3..(v + 1) * n * 3];
+                crate::trilinear::trilinear_forward(map, shape.volume(), pts).unwrap()
+            })
+            .collect();
+        for p in 0..n {
+            let m: Vec<f32> = (0..views).map(|v| mask[v * n + p]).collect();
+            let count = m.iter().fold(0.0f32, |acc, x| acc + x);
+            let mut row = vec![0.0f32; 2 * f];
+            if count > 0.5 {
+                let s: Vec<f32> = samples.iter().flat_map(|s| s[p * f..(p + 1) * f].to_vec()).collect();
+                statistics(&s, &m, count.max(1.0), &mut row);
+            } else {
+                row.copy_from_slice(&empty);
+            }
+            assert_eq!(&out[p * 2 * f..(p + 1) * 2 * f], &row[..], "voxel {p}");
         }
     }
 
@@ -390,10 +509,75 @@ mod tests {
         }
     }
 
+    /// The backward's formulas in f64 (`d features`, `[V, H, W, F]`): each seen voxel's sample
+    /// gradients, times the bilinear weights, added to the four corners of each view's map.
+    fn backward64(
+        shape: &LiftShape,
+        features: &[f64],
+        points: &[f32],
+        mask: &[f32],
+        grad: &[f32],
+    ) -> Vec<f64> {
+        let LiftShape { views, points: n, channels: f, height, width } = *shape;
+        let per_view = height * width * f;
+        let mut d = vec![0.0; features.len()];
+        for p in 0..n {
+            let m = |v: usize| f64::from(mask[v * n + p]);
+            let count: f64 = (0..views).map(m).sum();
+            if count <= 0.5 {
+                continue;
+            }
+            for c in 0..f {
+                let s = samples64(shape, features, points, p, c);
+                let mean = (0..views).map(|v| s[v] * m(v)).sum::<f64>() / count;
+                let (gm, gv) = (f64::from(grad[p * 2 * f + c]), f64::from(grad[p * 2 * f + f + c]));
+                for v in 0..views {
+                    let ds = m(v) * gm / count + 2.0 * m(v) * (s[v] - mean) * gv / count;
+                    let q = &points[(v * n + p) * 3..];
+                    for ((yy, xx), w) in corners64(shape, q[0], q[1]) {
+                        d[v * per_view + (yy * width + xx) * f + c] += ds * w;
+                    }
+                }
+            }
+        }
+        d
+    }
+
+    /// Many scatter items (and, with a small map, their buffers summed in order): the backward
+    /// still equals the f64 formulas.
+    #[test]
+    fn backward_over_many_scatter_items_equals_the_f64_formulas() {
+        let shape = LiftShape { views: 3, points: 3 * SCATTER_POINTS + 77, channels: 3, height: 5, width: 6 };
+        assert!(scatter_points(shape.points, shape.views * 5 * 6 * 3) == SCATTER_POINTS);
+        let (features, points, mask, empty) = inputs(&shape, 6);
+        let mut rng = StdRng::seed_from_u64(7);
+        let probe: Vec<f32> =
+            (0..shape.points * 2 * shape.channels).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let inputs = LiftInputs { features: &features, points: &points, mask: &mask, empty: &empty };
+        let grads = lift_backward(&shape, &inputs, &probe).unwrap();
+        let reference = backward64(&shape, &widen(&features), &points, &mask, &probe);
+        for (j, (a, b)) in grads.features.iter().zip(&reference).enumerate() {
+            assert!((f64::from(*a) - b).abs() < 1e-4 * b.abs().max(1.0), "feature {j}: {a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn scatter_items_grow_to_keep_their_buffers_within_the_budget() {
+        // Small maps: the default item size, or one item for fewer voxels.
+        assert_eq!(scatter_points(10 * SCATTER_POINTS, 1000), SCATTER_POINTS);
+        assert_eq!(scatter_points(100, 1000), POINTS_PER_CHUNK);
+        // Maps of a quarter of the budget: at most four items, each a whole number of chunks.
+        let n = 100 * SCATTER_POINTS + 3;
+        let size = scatter_points(n, SCATTER_BUDGET / 4);
+        assert_eq!(size % POINTS_PER_CHUNK, 0);
+        assert!(n.div_ceil(size) <= 4 && size < n, "{size}");
+        // Maps past the budget: one item.
+        assert!(scatter_points(n, 2 * SCATTER_BUDGET) >= n);
+    }
+
     #[test]
     fn results_do_not_depend_on_the_thread_count() {
-        let shape =
-            LiftShape { views: 2, points: 3 * POINTS_PER_CHUNK + 5, channels: 4, height: 4, width: 6 };
+        let shape = LiftShape { views: 2, points: 2 * SCATTER_POINTS + 5, channels: 4, height: 4, width: 6 };
         let (features, points, mask, empty) = inputs(&shape, 4);
         let probe: Vec<f32> = (0..shape.points * 8).map(|i| ((i * 7919) % 13) as f32 - 6.0).collect();
         let run = || {

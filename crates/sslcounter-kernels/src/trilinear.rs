@@ -69,7 +69,7 @@ impl VolumeShape {
 
 /// The corners of one axis of one point.
 #[derive(Debug, Clone, Copy, PartialEq)]
-struct Axis {
+pub(crate) struct Axis {
     /// Lower corner index.
     lo: usize,
     /// Upper corner index, `min(lo + 1, n - 1)`.
@@ -98,7 +98,9 @@ impl Axis {
         // gradient passes on the boundary itself and stops strictly outside.
         let passes = raw >= 0.0 && raw <= last;
         let pos = if raw.is_nan() { 0.0 } else { raw.clamp(0.0, last) };
-        let lo = (pos.floor() as usize).min(n - 1);
+        // `pos` is in `[0, n - 1]` (not NaN), so truncation is `floor`: without SSE4.1 in the
+        // target, `floor` is a call to libm's `floorf`, a few per cent of the lifting.
+        let lo = (pos as usize).min(n - 1);
         let hi = (lo + 1).min(n - 1);
         let frac = pos - lo as f32;
         Self { lo, hi, frac, dfrac_du: if passes { scale } else { 0.0 }, two: true }
@@ -118,7 +120,7 @@ impl Axis {
 
 /// The corners of point `p` (`[x, y, z]`) in a volume of `shape`, as `[x, y, z]` axes.
 #[inline]
-fn point_axes(p: &[f32], shape: &VolumeShape) -> [Axis; 3] {
+pub(crate) fn point_axes(p: &[f32], shape: &VolumeShape) -> [Axis; 3] {
     [Axis::new(p[0], shape.x), Axis::new(p[1], shape.y), Axis::new(p[2], shape.z)]
 }
 
@@ -182,32 +184,54 @@ pub fn trilinear_forward(volume: &[f32], shape: VolumeShape, points: &[f32]) -> 
     Ok(out)
 }
 
-/// Writes the lookup of one point with corners `axes` into `out` (`[C]`).
+/// Calls `corner(cell, weight)` for each corner of a point with corners `axes` (`cell` the
+/// corner's index in the volume's `Z Y X` cells), in the order z-major, then y, then x, lower
+/// corner first, with the weight `(w_z w_y) w_x`.
 #[inline]
-fn lookup_point(volume: &[f32], shape: &VolumeShape, axes: &[Axis; 3], out: &mut [f32]) {
-    let c = shape.channels;
+fn for_each_corner(shape: &VolumeShape, axes: &[Axis; 3], mut corner: impl FnMut(usize, f32)) {
     let ((xs, nx), (ys, ny), (zs, nz)) = (axes[0].terms(), axes[1].terms(), axes[2].terms());
-    let mut first = true;
     for &(zi, wz) in &zs[..nz] {
         for &(yi, wy) in &ys[..ny] {
             let base = (zi * shape.y + yi) * shape.x;
             let wzy = wz * wy;
             for &(xi, wx) in &xs[..nx] {
-                let w = wzy * wx;
-                let corner = &volume[(base + xi) * c..][..c];
-                if first {
-                    for (o, v) in out.iter_mut().zip(corner) {
-                        *o = v * w;
-                    }
-                    first = false;
-                } else {
-                    for (o, v) in out.iter_mut().zip(corner) {
-                        *o += v * w;
-                    }
-                }
+                corner(base + xi, wzy * wx);
             }
         }
     }
+}
+
+/// Writes the lookup of one point with corners `axes` into `out` (`[C]`).
+#[inline]
+pub(crate) fn lookup_point(volume: &[f32], shape: &VolumeShape, axes: &[Axis; 3], out: &mut [f32]) {
+    let c = shape.channels;
+    let mut first = true;
+    for_each_corner(shape, axes, |cell, w| {
+        let corner = &volume[cell * c..][..c];
+        if first {
+            for (o, v) in out.iter_mut().zip(corner) {
+                *o = v * w;
+            }
+            first = false;
+        } else {
+            for (o, v) in out.iter_mut().zip(corner) {
+                *o += v * w;
+            }
+        }
+    });
+}
+
+/// Adds the adjoint of [`lookup_point`] at one point with corners `axes` into `d_volume`
+/// (`[Z, Y, X, C]`): `g * w` (`g` is `d out`, `[C]`) to each corner with its weight `w`, corners
+/// in [`lookup_point`]'s order.
+#[inline]
+pub(crate) fn scatter_point(shape: &VolumeShape, axes: &[Axis; 3], g: &[f32], d_volume: &mut [f32]) {
+    let c = shape.channels;
+    for_each_corner(shape, axes, |cell, w| {
+        for (d, g) in d_volume[cell * c..][..c].iter_mut().zip(g) {
+            *d += g * w;
+        }
+    });
 }
 
 /// `d points` `[3]` of one point: the derivative of the corner weights (the reference's
@@ -432,7 +456,9 @@ mod tests {
             0
         };
         let pos = if pos.is_nan() { 0.0 } else { pos }.clamp(0.0, last);
-        let lo = (pos.floor() as usize).min(n - 1);
+        // `pos` is in `[0, n - 1]` (not NaN), so truncation is `floor`: without SSE4.1 in the
+        // target, `floor` is a call to libm's `floorf`, a few per cent of the lifting.
+        let lo = (pos as usize).min(n - 1);
         let hi = (lo + 1).min(n - 1);
         let frac = pos - lo as f64;
         (vec![(lo, 1.0 - frac), (hi, frac)], (lo, state))
