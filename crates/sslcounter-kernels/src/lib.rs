@@ -46,7 +46,8 @@
 //! Every result is a function of the inputs alone: two runs give the same bits, and so do runs
 //! under any number of rayon threads (the tests compare pools of 1, 2 and 3 threads). Work is
 //! split into chunks of fixed sizes ([`trilinear::POINTS_PER_CHUNK`],
-//! [`trilinear::ROWS_PER_TASK`], [`composite::RAYS_PER_CHUNK`], [`fields::POINTS_PER_BLOCK`])
+//! [`trilinear::ROWS_PER_TASK`], [`composite::RAYS_PER_CHUNK`], [`fields::POINTS_PER_BLOCK`],
+//! [`lifting::POINTS_PER_CHUNK`])
 //! that never depend on the number of threads, and no sum's order depends on the scheduling:
 //! - per-point and per-ray outputs are computed independently, each in a fixed order;
 //! - the trilinear volume gradient, where many points add into one voxel, is computed by owner
@@ -54,6 +55,10 @@
 //!   their lower corner, and every gradient row sums the contributions of the point rows that
 //!   reach it in a fixed order (see [`trilinear_backward`]). This needs no per-thread copy of
 //!   the volume gradient;
+//! - the lifting's map gradient is scattered by work items of a fixed number of voxels
+//!   ([`lifting::SCATTER_POINTS`], or more for large maps, a function of the shape alone) into
+//!   map-sized buffers of their own (the maps are small against the voxels that sample them),
+//!   summed in item order;
 //! - the convolution columns' input gradient is owned by input planes (`(b, c)`), each summed in
 //!   tap order;
 //! - the field network's parameter gradient is accumulated per block of points and the blocks'
@@ -65,8 +70,8 @@
 //! The kernels compute in f32 with the reference's elementwise operation order and the same
 //! scalar constants (converted to f32 as burn converts them), so elementwise intermediates are
 //! meant to agree with burn bit for bit (not yet checked on burn tensors); sums (burn's
-//! `sum_dim`, `cumsum` and `select_assign`, the kernels' sequential, fixed-lane or owner-row
-//! sums) and the gradients (closed forms here, a chain of elementary backward steps in burn)
+//! `sum_dim`, `cumsum` and `select_assign`, the kernels' sequential, fixed-lane, owner-row or
+//! per-item sums) and the gradients (closed forms here, a chain of elementary backward steps in burn)
 //! agree to rounding only. The unit tests compare the forward passes with an f64 transcription
 //! of the reference and the backward passes with finite differences of it.
 //!
