@@ -320,7 +320,8 @@ pub fn lift_backward(shape: &LiftShape, inputs: &LiftInputs<'_>, grad_out: &[f32
             (d_maps, d_empty)
         })
         .collect();
-    // Sum the items' map gradients in item order, and `d e` over the chunks in order.
+    // Sum the items' map gradients in item order (in parallel over blocks of the maps; the block
+    // size only splits the work), and `d e` over the chunks in order.
     let mut features = vec![0.0f32; inputs.features.len()];
     features.par_chunks_mut(POINTS_PER_CHUNK * f).enumerate().for_each(|(block, out)| {
         let at = block * POINTS_PER_CHUNK * f;
