@@ -30,9 +30,10 @@
 //! the same bits. The sampling points are constant data (the lifting plan): they get no gradient.
 //!
 //! Why not [`crate::trilinear::trilinear_backward`] per view (the kernel before): its owner-row
-//! gather sorts the points by map row and revisits each voxel's gradient out of order, which
-//! costs more than the scatter and grows faster than the voxel count (`[V, N, F]` intermediates
-//! of 9 MiB per view at 96 x 96 x 8 voxels fall out of cache).
+//! gather sorts the points by map row and revisits each voxel's gradient out of order; it
+//! measured slower than the scatter, most at the largest grid (docs/performance.md, "Per-voxel
+//! sampling"; the `[V, N, F]` intermediates, 9 MiB per view at 96 x 96 x 8 voxels, leaving the
+//! cache is the likely cause, not measured).
 
 use rayon::prelude::*;
 
