@@ -12,7 +12,9 @@
 //!   `sslcounter_render::fields::field_network_reference`.
 //! - [`lifting`]: one pyramid level of the lifting (bilinear samples of every view, masked mean
 //!   and variance over the views, the empty feature where none sees a voxel; [`lift_forward`],
-//!   [`lift_backward`]), the semantics of `sslcounter_render::lifting::lift_views_reference`.
+//!   [`lift_backward`]), the semantics of `sslcounter_render::lifting::lift_views_reference`;
+//!   and every level at once into one channels-first output ([`lift_pyramid_forward`],
+//!   [`lift_pyramid_backward`]), the semantics of `sslcounter_render::lifting::lift_pyramid_reference`.
 //! - [`columns`]: the column matrix of a 2D convolution (im2col, [`columns_forward`]) and its
 //!   adjoint (col2im, [`columns_backward`]), the semantics of
 //!   `sslcounter_render::columns::conv_columns_reference`; the model's convolutions multiply it
@@ -37,6 +39,10 @@
 //! | | `colour` | `[K, M, 3]` |
 //! | | `beta` | a scalar |
 //! | | outputs | depth `[K]`, colour `[K, 3]`, density `[K]`, opacity `[K]`, weights `[K, M]` |
+//! | lifting | `features` (per level) | `[V, H_l, W_l, F]`, channels last |
+//! | | `points`, `mask` (per level) | `[V, N, 3]`, `[V, N]` |
+//! | | output / `grad_out`, one level | `[N, 2 F]` |
+//! | | output / `grad_out`, pyramid | `[sum_l 2 F_l, N]`, channels first |
 //!
 //! The reference's volume is `[B, C, Z, Y, X]` and its points `[B, N, 3]`: a caller permutes the
 //! volume to channels last and runs one call per batch entry (folding the batch into `Z` would
@@ -131,5 +137,8 @@ pub use composite::{
 };
 pub use error::{KernelError, Result};
 pub use fields::{fields_backward, fields_forward, FieldGrads, FieldInputs, FieldNetShape, HeadShape};
-pub use lifting::{lift_backward, lift_forward, LiftGrads, LiftInputs, LiftShape};
+pub use lifting::{
+    lift_backward, lift_forward, lift_pyramid_backward, lift_pyramid_forward, LiftGrads, LiftInputs,
+    LiftLevel, LiftShape,
+};
 pub use trilinear::{trilinear_backward, trilinear_forward, TrilinearGrads, VolumeShape};

@@ -29,6 +29,13 @@
 //! are read once, in order. The split depends on the shape alone, so any number of threads gives
 //! the same bits. The sampling points are constant data (the lifting plan): they get no gradient.
 //!
+//! [`lift_pyramid_forward`] and [`lift_pyramid_backward`] run every level of a pyramid (the same
+//! voxels, each level its own maps, points and mask) in one pass over the voxels, with the output
+//! channels first (`[sum_l 2 F_l, N]`, the layout the model's volume network reads) and the same
+//! bits as the per-level functions: each work item computes its voxel rows into a small buffer
+//! and writes each channel's run of values into its output row (and the backward reads each
+//! channel's run into such a buffer), so that every store and load stream is sequential.
+//!
 //! Why not [`crate::trilinear::trilinear_backward`] per view (the kernel before): its owner-row
 //! gather sorts the points by map row and revisits each voxel's gradient out of order; it
 //! measured slower than the scatter, most at the largest grid (docs/performance.md, "Per-voxel
@@ -219,6 +226,19 @@ fn statistics(samples: &[f32], m: &[f32], denom: f32, row: &mut [f32]) {
     }
 }
 
+/// Voxel `p`'s output row (`[2 F]`) into `row`: `[mean, var]` of its views' samples if a view
+/// sees it, else the empty feature. `samples` (`[V, F]`) and `m` (`[V]`) are scratch.
+#[inline]
+fn voxel_row(maps: &Maps<'_>, p: usize, samples: &mut [f32], m: &mut [f32], row: &mut [f32]) {
+    let (count, denom) = maps.visibility(p, m);
+    if count > 0.5 {
+        maps.sample(p, samples);
+        statistics(samples, m, denom, row);
+    } else {
+        row.copy_from_slice(maps.inputs.empty);
+    }
+}
+
 /// One level's lifting: `[N, 2 F]`, per voxel the masked mean then the masked variance of the
 /// views' samples, or the empty feature where no view sees it (see the module docs). Each voxel
 /// samples the views' maps itself (a map is small and stays in cache), so no `[V, N, F]`
@@ -236,48 +256,149 @@ pub fn lift_forward(shape: &LiftShape, inputs: &LiftInputs<'_>) -> Result<Vec<f3
     out.par_chunks_mut(POINTS_PER_CHUNK * 2 * f).enumerate().for_each(|(chunk, rows)| {
         let (mut samples, mut m) = (vec![0.0f32; v_count * f], vec![0.0f32; v_count]);
         for (i, row) in rows.chunks_exact_mut(2 * f).enumerate() {
-            let p = chunk * POINTS_PER_CHUNK + i;
-            let (count, denom) = maps.visibility(p, &mut m);
-            if count > 0.5 {
-                maps.sample(p, &mut samples);
-                statistics(&samples, &m, denom, row);
-            } else {
-                row.copy_from_slice(inputs.empty);
-            }
+            voxel_row(&maps, chunk * POINTS_PER_CHUNK + i, &mut samples, &mut m, row);
         }
     });
     Ok(out)
 }
 
-/// Backward of [`lift_forward`] from `grad_out` (`d out`, `[N, 2 F]`): the gradients of the
-/// feature maps and of the empty feature (see the module docs for the formulas and the order of
-/// the sums). Deterministic: the same bits under any number of threads.
-///
-/// Errors: those of [`lift_forward`] and a `grad_out` length other than `N 2 F`.
-pub fn lift_backward(shape: &LiftShape, inputs: &LiftInputs<'_>, grad_out: &[f32]) -> Result<LiftGrads> {
-    check_inputs(shape, inputs)?;
-    let (v_count, n, f) = (shape.views, shape.points, shape.channels);
-    check_len("grad_out", grad_out.len(), n * 2 * f, || format!("[N, 2 F] with {}", shape.describe()))?;
-    if f == 0 {
-        return Ok(LiftGrads { features: vec![0.0; inputs.features.len()], empty: Vec::new() });
+/// One level of a pyramid lifting: its shape and inputs. Every level of a pyramid has the same
+/// voxels (`points`); views, channels and map sizes may differ.
+#[derive(Debug, Clone, Copy)]
+pub struct LiftLevel<'a> {
+    /// The level's shape.
+    pub shape: LiftShape,
+    /// The level's maps, points, mask and empty feature.
+    pub inputs: LiftInputs<'a>,
+}
+
+/// Checks every level and that they share the voxels; returns `(N, R)`: the voxels and the
+/// output rows `R = sum_l 2 F_l`.
+fn check_pyramid(levels: &[LiftLevel<'_>]) -> Result<(usize, usize)> {
+    let first = levels
+        .first()
+        .ok_or_else(|| KernelError::Invalid { what: "pyramid lifting", detail: "no levels".to_string() })?;
+    let n = first.shape.points;
+    let mut rows = 0usize;
+    for (l, level) in levels.iter().enumerate() {
+        check_inputs(&level.shape, &level.inputs)?;
+        if level.shape.points != n {
+            return Err(KernelError::Invalid {
+                what: "pyramid lifting",
+                detail: format!("level {l} has {} voxels, level 0 has {n}", level.shape.points),
+            });
+        }
+        rows = rows.checked_add(2 * level.shape.channels).ok_or_else(|| KernelError::Invalid {
+            what: "pyramid lifting",
+            detail: "the output rows overflow usize".to_string(),
+        })?;
     }
-    let maps = Maps::new(shape, inputs);
-    let item_points = scatter_points(n, inputs.features.len());
+    checked_product("pyramid lifting", &[rows, n])?;
+    Ok((n, rows))
+}
+
+/// Every level's lifting in one pass, channels first: `[R, N]` with `R = sum_l 2 F_l`, level
+/// `l`'s mean and variance of voxel `n` in rows `r_l .. r_l + 2 F_l` of column `n` (`r_l = sum_{k
+/// < l} 2 F_k`). The layout the model's convolutions read (`[1, 2 F L, Z, Y, X]`), so that no
+/// concatenation and transposition of the levels' `[N, 2 F]` outputs is needed. Each value is
+/// the bits of [`lift_forward`]'s (the same per-voxel code).
+///
+/// Errors: no levels, levels with different voxel counts, and those of [`lift_forward`].
+pub fn lift_pyramid_forward(levels: &[LiftLevel<'_>]) -> Result<Vec<f32>> {
+    let (n, rows) = check_pyramid(levels)?;
+    let mut out = vec![0.0f32; rows * n];
+    if n == 0 || rows == 0 {
+        return Ok(out);
+    }
+    // Each work item owns the columns of `POINTS_PER_CHUNK` voxels in every row.
+    let mut tiles: Vec<Vec<&mut [f32]>> =
+        (0..n.div_ceil(POINTS_PER_CHUNK)).map(|_| Vec::with_capacity(rows)).collect();
+    for row in out.chunks_exact_mut(n) {
+        for (tile, part) in tiles.iter_mut().zip(row.chunks_mut(POINTS_PER_CHUNK)) {
+            tile.push(part);
+        }
+    }
+    let maps: Vec<Maps<'_>> = levels.iter().map(|level| Maps::new(&level.shape, &level.inputs)).collect();
+    tiles.into_par_iter().enumerate().for_each(|(chunk, mut columns)| {
+        let (mut first_row, mut tile) = (0, Vec::new());
+        for maps in &maps {
+            let (v_count, f) = (maps.shape.views, maps.shape.channels);
+            let (mut samples, mut m) = (vec![0.0f32; v_count * f], vec![0.0f32; v_count]);
+            let level_rows = &mut columns[first_row..first_row + 2 * f];
+            let len = level_rows.first().map_or(0, |r| r.len());
+            // The chunk's rows `[len, 2 F]` first, then each channel's run of `len` values into
+            // its output row: every store stream is sequential.
+            tile.resize(len * 2 * f, 0.0);
+            for (i, row) in tile.chunks_exact_mut(2 * f).enumerate() {
+                voxel_row(maps, chunk * POINTS_PER_CHUNK + i, &mut samples, &mut m, row);
+            }
+            for (c, column) in level_rows.iter_mut().enumerate() {
+                for (out, row) in column.iter_mut().zip(tile.chunks_exact(2 * f)) {
+                    *out = row[c];
+                }
+            }
+            first_row += 2 * f;
+        }
+    });
+    Ok(out)
+}
+
+/// Where a level's output gradient is read from, voxel by voxel.
+#[derive(Clone, Copy)]
+enum GradSource<'a> {
+    /// `[N, 2 F]`, voxel rows ([`lift_backward`]).
+    Rows(&'a [f32]),
+    /// Rows `first_row .. first_row + 2 F` of a channels-first `[R, N]`
+    /// ([`lift_pyramid_backward`]).
+    Columns { grad: &'a [f32], first_row: usize, points: usize },
+}
+
+impl GradSource<'_> {
+    /// The output gradients `[len, 2 F]` of voxels `first .. first + len` (`tile` holds them
+    /// where they are strided: each channel's run of `len` values is read in order).
+    #[inline]
+    fn chunk<'b>(&'b self, first: usize, len: usize, width: usize, tile: &'b mut Vec<f32>) -> &'b [f32] {
+        match *self {
+            GradSource::Rows(grad) => &grad[first * width..(first + len) * width],
+            GradSource::Columns { grad, first_row, points } => {
+                tile.resize(len * width, 0.0);
+                for c in 0..width {
+                    let run = &grad[(first_row + c) * points + first..][..len];
+                    for (row, g) in tile.chunks_exact_mut(width).zip(run) {
+                        row[c] = *g;
+                    }
+                }
+                tile
+            }
+        }
+    }
+}
+
+/// The backward of one level from its output gradient (see [`lift_backward`]).
+fn level_backward(maps: &Maps<'_>, grad: GradSource<'_>) -> LiftGrads {
+    let (v_count, n, f) = (maps.shape.views, maps.shape.points, maps.shape.channels);
+    let maps_len = maps.inputs.features.len();
+    if f == 0 {
+        return LiftGrads { features: vec![0.0; maps_len], empty: Vec::new() };
+    }
+    let item_points = scatter_points(n, maps_len);
     // Per work item: its voxels' share of `d features` (`[V, H_l, W_l, F]`) and its
     // `POINTS_PER_CHUNK`-voxel chunks' shares of `d e` (`[chunks, 2 F]`).
-    let items: Vec<(Vec<f32>, Vec<f64>)> = grad_out
-        .par_chunks(item_points * 2 * f)
-        .enumerate()
-        .map(|(item, grads)| {
+    let items: Vec<(Vec<f32>, Vec<f64>)> = (0..n.div_ceil(item_points))
+        .into_par_iter()
+        .map(|item| {
             let first = item * item_points;
-            let mut d_maps = vec![0.0f32; inputs.features.len()];
-            let mut d_empty = Vec::with_capacity(grads.len().div_ceil(POINTS_PER_CHUNK * 2 * f) * 2 * f);
+            let len = item_points.min(n - first);
+            let mut d_maps = vec![0.0f32; maps_len];
+            let mut d_empty = Vec::with_capacity(len.div_ceil(POINTS_PER_CHUNK) * 2 * f);
             let (mut samples, mut d_samples) = (vec![0.0f32; v_count * f], vec![0.0f32; v_count * f]);
             let (mut m, mut mean, mut a) = (vec![0.0f32; v_count], vec![0.0f32; f], vec![0.0f32; f]);
-            for (chunk, grads) in grads.chunks(POINTS_PER_CHUNK * 2 * f).enumerate() {
+            let mut tile = Vec::new();
+            for chunk_first in (first..first + len).step_by(POINTS_PER_CHUNK) {
                 let mut chunk_empty = vec![0.0f64; 2 * f];
-                for (i, g) in grads.chunks_exact(2 * f).enumerate() {
-                    let p = first + chunk * POINTS_PER_CHUNK + i;
+                let chunk_len = POINTS_PER_CHUNK.min(first + len - chunk_first);
+                let grads = grad.chunk(chunk_first, chunk_len, 2 * f, &mut tile);
+                for (p, g) in (chunk_first..).zip(grads.chunks_exact(2 * f)) {
                     let (count, denom) = maps.visibility(p, &mut m);
                     if count <= 0.5 {
                         for (acc, x) in chunk_empty.iter_mut().zip(g) {
@@ -323,7 +444,7 @@ pub fn lift_backward(shape: &LiftShape, inputs: &LiftInputs<'_>, grad_out: &[f32
         .collect();
     // Sum the items' map gradients in item order (in parallel over blocks of the maps; the block
     // size only splits the work), and `d e` over the chunks in order.
-    let mut features = vec![0.0f32; inputs.features.len()];
+    let mut features = vec![0.0f32; maps_len];
     features.par_chunks_mut(POINTS_PER_CHUNK * f).enumerate().for_each(|(block, out)| {
         let at = block * POINTS_PER_CHUNK * f;
         for (item, _) in &items {
@@ -338,7 +459,38 @@ pub fn lift_backward(shape: &LiftShape, inputs: &LiftInputs<'_>, grad_out: &[f32
             *acc += x;
         }
     }
-    Ok(LiftGrads { features, empty: d_empty.into_iter().map(|x| x as f32).collect() })
+    LiftGrads { features, empty: d_empty.into_iter().map(|x| x as f32).collect() }
+}
+
+/// Backward of [`lift_forward`] from `grad_out` (`d out`, `[N, 2 F]`): the gradients of the
+/// feature maps and of the empty feature (see the module docs for the formulas and the order of
+/// the sums). Deterministic: the same bits under any number of threads.
+///
+/// Errors: those of [`lift_forward`] and a `grad_out` length other than `N 2 F`.
+pub fn lift_backward(shape: &LiftShape, inputs: &LiftInputs<'_>, grad_out: &[f32]) -> Result<LiftGrads> {
+    check_inputs(shape, inputs)?;
+    let (n, f) = (shape.points, shape.channels);
+    check_len("grad_out", grad_out.len(), n * 2 * f, || format!("[N, 2 F] with {}", shape.describe()))?;
+    Ok(level_backward(&Maps::new(shape, inputs), GradSource::Rows(grad_out)))
+}
+
+/// Backward of [`lift_pyramid_forward`] from `grad_out` (`[R, N]`, channels first): each level's
+/// gradients, the bits of [`lift_backward`] on that level's rows of `grad_out` transposed to
+/// `[N, 2 F_l]`.
+///
+/// Errors: those of [`lift_pyramid_forward`] and a `grad_out` length other than `R N`.
+pub fn lift_pyramid_backward(levels: &[LiftLevel<'_>], grad_out: &[f32]) -> Result<Vec<LiftGrads>> {
+    let (n, rows) = check_pyramid(levels)?;
+    check_len("grad_out", grad_out.len(), rows * n, || format!("[R, N] with R={rows}, N={n}"))?;
+    let mut first_row = 0;
+    Ok(levels
+        .iter()
+        .map(|level| {
+            let source = GradSource::Columns { grad: grad_out, first_row, points: n };
+            first_row += 2 * level.shape.channels;
+            level_backward(&Maps::new(&level.shape, &level.inputs), source)
+        })
+        .collect())
 }
 
 #[cfg(test)]
@@ -591,6 +743,98 @@ mod tests {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
             assert_eq!(first, pool.install(run), "{threads} threads");
         }
+    }
+
+    /// Three levels of different channels and map sizes over one set of voxels.
+    fn pyramid_shapes() -> [LiftShape; 3] {
+        let n = 2 * POINTS_PER_CHUNK + 41;
+        [
+            LiftShape { views: 3, points: n, channels: 4, height: 6, width: 8 },
+            LiftShape { views: 3, points: n, channels: 2, height: 3, width: 4 },
+            LiftShape { views: 2, points: n, channels: 3, height: 1, width: 2 },
+        ]
+    }
+
+    /// The pyramid's forward is each level's `lift_forward` transposed into its rows, and its
+    /// backward each level's `lift_backward` on its rows transposed back, bit for bit.
+    #[test]
+    fn pyramid_equals_the_levels_transposed_bit_for_bit() {
+        let shapes = pyramid_shapes();
+        let data: Vec<_> = shapes.iter().enumerate().map(|(l, s)| inputs(s, 20 + l as u64)).collect();
+        let levels: Vec<LiftLevel<'_>> = shapes
+            .iter()
+            .zip(&data)
+            .map(|(shape, (f, p, m, e))| LiftLevel {
+                shape: *shape,
+                inputs: LiftInputs { features: f, points: p, mask: m, empty: e },
+            })
+            .collect();
+        let n = shapes[0].points;
+        let rows: usize = shapes.iter().map(|s| 2 * s.channels).sum();
+        let out = lift_pyramid_forward(&levels).unwrap();
+        assert_eq!(out.len(), rows * n);
+        let probe: Vec<f32> = (0..rows * n).map(|i| ((i * 7919) % 17) as f32 / 4.0 - 2.0).collect();
+        let grads = lift_pyramid_backward(&levels, &probe).unwrap();
+        let mut first_row = 0;
+        for (l, level) in levels.iter().enumerate() {
+            let c = 2 * level.shape.channels;
+            let single = lift_forward(&level.shape, &level.inputs).unwrap(); // [N, 2 F]
+            let transposed: Vec<f32> =
+                (0..c).flat_map(|r| (0..n).map(move |p| (r, p))).map(|(r, p)| single[p * c + r]).collect();
+            assert_eq!(&out[first_row * n..(first_row + c) * n], &transposed[..], "level {l} forward");
+            let g: Vec<f32> = (0..n * c).map(|i| probe[(first_row + i % c) * n + i / c]).collect();
+            assert_eq!(
+                grads[l],
+                lift_backward(&level.shape, &level.inputs, &g).unwrap(),
+                "level {l} backward"
+            );
+            first_row += c;
+        }
+        // Some voxels of the first level are unseen, so its empty feature gets a gradient.
+        assert!(grads[0].empty.iter().any(|x| *x != 0.0));
+        // The same bits under any number of threads.
+        for threads in [1, 3] {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let again = pool.install(|| {
+                (lift_pyramid_forward(&levels).unwrap(), lift_pyramid_backward(&levels, &probe).unwrap())
+            });
+            assert_eq!((out.clone(), grads.clone()), again, "{threads} threads");
+        }
+    }
+
+    #[test]
+    fn pyramid_levels_must_share_the_voxels() {
+        let shapes = pyramid_shapes();
+        let (f0, p0, m0, e0) = inputs(&shapes[0], 1);
+        let other = LiftShape { points: 5, ..shapes[1] };
+        let (f1, p1, m1, e1) = inputs(&other, 2);
+        let levels = [
+            LiftLevel {
+                shape: shapes[0],
+                inputs: LiftInputs { features: &f0, points: &p0, mask: &m0, empty: &e0 },
+            },
+            LiftLevel {
+                shape: other,
+                inputs: LiftInputs { features: &f1, points: &p1, mask: &m1, empty: &e1 },
+            },
+        ];
+        let err = lift_pyramid_forward(&levels).unwrap_err();
+        assert!(err.to_string().contains("level 1 has 5 voxels"), "{err}");
+        assert!(matches!(lift_pyramid_forward(&[]), Err(KernelError::Invalid { .. })));
+        assert!(matches!(
+            lift_pyramid_backward(&levels[..1], &[0.0; 3]),
+            Err(KernelError::Length { what: "grad_out", .. })
+        ));
+        // A level's own lengths are checked as in `lift_forward`.
+        let short = [LiftLevel { inputs: LiftInputs { mask: &m0[1..], ..levels[0].inputs }, ..levels[0] }];
+        assert!(matches!(lift_pyramid_forward(&short), Err(KernelError::Length { what: "mask", .. })));
+        // No voxels: an empty output, zero gradients.
+        let none = LiftShape { points: 0, ..shapes[0] };
+        let level =
+            [LiftLevel { shape: none, inputs: LiftInputs { points: &[], mask: &[], ..levels[0].inputs } }];
+        assert!(lift_pyramid_forward(&level).unwrap().is_empty());
+        let g = lift_pyramid_backward(&level, &[]).unwrap();
+        assert!(g[0].features.iter().all(|x| *x == 0.0) && g[0].empty.iter().all(|x| *x == 0.0));
     }
 
     #[test]

@@ -12,9 +12,10 @@
 //! 2. [`Lifting::forward`] samples every level bilinearly at the projected centres (with the
 //!    [`FeatureSampler`] of its config) and fuses the
 //!    views that see a voxel with a masked mean and a masked variance (the variance tells the
-//!    network where the views disagree); with the default sampler a level is one
-//!    [`RenderOps::lift_views`] operation (a fused kernel on the CPU backends), else the
-//!    renderer's [`view_statistics`] after the sampling. Both statistics are symmetric in the views, so the result
+//!    network where the views disagree); with the default sampler all levels are one
+//!    [`RenderOps::lift_pyramid`] operation (a fused kernel on the CPU backends, which writes the
+//!    channels-first volume directly), else the renderer's [`view_statistics`] after the sampling,
+//!    per level. Both statistics are symmetric in the views, so the result
 //!    does not depend on their order or count (1 to any number). Voxels that no view sees at a
 //!    level get a learned empty feature for that level instead of zeros from the padding.
 //!
@@ -29,7 +30,7 @@ use nalgebra::Point2;
 use sslcounter_geometry::{Camera, Rejection, VoxelGrid};
 
 use serde::{Deserialize, Serialize};
-use sslcounter_render::lifting::{lift_views, view_statistics, LiftMethod};
+use sslcounter_render::lifting::{lift_pyramid, view_statistics, LiftLevelInputs, LiftMethod};
 use sslcounter_render::{trilinear, RenderOps, TrilinearMethod};
 
 use crate::encoder::{pixel_to_feature, pyramid_sizes, LEVELS, STRIDES};
@@ -286,8 +287,11 @@ impl<B: RenderOps> Lifting<B> {
         plan: &LiftingPlan<B>,
     ) -> ModelResult<Tensor<B, 3>> {
         let empty = self.empty.val(); // [L, 2 F]
-        let mut fused = Vec::with_capacity(LEVELS);
-        for (level, (features, lp)) in pyramid.iter().zip(&plan.levels).enumerate() {
+        if plan.levels.len() != LEVELS {
+            return Err(invalid("plan", "the plan does not cover every pyramid level"));
+        }
+        let mut levels = Vec::with_capacity(LEVELS);
+        for (features, lp) in pyramid.iter().zip(&plan.levels) {
             let [v, f, h, w] = features.dims();
             if v != plan.views || [h, w] != lp.size || 2 * f != empty.dims()[1] {
                 return Err(ModelError::Shape {
@@ -302,24 +306,28 @@ impl<B: RenderOps> Lifting<B> {
                     got: vec![v, f, h, w],
                 });
             }
-            let e = empty.clone().narrow(0, level, 1).reshape([2 * f]);
-            let stats = match self.sampler {
-                // One fused operation where the backend has it: lookups, statistics, blend.
-                FeatureSampler::Trilinear => {
-                    lift_views(self.method, features.clone(), lp.sample_points.clone(), lp.mask.clone(), e)?
-                }
-                FeatureSampler::GridSample => {
-                    let samples = sample_level(features.clone(), lp, self.sampler)?; // [V, N, F]
-                    view_statistics(samples, lp.mask.clone(), e)?
-                }
-            }; // [N, 2 F]
-            fused.push(stats.unsqueeze_dim::<3>(0));
+            levels.push(LiftLevelInputs {
+                features: features.clone(),
+                points: lp.sample_points.clone(),
+                mask: lp.mask.clone(),
+            });
         }
-        if fused.len() != LEVELS {
-            return Err(invalid("plan", "the plan does not cover every pyramid level"));
-        }
-        let fused = Tensor::cat(fused, 2); // [1, N, 2 F L]
-        Ok(fused.swap_dims(1, 2)) // [1, 2 F L, N]
+        let fused = match self.sampler {
+            // One fused operation where the backend has it: every level's lookups, statistics
+            // and blend, written channels first.
+            FeatureSampler::Trilinear => lift_pyramid(self.method, levels, empty)?, // [2 F L, N]
+            FeatureSampler::GridSample => {
+                let mut stats = Vec::with_capacity(LEVELS);
+                for (level, (inputs, lp)) in levels.into_iter().zip(&plan.levels).enumerate() {
+                    let f = inputs.features.dims()[1];
+                    let e = empty.clone().narrow(0, level, 1).reshape([2 * f]);
+                    let samples = sample_level(inputs.features, lp, self.sampler)?; // [V, N, F]
+                    stats.push(view_statistics(samples, inputs.mask, e)?); // [N, 2 F]
+                }
+                Tensor::cat(stats, 1).swap_dims(0, 1) // [2 F L, N]
+            }
+        };
+        Ok(fused.unsqueeze_dim(0)) // [1, 2 F L, N]
     }
 }
 

@@ -3,8 +3,9 @@
 //! that no view sees a learned empty feature.
 //!
 //! The model's lifting (`sslcounter-model`'s `lifting` module) builds the plan (projected points
-//! and visibility, constant data) and calls [`RenderOps::lift_views`] per level; this module holds
-//! the reference with burn ops. The fused CPU kernel is `sslcounter_kernels::lifting`.
+//! and visibility, constant data) and calls [`RenderOps::lift_pyramid`] on every level at once
+//! ([`RenderOps::lift_views`] is one level); this module holds the references with burn ops. The
+//! fused CPU kernel is `sslcounter_kernels::lifting`.
 
 use burn::tensor::{backend::Backend, Tensor};
 use serde::{Deserialize, Serialize};
@@ -59,18 +60,28 @@ pub(crate) fn check_lift_shapes<B: Backend>(
     mask: &Tensor<B, 3>,
     empty: &Tensor<B, 1>,
 ) -> Result<()> {
-    let [v, f, h, w] = features.dims();
+    check_lift_dims(features.dims(), points.dims(), mask.dims(), empty.dims())
+}
+
+/// [`check_lift_shapes`] on the dimensions alone.
+fn check_lift_dims(
+    features: [usize; 4],
+    points: [usize; 3],
+    mask: [usize; 3],
+    empty: [usize; 1],
+) -> Result<()> {
+    let [v, f, h, w] = features;
     if v == 0 || h == 0 || w == 0 {
         return Err(RenderError::Shape {
             what: "features",
             expected: "[V >= 1, F, H >= 1, W >= 1]".to_string(),
-            got: features.dims().to_vec(),
+            got: features.to_vec(),
         });
     }
-    check_shape("points", &points.dims(), &[Some(v), None, Some(3)])?;
-    let n = points.dims()[1];
-    check_shape("mask", &mask.dims(), &[Some(v), Some(n), Some(1)])?;
-    check_shape("empty", &empty.dims(), &[Some(2 * f)])
+    check_shape("points", &points, &[Some(v), None, Some(3)])?;
+    let n = points[1];
+    check_shape("mask", &mask, &[Some(v), Some(n), Some(1)])?;
+    check_shape("empty", &empty, &[Some(2 * f)])
 }
 
 /// The reference of [`RenderOps::lift_views`]: [`trilinear_gather`] on each map viewed as a
@@ -107,15 +118,95 @@ pub(crate) fn lift_views_with<B: Backend>(
     view_statistics(samples, mask, empty)
 }
 
-/// Which implementation [`lift_views`] uses. Both compute the same outputs (to rounding).
+/// One pyramid level's inputs to [`RenderOps::lift_pyramid`] (shapes as [`lift_views_reference`]).
+#[derive(Debug, Clone)]
+pub struct LiftLevelInputs<B: Backend> {
+    /// `[V, F, H_l, W_l]`, the level's map of every view.
+    pub features: Tensor<B, 4>,
+    /// `[V, N, 3]`, the voxel centres' normalised map coordinates.
+    pub points: Tensor<B, 3>,
+    /// `[V, N, 1]`, 1 where the view sees the voxel.
+    pub mask: Tensor<B, 3>,
+}
+
+/// Checks a pyramid lifting call: at least one level, each a valid [`lift_views_reference`]
+/// call with its row of `empty` (`[L, 2 F]`, one row per level), every level over the same `N`
+/// voxels. Returns `(N, F)`.
+pub(crate) fn check_pyramid_shapes<B: Backend>(
+    levels: &[LiftLevelInputs<B>],
+    empty: &Tensor<B, 2>,
+) -> Result<(usize, usize)> {
+    let [rows, width] = empty.dims();
+    let first = levels.first().ok_or_else(|| RenderError::Shape {
+        what: "pyramid levels",
+        expected: "at least one level".to_string(),
+        got: vec![0],
+    })?;
+    let [_, f, _, _] = first.features.dims();
+    check_shape("empty", &[rows, width], &[Some(levels.len()), Some(2 * f)])?;
+    let n = first.points.dims()[1];
+    for level in levels {
+        check_lift_dims(level.features.dims(), level.points.dims(), level.mask.dims(), [width])?;
+        check_shape("points", &level.points.dims(), &[None, Some(n), Some(3)])?;
+    }
+    Ok((n, f))
+}
+
+/// Every level through `lift` (semantics of [`lift_views_reference`]) with its row of `empty`,
+/// the `[N, 2 F]` results side by side and transposed: `[2 F L, N]`.
+pub(crate) fn lift_pyramid_with<B: Backend>(
+    lift: impl Fn(Tensor<B, 4>, Tensor<B, 3>, Tensor<B, 3>, Tensor<B, 1>) -> Result<Tensor<B, 2>>,
+    levels: Vec<LiftLevelInputs<B>>,
+    empty: Tensor<B, 2>,
+) -> Result<Tensor<B, 2>> {
+    let (_, f) = check_pyramid_shapes(&levels, &empty)?;
+    let parts = levels
+        .into_iter()
+        .enumerate()
+        .map(|(l, level)| {
+            let row = empty.clone().narrow(0, l, 1).reshape([2 * f]);
+            lift(level.features, level.points, level.mask, row)
+        })
+        .collect::<Result<Vec<_>>>()?; // L x [N, 2 F]
+    Ok(Tensor::cat(parts, 1).swap_dims(0, 1)) // [2 F L, N]
+}
+
+/// The reference of [`RenderOps::lift_pyramid`]: [`lift_views_reference`] per level, the levels'
+/// `[N, 2 F]` results concatenated along the channels and transposed.
+///
+/// - `levels`: the `L >= 1` levels, each over the same `N` voxels with the same `F` channels.
+/// - `empty`: `[L, 2 F]`, row `l` the empty feature of level `l`.
+/// - returns `[2 F L, N]`: rows `2 F l .. 2 F (l + 1)` are level `l`'s mean then variance.
+pub fn lift_pyramid_reference<B: Backend>(
+    levels: Vec<LiftLevelInputs<B>>,
+    empty: Tensor<B, 2>,
+) -> Result<Tensor<B, 2>> {
+    lift_pyramid_with(lift_views_reference, levels, empty)
+}
+
+/// Every level of the lifting with the chosen implementation; shapes as
+/// [`lift_pyramid_reference`].
+pub fn lift_pyramid<B: RenderOps>(
+    method: LiftMethod,
+    levels: Vec<LiftLevelInputs<B>>,
+    empty: Tensor<B, 2>,
+) -> Result<Tensor<B, 2>> {
+    match method {
+        LiftMethod::Fused => B::lift_pyramid(levels, empty),
+        LiftMethod::Reference => lift_pyramid_reference(levels, empty),
+    }
+}
+
+/// Which implementation [`lift_views`] and [`lift_pyramid`] use. Both compute the same outputs
+/// (to rounding).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub enum LiftMethod {
-    /// The backend's [`RenderOps::lift_views`] (the default): the fused CPU kernel on
-    /// burn-ndarray (f32) and burn-flex, one autodiff node with a hand-written backward under
-    /// `Autodiff`, and [`lift_views_reference`] on the other backends.
+    /// The backend's [`RenderOps::lift_views`] / [`RenderOps::lift_pyramid`] (the default): the
+    /// fused CPU kernel on burn-ndarray (f32) and burn-flex, one autodiff node with a
+    /// hand-written backward under `Autodiff`, and the reference on the other backends.
     #[default]
     Fused,
-    /// [`lift_views_reference`] on every backend (burn tensor ops).
+    /// [`lift_views_reference`] / [`lift_pyramid_reference`] on every backend (burn tensor ops).
     Reference,
 }
 

@@ -8,12 +8,12 @@
 //!
 //! What runs where:
 //!
-//! | backend | [`RenderOps::trilinear_lookup`] | [`RenderOps::neus_composite`] | [`RenderOps::field_network`] | [`RenderOps::lift_views`] | [`RenderOps::conv_columns`] |
+//! | backend | [`RenderOps::trilinear_lookup`] | [`RenderOps::neus_composite`] | [`RenderOps::field_network`] | [`RenderOps::lift_views`], [`RenderOps::lift_pyramid`] | [`RenderOps::conv_columns`] |
 //! | --- | --- | --- | --- | --- | --- |
 //! | burn-ndarray (f32), burn-flex | the fused CPU kernel of `sslcounter-kernels`, forward and backward | the same | the same | the same | the same |
 //! | `Autodiff<B>` | B's fused kernel as one autodiff node with a hand-written backward, if B has one; else the reference under burn's autodiff | the same | the same | the same | the same |
-//! | burn-wgpu | GPU kernels (`crate::cube`: cubecl, atomic-add backward), one autodiff node with their backward under `Autodiff` ([`RenderOps::DEVICE_TRILINEAR`]) | a GPU kernel, one unit per ray, the same under `Autodiff` ([`RenderOps::DEVICE_COMPOSITE`]) | the reference ([`crate::fields::field_network_reference`]) | the GPU lookup on each map, then [`crate::lifting::view_statistics`] | the reference ([`crate::columns::conv_columns_reference`]) |
-//! | burn-ndarray (f64) | the reference ([`crate::trilinear::trilinear_gather`]) | the reference | the reference | the reference ([`crate::lifting::lift_views_reference`]) | the reference |
+//! | burn-wgpu | GPU kernels (`crate::cube`: cubecl, atomic-add backward), one autodiff node with their backward under `Autodiff` ([`RenderOps::DEVICE_TRILINEAR`]) | a GPU kernel, one unit per ray, the same under `Autodiff` ([`RenderOps::DEVICE_COMPOSITE`]) | the reference ([`crate::fields::field_network_reference`]) | the GPU lookup on each map, then [`crate::lifting::view_statistics`] (per level) | the reference ([`crate::columns::conv_columns_reference`]) |
+//! | burn-ndarray (f64) | the reference ([`crate::trilinear::trilinear_gather`]) | the reference | the reference | the reference ([`crate::lifting::lift_views_reference`], [`crate::lifting::lift_pyramid_reference`]) | the reference |
 //!
 //! burn's autodiff nodes have one output each, so the compositing node's output packs every
 //! per-ray result into `[K, 6 + M]` (depth, colour, density, opacity, then the weights); the
@@ -51,15 +51,19 @@ use burn::tensor::{
 };
 use sslcounter_kernels::{
     columns_backward, columns_forward, composite_backward, composite_forward, fields_backward,
-    fields_forward, lift_backward, lift_forward, trilinear_backward, trilinear_forward, ColumnsShape,
-    CompositeInputs, CompositeOutputGrads, FieldInputs, FieldNetShape, LiftInputs, LiftShape, VolumeShape,
+    fields_forward, lift_backward, lift_forward, lift_pyramid_backward, lift_pyramid_forward,
+    trilinear_backward, trilinear_forward, ColumnsShape, CompositeInputs, CompositeOutputGrads, FieldInputs,
+    FieldNetShape, LiftInputs, LiftLevel, LiftShape, VolumeShape,
 };
 
 use crate::columns::{conv_columns_reference, ColumnSpec};
 use crate::composite::{check_composite_shapes, composite_reference, Composited};
 use crate::error::{RenderError, Result};
 use crate::fields::{check_field_shapes, field_network_reference};
-use crate::lifting::{check_lift_shapes, lift_views_reference, lift_views_with};
+use crate::lifting::{
+    check_lift_shapes, check_pyramid_shapes, lift_pyramid_with, lift_views_reference, lift_views_with,
+    LiftLevelInputs,
+};
 use crate::trilinear::{check_lookup_shapes, trilinear_gather};
 
 /// A burn backend with the renderer's operations; every method has the reference as its default.
@@ -211,6 +215,24 @@ pub trait RenderOps: Backend {
             lift_views_with(Self::trilinear_lookup, features, points, mask, empty)
         } else {
             lift_views_reference(features, points, mask, empty)
+        }
+    }
+
+    /// Every pyramid level of the lifting at once, channels first (semantics of
+    /// [`crate::lifting::lift_pyramid_reference`]: [`RenderOps::lift_views`] per level, the
+    /// results side by side and transposed), differentiable in every level's `features` and in
+    /// `empty`. The fused path ([`RenderOps::FUSED_LIFT`]) writes the channels-first output
+    /// directly, with no per-level intermediate, concatenation or transposition.
+    ///
+    /// - `levels`: `L >= 1` levels over the same `N` voxels with the same `F` channels.
+    /// - `empty`: `[L, 2 F]`.
+    /// - returns `[2 F L, N]`.
+    fn lift_pyramid(levels: Vec<LiftLevelInputs<Self>>, empty: Tensor<Self, 2>) -> Result<Tensor<Self, 2>> {
+        if Self::FUSED_LIFT {
+            check_pyramid_shapes(&levels, &empty)?;
+            Ok(HostPyramid::read(channels_last_maps(&levels), &levels, empty)?.forward())
+        } else {
+            lift_pyramid_with(Self::lift_views, levels, empty)
         }
     }
 
@@ -815,25 +837,159 @@ impl<B: Backend> HostLift<B> {
     }
 }
 
-/// The autodiff node of the fused lifting: parents `[features, empty]` (points and mask are
-/// constant), state the host inputs.
-#[derive(Debug)]
-struct LiftBackward;
+/// The host state of a fused lifting node whose backward yields its two parents' gradients
+/// (`[maps, empty]`), in that order.
+trait LiftParentGrads<B: Backend>: std::fmt::Debug + Send + Sync + 'static {
+    /// The parents' gradients from the output gradient `grad` (host, row-major).
+    fn parent_grads(&self, grad: &[f32]) -> [B::FloatTensorPrimitive; 2];
+}
 
-impl<B: Backend> Backward<B, 2> for LiftBackward {
-    type State = Arc<HostLift<B>>;
+impl<B: Backend> LiftParentGrads<B> for HostLift<B> {
+    fn parent_grads(&self, grad: &[f32]) -> [B::FloatTensorPrimitive; 2] {
+        let (d_features, d_empty) = self.backward(grad);
+        [d_features.into_primitive().tensor(), d_empty.into_primitive().tensor()]
+    }
+}
+
+/// The autodiff node of a fused lifting ([`HostLift`]: parents `[features, empty]`;
+/// [`HostPyramid`]: parents `[maps, empty]`, the maps as [`channels_last_maps`]); the points and
+/// masks are constant. Its state is the host inputs.
+#[derive(Debug)]
+struct LiftBackward<S>(std::marker::PhantomData<S>);
+
+impl<S> LiftBackward<S> {
+    fn new() -> Self {
+        Self(std::marker::PhantomData)
+    }
+}
+
+impl<B: Backend, S: LiftParentGrads<B>> Backward<B, 2> for LiftBackward<S> {
+    type State = Arc<S>;
 
     fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
         let grad = Tensor::<B, 2>::from_primitive(TensorPrimitive::Float(grads.consume::<B>(&ops.node)));
         let grad = host_gradient(grad.into_data());
-        let (d_features, d_empty) = ops.state.backward(&grad);
-        let [features, empty] = ops.parents;
-        if let Some(node) = features {
-            grads.register::<B>(node.id, d_features.into_primitive().tensor());
+        for (node, g) in ops.parents.into_iter().zip(ops.state.parent_grads(&grad)) {
+            if let Some(node) = node {
+                grads.register::<B>(node.id, g);
+            }
         }
-        if let Some(node) = empty {
-            grads.register::<B>(node.id, d_empty.into_primitive().tensor());
+    }
+}
+
+/// The levels' maps `[V, F, H_l, W_l]`, each permuted to channels last and flattened, end to end:
+/// `[sum_l V H_l W_l F]`, the fused pyramid's one differentiable map input (the maps are small;
+/// their gradient returns to each level through these burn operations).
+fn channels_last_maps<B: Backend>(levels: &[LiftLevelInputs<B>]) -> Tensor<B, 1> {
+    let flat = levels
+        .iter()
+        .map(|level| {
+            let [v, f, h, w] = level.features.dims();
+            level.features.clone().permute([0, 2, 3, 1]).reshape([v * h * w * f])
+        })
+        .collect();
+    Tensor::cat(flat, 0)
+}
+
+/// A pyramid lifting call's inputs copied to the host: every level's shape, the maps (channels
+/// last, end to end, as [`channels_last_maps`]), points and masks, and the empty rows.
+#[derive(Debug)]
+struct HostPyramid<B: Backend> {
+    shapes: Vec<LiftShape>,
+    /// `[sum_l V H_l W_l F]`.
+    maps: Vec<f32>,
+    /// Per level `[V, N, 3]`.
+    points: Vec<Vec<f32>>,
+    /// Per level `[V, N]`.
+    masks: Vec<Vec<f32>>,
+    /// `[L, 2 F]`.
+    empty: Vec<f32>,
+    device: B::Device,
+}
+
+impl<B: Backend> HostPyramid<B> {
+    /// Copies the inputs; `maps` is [`channels_last_maps`] of `levels`, whose shapes the caller
+    /// has checked ([`check_pyramid_shapes`]).
+    fn read(maps: Tensor<B, 1>, levels: &[LiftLevelInputs<B>], empty: Tensor<B, 2>) -> Result<Self> {
+        let shapes = levels
+            .iter()
+            .map(|level| {
+                let [views, channels, height, width] = level.features.dims();
+                LiftShape { views, points: level.points.dims()[1], channels, height, width }
+            })
+            .collect();
+        let device = empty.device();
+        let mut points = Vec::with_capacity(levels.len());
+        let mut masks = Vec::with_capacity(levels.len());
+        for level in levels {
+            points.push(host_f32("points", level.points.clone().into_data())?);
+            masks.push(host_f32("mask", level.mask.clone().into_data())?);
         }
+        Ok(Self {
+            shapes,
+            maps: host_f32("features", maps.into_data())?,
+            points,
+            masks,
+            empty: host_f32("empty", empty.into_data())?,
+            device,
+        })
+    }
+
+    /// The kernel's view of every level.
+    fn levels(&self) -> Vec<LiftLevel<'_>> {
+        let (mut at, mut row) = (0, 0);
+        self.shapes
+            .iter()
+            .zip(self.points.iter().zip(&self.masks))
+            .map(|(shape, (points, mask))| {
+                let len = shape.views * shape.height * shape.width * shape.channels;
+                let inputs = LiftInputs {
+                    features: &self.maps[at..at + len],
+                    points,
+                    mask,
+                    empty: &self.empty[row..row + 2 * shape.channels],
+                };
+                (at, row) = (at + len, row + 2 * shape.channels);
+                LiftLevel { shape: *shape, inputs }
+            })
+            .collect()
+    }
+
+    /// The output rows `2 F L`.
+    fn rows(&self) -> usize {
+        self.shapes.iter().map(|s| 2 * s.channels).sum()
+    }
+
+    /// The fused statistics `[2 F L, N]`.
+    fn forward(&self) -> Tensor<B, 2> {
+        let out = kernel_result("lifting", lift_pyramid_forward(&self.levels()));
+        let n = self.shapes.first().map_or(0, |s| s.points);
+        Tensor::from_data(TensorData::new(out, [self.rows(), n]), &self.device)
+    }
+
+    /// `(d maps [sum_l V H_l W_l F], d empty [L, 2 F])` from `grad` `[2 F L, N]` (host,
+    /// row-major).
+    fn backward(&self, grad: &[f32]) -> (Tensor<B, 1>, Tensor<B, 2>) {
+        let grads = kernel_result("lifting", lift_pyramid_backward(&self.levels(), grad));
+        let (mut d_maps, mut d_empty) =
+            (Vec::with_capacity(self.maps.len()), Vec::with_capacity(self.empty.len()));
+        for g in grads {
+            d_maps.extend(g.features);
+            d_empty.extend(g.empty);
+        }
+        let rows = self.shapes.len();
+        let width = d_empty.len().checked_div(rows).unwrap_or(0);
+        (
+            Tensor::from_data(TensorData::new(d_maps, [self.maps.len()]), &self.device),
+            Tensor::from_data(TensorData::new(d_empty, [rows, width]), &self.device),
+        )
+    }
+}
+
+impl<B: Backend> LiftParentGrads<B> for HostPyramid<B> {
+    fn parent_grads(&self, grad: &[f32]) -> [B::FloatTensorPrimitive; 2] {
+        let (d_maps, d_empty) = self.backward(grad);
+        [d_maps.into_primitive().tensor(), d_empty.into_primitive().tensor()]
     }
 }
 
@@ -1024,7 +1180,35 @@ impl<B: RenderOps, C: CheckpointStrategy> RenderOps for Autodiff<B, C> {
         )?;
         let [features, empty] = [features.into_primitive().tensor(), empty.into_primitive().tensor()];
         let out = host.forward().into_primitive().tensor();
-        let out = match LiftBackward.prepare::<C>([features.node, empty.node]).compute_bound().stateful() {
+        let node = LiftBackward::<HostLift<B>>::new();
+        let out = match node.prepare::<C>([features.node, empty.node]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish(Arc::new(host), out),
+            OpsKind::UnTracked(prep) => prep.finish(out),
+        };
+        Ok(Tensor::from_primitive(TensorPrimitive::Float(out)))
+    }
+
+    fn lift_pyramid(levels: Vec<LiftLevelInputs<Self>>, empty: Tensor<Self, 2>) -> Result<Tensor<Self, 2>> {
+        if !B::FUSED_LIFT {
+            return lift_pyramid_with(Self::lift_views, levels, empty);
+        }
+        check_pyramid_shapes(&levels, &empty)?;
+        // The maps' permutation and concatenation are burn operations (tracked, small); the
+        // points and the masks are read untracked (constant plan data).
+        let maps = channels_last_maps(&levels);
+        let inner: Vec<LiftLevelInputs<B>> = levels
+            .into_iter()
+            .map(|level| LiftLevelInputs {
+                features: level.features.inner(),
+                points: level.points.inner(),
+                mask: level.mask.inner(),
+            })
+            .collect();
+        let host = HostPyramid::<B>::read(maps.clone().inner(), &inner, empty.clone().inner())?;
+        let [maps, empty] = [maps.into_primitive().tensor(), empty.into_primitive().tensor()];
+        let out = host.forward().into_primitive().tensor();
+        let node = LiftBackward::<HostPyramid<B>>::new();
+        let out = match node.prepare::<C>([maps.node, empty.node]).compute_bound().stateful() {
             OpsKind::Tracked(prep) => prep.finish(Arc::new(host), out),
             OpsKind::UnTracked(prep) => prep.finish(out),
         };
@@ -1121,6 +1305,7 @@ impl RenderOps for burn::backend::Wgpu {
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
+    use crate::lifting::lift_pyramid_reference;
     use burn::tensor::Distribution;
 
     type Cpu = burn::backend::NdArray<f32>;
@@ -1535,6 +1720,109 @@ mod tests {
         assert!(matches!(
             Cpu::lift_views(features, points, wrong, empty),
             Err(RenderError::Shape { what: "mask", .. })
+        ));
+    }
+
+    /// Random pyramid inputs: three levels of `V` views, `F` channels over `N` voxels (maps of
+    /// decreasing size, one a single row), and an empty row per level `[3, 2 F]`.
+    fn pyramid_inputs(
+        v: usize,
+        f: usize,
+        n: usize,
+        seed: u64,
+    ) -> (Vec<LiftLevelInputs<Cpu>>, Tensor<Cpu, 2>) {
+        let levels = [[6, 8], [3, 4], [1, 2]]
+            .into_iter()
+            .enumerate()
+            .map(|(l, [h, w])| {
+                let (features, points, mask, _) = lift_inputs([v, f, h, w], n, seed + l as u64);
+                LiftLevelInputs { features, points, mask }
+            })
+            .collect();
+        let empty = Tensor::random([3, 2 * f], Distribution::Normal(0.0, 1.0), &Default::default());
+        (levels, empty)
+    }
+
+    /// `levels` under autodiff: each level's maps requiring a gradient, and the levels' inputs
+    /// with them (points and masks untracked).
+    fn tracked_levels(levels: &[LiftLevelInputs<Cpu>]) -> (Vec<Tensor<Ad, 4>>, Vec<LiftLevelInputs<Ad>>) {
+        let maps: Vec<Tensor<Ad, 4>> =
+            levels.iter().map(|l| Tensor::from_inner(l.features.clone()).require_grad()).collect();
+        let inputs = maps
+            .iter()
+            .zip(levels)
+            .map(|(m, l)| LiftLevelInputs {
+                features: m.clone(),
+                points: Tensor::from_inner(l.points.clone()),
+                mask: Tensor::from_inner(l.mask.clone()),
+            })
+            .collect();
+        (maps, inputs)
+    }
+
+    /// The fused pyramid against the reference (the per-level reference side by side), forward
+    /// and the gradients of every level's maps and of the empty rows; only what requires a
+    /// gradient gets one.
+    #[test]
+    fn fused_pyramid_equals_the_reference() {
+        let device = Default::default();
+        for (v, f, n, seed) in [(3, 5, 1100, 11), (1, 2, 70, 12)] {
+            let (levels, empty) = pyramid_inputs(v, f, n, seed);
+            let fused = Cpu::lift_pyramid(levels.clone(), empty.clone()).unwrap();
+            assert_eq!(fused.dims(), [6 * f, n]);
+            let reference = lift_pyramid_reference(levels.clone(), empty.clone()).unwrap();
+            assert!(rel_diff(fused, reference) < 1e-5, "forward, V={v} F={f}");
+            let probe = Tensor::<Ad, 2>::from_inner(Tensor::random(
+                [6 * f, n],
+                Distribution::Normal(0.0, 1.0),
+                &device,
+            ));
+            let grads = |fused: bool| {
+                let (maps, inputs) = tracked_levels(&levels);
+                let e = Tensor::<Ad, 2>::from_inner(empty.clone()).require_grad();
+                let out = if fused {
+                    Ad::lift_pyramid(inputs, e.clone())
+                } else {
+                    lift_pyramid_reference(inputs, e.clone())
+                }
+                .unwrap();
+                let g = (out * probe.clone()).sum().backward();
+                let d_maps: Vec<Tensor<Cpu, 4>> = maps.iter().map(|m| m.grad(&g).unwrap()).collect();
+                (d_maps, e.grad(&g).unwrap())
+            };
+            let (fm, fe) = grads(true);
+            let (rm, re) = grads(false);
+            for (l, (a, b)) in fm.into_iter().zip(rm).enumerate() {
+                assert!(rel_diff(a, b) < 1e-5, "level {l} features gradient, V={v} F={f}");
+            }
+            assert!(rel_diff(fe, re) < 1e-5, "empty gradient, V={v} F={f}");
+        }
+        // Untracked empty rows get no gradient; the maps still do.
+        let (levels, empty) = pyramid_inputs(2, 3, 200, 13);
+        let (maps, inputs) = tracked_levels(&levels);
+        let e = Tensor::<Ad, 2>::from_inner(empty.clone());
+        let g = Ad::lift_pyramid(inputs, e.clone()).unwrap().sum().backward();
+        assert!(maps.iter().all(|m| m.grad(&g).is_some()) && e.grad(&g).is_none());
+    }
+
+    #[test]
+    fn pyramid_shapes_are_checked() {
+        let (levels, empty) = pyramid_inputs(2, 3, 50, 14);
+        let two_rows = empty.clone().narrow(0, 0, 2);
+        assert!(matches!(
+            Cpu::lift_pyramid(levels.clone(), two_rows),
+            Err(RenderError::Shape { what: "empty", .. })
+        ));
+        let mut fewer = levels.clone();
+        fewer[1].points = fewer[1].points.clone().narrow(1, 0, 49);
+        fewer[1].mask = fewer[1].mask.clone().narrow(1, 0, 49);
+        assert!(matches!(
+            Cpu::lift_pyramid(fewer, empty.clone()),
+            Err(RenderError::Shape { what: "points", .. })
+        ));
+        assert!(matches!(
+            Cpu::lift_pyramid(Vec::new(), Tensor::zeros([0, 6], &Default::default())),
+            Err(RenderError::Shape { what: "pyramid levels", .. })
         ));
     }
 
