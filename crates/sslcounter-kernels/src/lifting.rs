@@ -343,7 +343,7 @@ pub fn lift_pyramid_forward(levels: &[LiftLevel<'_>]) -> Result<Vec<f32>> {
     Ok(out)
 }
 
-/// Where a level's output gradient is read from, voxel by voxel.
+/// Where a level's output gradient is read from, a chunk of voxels at a time.
 #[derive(Clone, Copy)]
 enum GradSource<'a> {
     /// `[N, 2 F]`, voxel rows ([`lift_backward`]).

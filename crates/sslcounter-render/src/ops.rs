@@ -977,11 +977,11 @@ impl<B: Backend> HostPyramid<B> {
             d_maps.extend(g.features);
             d_empty.extend(g.empty);
         }
-        let rows = self.shapes.len();
-        let width = d_empty.len().checked_div(rows).unwrap_or(0);
+        // Every level has the same `F` (`check_pyramid_shapes`).
+        let width = self.shapes.first().map_or(0, |s| 2 * s.channels);
         (
             Tensor::from_data(TensorData::new(d_maps, [self.maps.len()]), &self.device),
-            Tensor::from_data(TensorData::new(d_empty, [rows, width]), &self.device),
+            Tensor::from_data(TensorData::new(d_empty, [self.shapes.len(), width]), &self.device),
         )
     }
 }
