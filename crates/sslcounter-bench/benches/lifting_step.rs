@@ -15,7 +15,7 @@ use std::time::Instant;
 
 use burn::tensor::{Distribution, ElementConversion, Tensor};
 use serde::Serialize;
-use sslcounter_bench::{selected_backends, utc_now, write_report, BenchError, Timing};
+use sslcounter_bench::{ab_args, selected_backends, utc_now, write_report, SplitTimes, SplitTiming};
 use sslcounter_data::{generate, Preset, Size, SynthConfig};
 use sslcounter_geometry::VoxelGrid;
 use sslcounter_model::encoder::pyramid_sizes;
@@ -39,12 +39,10 @@ struct Run {
     channels: usize,
     image: [usize; 2],
     grid: [usize; 3],
-    /// `Lifting::forward` and the loss's value.
-    forward: Timing,
-    /// `backward()` and the first level's gradient read back.
-    backward: Timing,
-    /// Both.
-    step: Timing,
+    /// `forward`: `Lifting::forward` and the loss's value; `backward`: `backward()` and the
+    /// first level's gradient read back; `step`: both.
+    #[serde(flatten)]
+    timing: SplitTiming,
 }
 
 #[derive(Serialize)]
@@ -71,8 +69,8 @@ fn run<B: RenderAutodiff>(
         .iter()
         .map(|&[h, w]| Tensor::random([VIEWS, CHANNELS, h, w], Distribution::Uniform(-1.0, 1.0), &device))
         .collect();
-    let (mut forward, mut backward, mut step) = (Vec::new(), Vec::new(), Vec::new());
-    for r in 0..WARMUP + repetitions {
+    let mut times = SplitTimes::new(WARMUP);
+    for _ in 0..WARMUP + repetitions {
         let levels: Vec<Tensor<B, 4>> = features.iter().map(|f| f.clone().require_grad()).collect();
         let pyramid = [levels[0].clone(), levels[1].clone(), levels[2].clone()];
         let start = Instant::now();
@@ -83,11 +81,7 @@ fn run<B: RenderAutodiff>(
         let g = levels[0].grad(&grads).ok_or("no gradient")?.sum().into_scalar().elem::<f64>();
         let end = Instant::now();
         std::hint::black_box(g);
-        if r >= WARMUP {
-            forward.push((mid - start).as_secs_f64() * 1e3);
-            backward.push((end - mid).as_secs_f64() * 1e3);
-            step.push((end - start).as_secs_f64() * 1e3);
-        }
+        times.push((mid - start).as_secs_f64() * 1e3, (end - mid).as_secs_f64() * 1e3);
     }
     let run = Run {
         key,
@@ -97,30 +91,19 @@ fn run<B: RenderAutodiff>(
         channels: CHANNELS,
         image: IMAGE,
         grid: GRID,
-        forward: Timing::from_millis(forward, WARMUP)?,
-        backward: Timing::from_millis(backward, WARMUP)?,
-        step: Timing::from_millis(step, WARMUP)?,
+        timing: times.finish()?,
     };
+    let t = &run.timing;
     eprintln!(
         "{key}: step {:.1} ms (forward {:.1}, backward {:.1}), medians of {repetitions}",
-        run.step.median_ms, run.forward.median_ms, run.backward.median_ms
+        t.step.median_ms, t.forward.median_ms, t.backward.median_ms
     );
     Ok(run)
 }
 
 fn main() -> Result<(), Error> {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let out = args.iter().find(|a| !a.starts_with("--")).map_or_else(
-        || concat!(env!("CARGO_MANIFEST_DIR"), "/../../bench/repeats/lifting-step.json").into(),
-        std::path::PathBuf::from,
-    );
-    let repetitions = match args.iter().find_map(|a| a.strip_prefix("--repetitions=")) {
-        Some(n) => n.parse::<usize>().map_err(|e| format!("--repetitions={n}: {e}"))?,
-        None => 60,
-    };
-    if repetitions == 0 {
-        return Err(BenchError::Invalid { name: "--repetitions", detail: "must be at least 1".into() }.into());
-    }
+    let (out, repetitions) =
+        ab_args(concat!(env!("CARGO_MANIFEST_DIR"), "/../../bench/repeats/lifting-step.json"))?;
     let selected = selected_backends(&["ndarray", "flex"])?;
     let mut runs = Vec::new();
     if selected.contains(&"ndarray") {

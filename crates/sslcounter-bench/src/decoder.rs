@@ -260,7 +260,7 @@ pub fn decoder_step<B: RenderAutodiff>(
     method: TrilinearMethod,
     seed: u64,
 ) -> Result<f64> {
-    scaled_step(decoder, inputs, samples_per_ray, method, seed, 1.0)
+    Ok(timed_step(decoder, inputs, samples_per_ray, method, seed, 1.0)?.loss)
 }
 
 /// The same step run over chunks of `chunk_rays` rays, one forward and backward per chunk, with
@@ -284,19 +284,44 @@ pub fn decoder_step_chunked<B: RenderAutodiff>(
         let len = chunk_rays.min(k - start);
         let chunk = inputs.narrow(start, len)?;
         let seed = seed.wrapping_mul(1 << 16).wrapping_add(i as u64);
-        total += scaled_step(decoder, &chunk, samples_per_ray, method, seed, len as f64 / k as f64)?;
+        total += timed_step(decoder, &chunk, samples_per_ray, method, seed, len as f64 / k as f64)?.loss;
     }
     Ok(total)
 }
 
-fn scaled_step<B: RenderAutodiff>(
+/// One [`decoder_step`] with its two halves timed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepTimes {
+    /// The step's loss.
+    pub loss: f64,
+    /// Ray sampling, the decoder's forward pass and the loss, up to reading the loss back (ms).
+    pub forward_ms: f64,
+    /// `backward()` and reading one volume-gradient value back (ms).
+    pub backward_ms: f64,
+}
+
+/// [`decoder_step`] with its forward half (sampling, decoder, loss, the loss read back) and its
+/// backward half (`backward()`, one gradient value read back) timed apart, for A/B comparisons
+/// of two builds (`benches/decoder_step.rs`).
+pub fn decoder_step_timed<B: RenderAutodiff>(
+    decoder: &BenchDecoder<B>,
+    inputs: &BenchInputs<B>,
+    samples_per_ray: usize,
+    method: TrilinearMethod,
+    seed: u64,
+) -> Result<StepTimes> {
+    timed_step(decoder, inputs, samples_per_ray, method, seed, 1.0)
+}
+
+fn timed_step<B: RenderAutodiff>(
     decoder: &BenchDecoder<B>,
     inputs: &BenchInputs<B>,
     samples_per_ray: usize,
     method: TrilinearMethod,
     seed: u64,
     scale: f64,
-) -> Result<f64> {
+) -> Result<StepTimes> {
+    let start = std::time::Instant::now();
     let config = StratifiedConfig { samples_per_ray, jitter: true };
     let samples = stratified_samples(&inputs.rays, &config, seed)?;
     let volume = inputs.volume.clone().require_grad();
@@ -305,9 +330,16 @@ fn scaled_step<B: RenderAutodiff>(
         + mse(out.colour, inputs.colour.clone())
         + mse(out.density, inputs.density.clone()))
         * scale;
+    let value: f64 = loss.clone().into_scalar().elem();
+    let mid = std::time::Instant::now();
     let grads = loss.backward();
     finish(&volume, &grads);
-    Ok(loss.into_scalar().elem())
+    let end = std::time::Instant::now();
+    Ok(StepTimes {
+        loss: value,
+        forward_ms: (mid - start).as_secs_f64() * 1e3,
+        backward_ms: (end - mid).as_secs_f64() * 1e3,
+    })
 }
 
 /// One trilinear lookup of `points` `[1, N, 3]` in `volume` `[1, C, Z, Y, X]`, forward and

@@ -20,6 +20,6 @@ pub mod timing;
 
 pub use error::{BenchError, Result};
 pub use timing::{
-    bench_args, loglog_slope, runs_in_own_processes, selected_backends, time_runs, utc_now, write_report,
-    Timing,
+    ab_args, bench_args, loglog_slope, runs_in_own_processes, selected_backends, time_runs, utc_now,
+    write_report, SplitTimes, SplitTiming, Timing,
 };

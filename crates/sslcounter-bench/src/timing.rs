@@ -59,6 +59,71 @@ pub fn time_runs(
     Timing::from_millis(ms, warmup)
 }
 
+/// Forward, backward and whole-step times of a step repeated after warm-up runs, for the
+/// benchmarks that compare two builds (`benches/lifting_step.rs`, `benches/decoder_step.rs`).
+#[derive(Debug, Clone, Default)]
+pub struct SplitTimes {
+    warmup: usize,
+    seen: usize,
+    forward: Vec<f64>,
+    backward: Vec<f64>,
+}
+
+/// [`SplitTimes`]' statistics: forward, backward and their sum per step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SplitTiming {
+    /// The forward half.
+    pub forward: Timing,
+    /// The backward half.
+    pub backward: Timing,
+    /// Both.
+    pub step: Timing,
+}
+
+impl SplitTimes {
+    /// Ignores the first `warmup` steps pushed.
+    pub fn new(warmup: usize) -> Self {
+        Self { warmup, ..Self::default() }
+    }
+
+    /// Records one step's halves, in milliseconds (dropped while warming up).
+    pub fn push(&mut self, forward_ms: f64, backward_ms: f64) {
+        self.seen += 1;
+        if self.seen > self.warmup {
+            self.forward.push(forward_ms);
+            self.backward.push(backward_ms);
+        }
+    }
+
+    /// The statistics of the timed steps (at least one).
+    pub fn finish(self) -> Result<SplitTiming> {
+        let step = self.forward.iter().zip(&self.backward).map(|(f, b)| f + b).collect();
+        Ok(SplitTiming {
+            forward: Timing::from_millis(self.forward, self.warmup)?,
+            backward: Timing::from_millis(self.backward, self.warmup)?,
+            step: Timing::from_millis(step, self.warmup)?,
+        })
+    }
+}
+
+/// The command line of the A/B benchmarks: `[OUT.json] [--repetitions=N] [--backends=...]`.
+/// Returns the output path (`default_out` when none is given) and the repetitions (default 60,
+/// at least 1); `--backends` is read by [`selected_backends`].
+pub fn ab_args(default_out: &str) -> Result<(std::path::PathBuf, usize)> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let out = args.iter().find(|a| !a.starts_with("--")).map_or_else(|| default_out.into(), Into::into);
+    let repetitions = match args.iter().find_map(|a| a.strip_prefix("--repetitions=")) {
+        Some(n) => n
+            .parse::<usize>()
+            .map_err(|e| BenchError::Invalid { name: "--repetitions", detail: format!("{n}: {e}") })?,
+        None => 60,
+    };
+    if repetitions == 0 {
+        return Err(BenchError::Invalid { name: "--repetitions", detail: "must be at least 1".into() });
+    }
+    Ok((out, repetitions))
+}
+
 /// The command line every benchmark binary takes: `[OUT.json] [--quick]`. Returns the output
 /// path (`default_out` when none is given) and whether `--quick` was passed.
 pub fn bench_args(default_out: &str) -> (std::path::PathBuf, bool) {
@@ -171,6 +236,18 @@ pub fn loglog_slope(points: &[(f64, f64)]) -> Option<f64> {
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn split_times_drop_the_warm_up_and_add_the_halves() {
+        let mut times = SplitTimes::new(1);
+        for (f, b) in [(100.0, 100.0), (1.0, 4.0), (3.0, 2.0), (2.0, 9.0)] {
+            times.push(f, b);
+        }
+        let t = times.finish().unwrap();
+        assert_eq!((t.forward.median_ms, t.backward.median_ms, t.step.median_ms), (2.0, 4.0, 5.0));
+        assert_eq!((t.step.min_ms, t.step.max_ms, t.step.repetitions, t.step.warmup), (5.0, 11.0, 3, 1));
+        assert!(SplitTimes::new(2).finish().is_err());
+    }
 
     #[test]
     fn statistics_of_known_samples() {

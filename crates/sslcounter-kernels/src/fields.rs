@@ -22,9 +22,10 @@
 //! **How.** Points are processed in blocks of [`POINTS_PER_BLOCK`], in parallel with rayon; within
 //! a block each layer is one matrix product (the `gemm` crate, which picks AVX2 / AVX-512 / NEON
 //! at run time, single-threaded per block) followed by a pass that adds the bias and applies the
-//! ReLU. The backward recomputes a block's forward (nothing but the inputs is kept between the
-//! passes), then runs the chain rule layer by layer with two products per layer (`d W += in^T d`,
-//! `d in = d W^T`). Why not burn's own ops: each layer there is a product, a broadcast bias add
+//! ReLU. The backward reads a block's forward intermediates, kept by [`fields_forward_saved`]
+//! ([`fields_backward_saved`]) or recomputed from the inputs ([`fields_backward`]: a quarter more
+//! arithmetic, no memory held between the passes), then runs the chain rule layer by layer with
+//! two products per layer (`d W += in^T d`, `d in = d W^T`). Why not burn's own ops: each layer there is a product, a broadcast bias add
 //! and a ReLU, each an allocation and an autodiff node, and the encodings are a dozen more;
 //! their backward copies transposed operands (see `docs/performance.md`).
 //!
@@ -129,6 +130,19 @@ impl FieldNetShape {
         self.heads.iter().any(|h| h.direction)
     }
 
+    /// Columns per point that [`fields_forward_saved`] keeps (4 bytes each): the trunk's input,
+    /// every layer's output, and the input of each head that reads the direction.
+    pub fn activation_columns(&self) -> usize {
+        let heads: usize = self
+            .heads
+            .iter()
+            .map(|h| {
+                h.hidden.iter().sum::<usize>() + h.outputs + if h.direction { self.head_input(h) } else { 0 }
+            })
+            .sum();
+        self.trunk_input() + self.trunk.iter().sum::<usize>() + heads
+    }
+
     /// Length of the flat parameter slice.
     pub fn param_count(&self) -> usize {
         self.plan().params
@@ -219,18 +233,39 @@ pub fn frequencies(levels: usize) -> Vec<f32> {
     (0..levels).map(|k| (2.0f64.powi(k as i32) * std::f64::consts::PI) as f32).collect()
 }
 
+/// `sin` and `cos` of `x f_k` for every frequency `f_k = 2^k f_0` of `freqs`, written to
+/// `sin[3 k]` and `cos[3 k]` (stride 3: one coordinate of an encoding block).
+///
+/// `f_k` is `f_0` times a power of two, so the f32 product `x f_k` is exactly `2^k` times the
+/// f32 product `x f_0` (no rounding but the first product's); one f64 `sin_cos` of that angle
+/// and the double-angle recurrence in f64 then give every octave, correctly rounded to f32 but
+/// for rare ties: the same values as an f32 `sin` of each product within one unit in the last
+/// place, at a tenth of the transcendental calls (they were 13 % of the decoder step:
+/// `perf record` of `benches/decoder_step.rs`, flex, 2026-12-25). Hand-written because the
+/// recurrence, not a faster `sin`, is what saves the calls.
+fn octaves(x: f32, freqs: &[f32], sin: &mut [f32], cos: &mut [f32]) {
+    let Some(&f0) = freqs.first() else { return };
+    debug_assert!(freqs.iter().enumerate().all(|(k, &f)| f == f0 * (1u64 << k) as f32));
+    let (mut s, mut c) = f64::from(x * f0).sin_cos();
+    for k in 0..freqs.len() {
+        sin[3 * k] = s as f32;
+        cos[3 * k] = c as f32;
+        (s, c) = (2.0 * s * c, (c - s) * (c + s));
+    }
+}
+
 /// Writes `PE(x)` of each row of `x [R, 3]` into columns `at .. at + 3 + 6 L` of `out [R, stride]`.
 fn encode(x: &[f32], freqs: &[f32], out: &mut [f32], stride: usize, at: usize) {
     let l = freqs.len();
     for (row, p) in out.chunks_exact_mut(stride).zip(x.chunks_exact(3)) {
-        let row = &mut row[at..];
+        let row = &mut row[at..at + encoded_width(l)];
         row[..3].copy_from_slice(p);
-        for (k, &f) in freqs.iter().enumerate() {
-            for d in 0..3 {
-                let s = p[d] * f;
-                row[3 + 3 * k + d] = s.sin();
-                row[3 + 3 * l + 3 * k + d] = s.cos();
-            }
+        if l == 0 {
+            continue;
+        }
+        let (sin, cos) = row[3..].split_at_mut(3 * l);
+        for d in 0..3 {
+            octaves(p[d], freqs, &mut sin[d..], &mut cos[d..]);
         }
     }
 }
@@ -239,13 +274,17 @@ fn encode(x: &[f32], freqs: &[f32], out: &mut [f32], stride: usize, at: usize) {
 /// `[R, stride]`.
 fn encode_backward(x: &[f32], freqs: &[f32], g: &[f32], stride: usize, at: usize, dx: &mut [f32]) {
     let l = freqs.len();
+    let (mut sin, mut cos) = (vec![0.0f32; 3 * l], vec![0.0f32; 3 * l]);
     for ((out, p), row) in dx.chunks_exact_mut(3).zip(x.chunks_exact(3)).zip(g.chunks_exact(stride)) {
         let row = &row[at..];
         for d in 0..3 {
+            if l > 0 {
+                octaves(p[d], freqs, &mut sin[d..], &mut cos[d..]);
+            }
             let mut acc = row[d];
             for (k, &f) in freqs.iter().enumerate() {
-                let s = p[d] * f;
-                acc += (row[3 + 3 * k + d] * s.cos() - row[3 + 3 * l + 3 * k + d] * s.sin()) * f;
+                acc +=
+                    (row[3 + 3 * k + d] * cos[3 * k + d] - row[3 + 3 * l + 3 * k + d] * sin[3 * k + d]) * f;
             }
             out[d] += acc;
         }
@@ -353,12 +392,13 @@ fn dense_backward(
 }
 
 /// Zeroes `d` where the ReLU's output `y` is not positive (burn's `relu` backward: gradient 0 at
-/// and below 0).
+/// and below 0). Written as a select with an unconditional store, which the compiler
+/// vectorises; a conditional store (`if *v <= 0.0 { *g = 0.0 }`) stays a scalar loop with a
+/// branch that about half the ReLU outputs mispredict, and took 18 % of the decoder step
+/// (`perf record` of `benches/decoder_step.rs`, flex, 2026-12-25).
 fn relu_mask(d: &mut [f32], y: &[f32]) {
     for (g, v) in d.iter_mut().zip(y) {
-        if *v <= 0.0 {
-            *g = 0.0;
-        }
+        *g = if *v <= 0.0 { 0.0 } else { *g };
     }
 }
 
@@ -458,26 +498,81 @@ fn forward_block(
 
 /// The heads' raw outputs `[N, outputs]` (see the module docs).
 pub fn fields_forward(shape: &FieldNetShape, inputs: &FieldInputs<'_>) -> Result<Vec<f32>> {
+    Ok(forward_blocks(shape, inputs, false)?.0)
+}
+
+/// The forward pass's intermediates, every block's layer inputs and outputs, kept by
+/// [`fields_forward_saved`] for [`fields_backward_saved`]: 4 bytes per point for each of
+/// [`FieldNetShape::activation_columns`] (407 columns, 1.6 KB per point, at the model's `small`
+/// widths), against a second forward pass inside the backward without them.
+#[derive(Debug)]
+pub struct FieldActivations {
+    /// Points `N` of the call.
+    n: usize,
+    /// One per block of [`POINTS_PER_BLOCK`] points, in order.
+    blocks: Vec<Block>,
+}
+
+impl FieldActivations {
+    /// Bytes held.
+    pub fn bytes(&self) -> usize {
+        let len = |v: &Vec<f32>| v.len() * std::mem::size_of::<f32>();
+        self.blocks
+            .iter()
+            .map(|b| {
+                len(&b.x0)
+                    + b.trunk.iter().map(len).sum::<usize>()
+                    + b.heads
+                        .iter()
+                        .map(|h| h.input.as_ref().map_or(0, len) + h.outputs.iter().map(len).sum::<usize>())
+                        .sum::<usize>()
+            })
+            .sum()
+    }
+}
+
+/// [`fields_forward`], keeping the intermediates for [`fields_backward_saved`] (the same
+/// output bits).
+pub fn fields_forward_saved(
+    shape: &FieldNetShape,
+    inputs: &FieldInputs<'_>,
+) -> Result<(Vec<f32>, FieldActivations)> {
+    let (out, blocks) = forward_blocks(shape, inputs, true)?;
+    let n = out.len() / shape.outputs();
+    Ok((out, FieldActivations { n, blocks }))
+}
+
+/// The forward over every block in parallel; returns the output and, with `keep`, the blocks.
+fn forward_blocks(
+    shape: &FieldNetShape,
+    inputs: &FieldInputs<'_>,
+    keep: bool,
+) -> Result<(Vec<f32>, Vec<Block>)> {
     let n = inputs.points_for(shape)?;
     let plan = shape.plan();
     let outs = shape.outputs();
     let mut out = vec![0.0f32; n * outs];
-    out.par_chunks_mut(POINTS_PER_BLOCK * outs).enumerate().for_each(|(b, chunk)| {
-        let start = b * POINTS_PER_BLOCK;
-        let rows = chunk.len() / outs;
-        let block = forward_block(shape, &plan, inputs, start, rows);
-        let mut col = 0;
-        for (head, h) in shape.heads.iter().zip(&block.heads) {
-            let o = head.outputs;
-            if let Some(last) = h.outputs.last() {
-                for (dst, src) in chunk.chunks_exact_mut(outs).zip(last.chunks_exact(o)) {
-                    dst[col..col + o].copy_from_slice(src);
+    let blocks: Vec<Option<Block>> = out
+        .par_chunks_mut(POINTS_PER_BLOCK * outs)
+        .enumerate()
+        .map(|(b, chunk)| {
+            let start = b * POINTS_PER_BLOCK;
+            let rows = chunk.len() / outs;
+            let block = forward_block(shape, &plan, inputs, start, rows);
+            let mut col = 0;
+            for (head, h) in shape.heads.iter().zip(&block.heads) {
+                let o = head.outputs;
+                if let Some(last) = h.outputs.last() {
+                    for (dst, src) in chunk.chunks_exact_mut(outs).zip(last.chunks_exact(o)) {
+                        dst[col..col + o].copy_from_slice(src);
+                    }
                 }
+                col += o;
             }
-            col += o;
-        }
-    });
-    Ok(out)
+            keep.then_some(block)
+        })
+        .collect();
+    Ok((out, blocks.into_iter().flatten().collect()))
 }
 
 /// One block's gradients: `d params` (its own buffer) and the per-point gradients of its rows.
@@ -498,9 +593,17 @@ fn backward_block(
     rows: usize,
     want_points: bool,
     want_directions: bool,
+    saved: Option<&Block>,
 ) -> BlockGrads {
     let params = inputs.params;
-    let block = forward_block(shape, plan, inputs, start, rows);
+    let recomputed;
+    let block = match saved {
+        Some(block) => block,
+        None => {
+            recomputed = forward_block(shape, plan, inputs, start, rows);
+            &recomputed
+        }
+    };
     let outs = shape.outputs();
     let w = shape.trunk_output();
     let mut grad = vec![0.0f32; plan.params];
@@ -567,6 +670,7 @@ fn backward_block(
 /// Gradients of every input from `grad_out` `[N, outputs]`, the gradient of
 /// [`fields_forward`]'s output. `want_points` / `want_directions` add the point and direction
 /// gradients (through the encodings; the features' own dependence on the points is the caller's).
+/// Recomputes the forward pass block by block; [`fields_backward_saved`] reads it instead.
 pub fn fields_backward(
     shape: &FieldNetShape,
     inputs: &FieldInputs<'_>,
@@ -574,16 +678,46 @@ pub fn fields_backward(
     want_points: bool,
     want_directions: bool,
 ) -> Result<FieldGrads> {
+    backward_blocks(shape, inputs, None, grad_out, want_points, want_directions)
+}
+
+/// [`fields_backward`] with the forward's intermediates from [`fields_forward_saved`] of the
+/// same `inputs` (the same bits, without the second forward pass).
+pub fn fields_backward_saved(
+    shape: &FieldNetShape,
+    inputs: &FieldInputs<'_>,
+    saved: &FieldActivations,
+    grad_out: &[f32],
+    want_points: bool,
+    want_directions: bool,
+) -> Result<FieldGrads> {
+    backward_blocks(shape, inputs, Some(saved), grad_out, want_points, want_directions)
+}
+
+fn backward_blocks(
+    shape: &FieldNetShape,
+    inputs: &FieldInputs<'_>,
+    saved: Option<&FieldActivations>,
+    grad_out: &[f32],
+    want_points: bool,
+    want_directions: bool,
+) -> Result<FieldGrads> {
     let n = inputs.points_for(shape)?;
     let outs = shape.outputs();
     check_len("grad_out", grad_out.len(), n * outs, || format!("[N={n}, {outs}]"))?;
+    let blocks = n.div_ceil(POINTS_PER_BLOCK);
+    if let Some(saved) = saved {
+        check_len("saved activations", saved.n, n, || format!("the forward's N = {n} points"))?;
+        check_len("saved activation blocks", saved.blocks.len(), blocks, || format!("{blocks} blocks"))?;
+    }
     let plan = shape.plan();
-    let blocks: Vec<BlockGrads> = (0..n.div_ceil(POINTS_PER_BLOCK))
+    let blocks: Vec<BlockGrads> = (0..blocks)
         .into_par_iter()
         .map(|b| {
             let start = b * POINTS_PER_BLOCK;
             let rows = POINTS_PER_BLOCK.min(n - start);
-            backward_block(shape, &plan, inputs, grad_out, start, rows, want_points, want_directions)
+            let block = saved.map(|s| &s.blocks[b]);
+            backward_block(shape, &plan, inputs, grad_out, start, rows, want_points, want_directions, block)
         })
         .collect();
     let mut params = vec![0.0f32; plan.params];
@@ -714,6 +848,35 @@ mod tests {
         v.iter().map(|x| f64::from(*x)).collect()
     }
 
+    /// The double-angle recurrence against `sin` / `cos` of each octave's own f32 argument
+    /// `x f_k`, evaluated in f64: within half a unit in the last place of f32 (correctly rounded
+    /// but for rounding ties), over the inputs' range and past it.
+    #[test]
+    fn octaves_equal_each_frequency_s_own_sine() {
+        let freqs = frequencies(8);
+        let mut rng = rng_from(11);
+        let (mut sin, mut cos) = (vec![0.0f32; 3 * 8], vec![0.0f32; 3 * 8]);
+        for i in 0..20_000 {
+            let x: f32 = if i < 10 {
+                [0.0, -0.0, 1.0, -1.0, 0.5, 1e-30, 3.0, -2.5, 0.25, 1e-7][i]
+            } else {
+                rng.random_range(-3.0..3.0)
+            };
+            octaves(x, &freqs, &mut sin, &mut cos);
+            for (k, &f) in freqs.iter().enumerate() {
+                let arg = f64::from(x * f);
+                for (got, exact) in [(sin[3 * k], arg.sin()), (cos[3 * k], arg.cos())] {
+                    let half_ulp =
+                        f64::from(f32::EPSILON) * 0.5 * exact.abs().max(f64::from(f32::MIN_POSITIVE));
+                    assert!(
+                        (f64::from(got) - exact).abs() <= half_ulp * 1.0001,
+                        "x {x}, octave {k}: {got} vs {exact}"
+                    );
+                }
+            }
+        }
+    }
+
     #[test]
     fn forward_equals_an_f64_transcription() {
         for (levels, trunk) in [(3, 1), (0, 0), (2, 2)] {
@@ -811,6 +974,34 @@ mod tests {
         let one = run(1);
         assert_eq!(one, run(2));
         assert_eq!(one, run(3));
+    }
+
+    #[test]
+    fn the_saved_forward_gives_the_recomputing_backward_s_bits() {
+        let shape = shape(3, 1);
+        let n = 2 * POINTS_PER_BLOCK + 9;
+        let case = Case::new(&shape, n, 5);
+        let probe: Vec<f32> = (0..n * shape.outputs()).map(|i| ((i % 13) as f32 - 6.0) / 6.0).collect();
+        let (out, saved) = fields_forward_saved(&shape, &case.inputs()).unwrap();
+        assert_eq!(out, fields_forward(&shape, &case.inputs()).unwrap());
+        // Trunk input, trunk output, the colour head's input, each head's hidden and output columns.
+        let columns = shape.trunk_input() + 9 + (9 + encoded_width(2)) + 2 * (7 + 1) + (7 + 3);
+        assert_eq!(saved.bytes(), 4 * n * columns);
+        assert_eq!(shape.activation_columns(), columns);
+        for (want_points, want_directions) in [(true, true), (false, false)] {
+            assert_eq!(
+                fields_backward_saved(&shape, &case.inputs(), &saved, &probe, want_points, want_directions)
+                    .unwrap(),
+                fields_backward(&shape, &case.inputs(), &probe, want_points, want_directions).unwrap()
+            );
+        }
+        // Activations of another call are refused, not read.
+        let other = Case::new(&shape, n - POINTS_PER_BLOCK, 5);
+        let short = &probe[..(n - POINTS_PER_BLOCK) * shape.outputs()];
+        assert!(matches!(
+            fields_backward_saved(&shape, &other.inputs(), &saved, short, false, false),
+            Err(KernelError::Length { what: "saved activations", .. })
+        ));
     }
 
     #[test]

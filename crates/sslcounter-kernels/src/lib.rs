@@ -8,7 +8,9 @@
 //! - [`composite`]: NeuS compositing along rays ([`composite_forward`], [`composite_backward`]),
 //!   the semantics of `sslcounter_render::composite::composite_reference`.
 //! - [`fields`]: the decoder's field network (positional encodings, trunk, heads) over blocks of
-//!   points ([`fields_forward`], [`fields_backward`]), the semantics of
+//!   points ([`fields_forward`], [`fields_backward`]; [`fields_forward_saved`] and
+//!   [`fields_backward_saved`] keep the forward's intermediates instead of recomputing them), the
+//!   semantics of
 //!   `sslcounter_render::fields::field_network_reference`.
 //! - [`lifting`]: one pyramid level of the lifting (bilinear samples of every view, masked mean
 //!   and variance over the views, the empty feature where none sees a voxel; [`lift_forward`],
@@ -136,7 +138,10 @@ pub use composite::{
     composite_backward, composite_forward, CompositeGrads, CompositeInputs, CompositeOutputGrads, Composited,
 };
 pub use error::{KernelError, Result};
-pub use fields::{fields_backward, fields_forward, FieldGrads, FieldInputs, FieldNetShape, HeadShape};
+pub use fields::{
+    fields_backward, fields_backward_saved, fields_forward, fields_forward_saved, FieldActivations,
+    FieldGrads, FieldInputs, FieldNetShape, HeadShape,
+};
 pub use lifting::{
     lift_backward, lift_forward, lift_pyramid_backward, lift_pyramid_forward, LiftGrads, LiftInputs,
     LiftLevel, LiftShape,

@@ -51,9 +51,10 @@ use burn::tensor::{
 };
 use sslcounter_kernels::{
     columns_backward, columns_forward, composite_backward, composite_forward, fields_backward,
-    fields_forward, lift_backward, lift_forward, lift_pyramid_backward, lift_pyramid_forward,
-    trilinear_backward, trilinear_forward, ColumnsShape, CompositeInputs, CompositeOutputGrads, FieldInputs,
-    FieldNetShape, LiftInputs, LiftLevel, LiftShape, VolumeShape,
+    fields_backward_saved, fields_forward, fields_forward_saved, lift_backward, lift_forward,
+    lift_pyramid_backward, lift_pyramid_forward, trilinear_backward, trilinear_forward, ColumnsShape,
+    CompositeInputs, CompositeOutputGrads, FieldActivations, FieldInputs, FieldNetShape, LiftInputs,
+    LiftLevel, LiftShape, VolumeShape,
 };
 
 use crate::columns::{conv_columns_reference, ColumnSpec};
@@ -736,28 +737,59 @@ impl<B: Backend> HostFields<B> {
     /// The heads' raw outputs `[N, outputs]`.
     fn forward(&self) -> Tensor<B, 2> {
         let out = kernel_result("field network", fields_forward(&self.shape, &self.inputs()));
+        self.upload(out)
+    }
+
+    /// The same, keeping the intermediates for the backward when they take at most
+    /// [`SAVED_FIELDS_MAX_BYTES`] (else the backward recomputes them).
+    fn forward_saved(&self) -> (Tensor<B, 2>, Option<FieldActivations>) {
+        let bytes = self.n().saturating_mul(4 * self.shape.activation_columns());
+        if bytes > SAVED_FIELDS_MAX_BYTES {
+            return (self.forward(), None);
+        }
+        let (out, saved) = kernel_result("field network", fields_forward_saved(&self.shape, &self.inputs()));
+        (self.upload(out), Some(saved))
+    }
+
+    fn upload(&self, out: Vec<f32>) -> Tensor<B, 2> {
         Tensor::from_data(TensorData::new(out, [self.n(), self.shape.outputs()]), &self.device)
     }
 }
 
+/// The largest forward intermediates a tracked fused field-network call keeps for its backward
+/// (512 MiB: about 330,000 points at the model's `small` widths, 1.6 KB each); a larger call's
+/// backward recomputes its forward pass instead (a quarter more arithmetic, no memory held).
+const SAVED_FIELDS_MAX_BYTES: usize = 512 << 20;
+
 /// The autodiff node of the fused field network: parents `[params, points, features,
 /// directions]` (the last an untracked placeholder when no head reads directions), state the
-/// host inputs.
+/// host inputs and, when they fit [`SAVED_FIELDS_MAX_BYTES`], the forward's intermediates.
 #[derive(Debug)]
 struct FieldsBackward;
 
 impl<B: Backend> Backward<B, 4> for FieldsBackward {
-    type State = Arc<HostFields<B>>;
+    type State = Arc<(HostFields<B>, Option<FieldActivations>)>;
 
     fn backward(self, ops: Ops<Self::State, 4>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
         let grad = Tensor::<B, 2>::from_primitive(TensorPrimitive::Float(grads.consume::<B>(&ops.node)));
         let grad = host_gradient(grad.into_data());
-        let host = ops.state;
+        let (host, saved) = &*ops.state;
         let [params, points, features, directions] = ops.parents;
         let want_directions = directions.is_some() && host.directions.is_some();
+        let want_points = points.is_some();
         let g = kernel_result(
             "field network",
-            fields_backward(&host.shape, &host.inputs(), &grad, points.is_some(), want_directions),
+            match saved {
+                Some(saved) => fields_backward_saved(
+                    &host.shape,
+                    &host.inputs(),
+                    saved,
+                    &grad,
+                    want_points,
+                    want_directions,
+                ),
+                None => fields_backward(&host.shape, &host.inputs(), &grad, want_points, want_directions),
+            },
         );
         let (n, c, d) = (host.n(), host.shape.feature_channels, &host.device);
         let upload =
@@ -1147,11 +1179,13 @@ impl<B: RenderOps, C: CheckpointStrategy> RenderOps for Autodiff<B, C> {
             features.into_primitive().tensor(),
             directions.into_primitive().tensor(),
         ];
-        let out = host.forward().into_primitive().tensor();
         let nodes = [params.node, points.node, features.node, directions.node];
         let out = match FieldsBackward.prepare::<C>(nodes).compute_bound().stateful() {
-            OpsKind::Tracked(prep) => prep.finish(Arc::new(host), out),
-            OpsKind::UnTracked(prep) => prep.finish(out),
+            OpsKind::Tracked(prep) => {
+                let (out, saved) = host.forward_saved();
+                prep.finish(Arc::new((host, saved)), out.into_primitive().tensor())
+            }
+            OpsKind::UnTracked(prep) => prep.finish(host.forward().into_primitive().tensor()),
         };
         Ok(Tensor::from_primitive(TensorPrimitive::Float(out)))
     }
