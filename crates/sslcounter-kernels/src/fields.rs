@@ -23,8 +23,8 @@
 //! a block each layer is one matrix product (the `gemm` crate, which picks AVX2 / AVX-512 / NEON
 //! at run time, single-threaded per block) followed by a pass that adds the bias and applies the
 //! ReLU. The backward reads a block's forward intermediates, kept by [`fields_forward_saved`]
-//! ([`fields_backward_saved`]) or recomputed from the inputs ([`fields_backward`]: a quarter more
-//! arithmetic, no memory held between the passes), then runs the chain rule layer by layer with
+//! ([`fields_backward_saved`]) or recomputed from the inputs ([`fields_backward`]: a third more
+//! products, no memory held between the passes), then runs the chain rule layer by layer with
 //! two products per layer (`d W += in^T d`, `d in = d W^T`). Why not burn's own ops: each layer there is a product, a broadcast bias add
 //! and a ReLU, each an allocation and an autodiff node, and the encodings are a dozen more;
 //! their backward copies transposed operands (see `docs/performance.md`).
@@ -237,15 +237,25 @@ pub fn frequencies(levels: usize) -> Vec<f32> {
 /// `sin[3 k]` and `cos[3 k]` (stride 3: one coordinate of an encoding block).
 ///
 /// `f_k` is `f_0` times a power of two, so the f32 product `x f_k` is exactly `2^k` times the
-/// f32 product `x f_0` (no rounding but the first product's); one f64 `sin_cos` of that angle
-/// and the double-angle recurrence in f64 then give every octave, correctly rounded to f32 but
-/// for rare ties: the same values as an f32 `sin` of each product within one unit in the last
-/// place, at a tenth of the transcendental calls (they were 13 % of the decoder step:
-/// `perf record` of `benches/decoder_step.rs`, flex, 2026-12-25). Hand-written because the
-/// recurrence, not a faster `sin`, is what saves the calls.
+/// f32 product `x f_0` whenever that product is a normal number (no rounding but the first
+/// product's); one f64 `sin` and `cos` of that angle and the double-angle recurrence in f64 then
+/// give every octave with an absolute error of about `2^k` f64 roundings (below 1e-13 for the 8
+/// octaves tested) before the rounding to f32: the values of an f32 `sin` and `cos` of each
+/// product to within one unit in the last place, with 2 calls per coordinate instead of `2 L`
+/// (a fifth of them at the model's 6 + 4 octaves; they were 13 % of the decoder step: `perf
+/// record` of `benches/decoder_step.rs`, flex, 2026-12-25). A coordinate whose top product
+/// overflows falls back to f32 `sin` and `cos` of each product (NaN, as before). Hand-written
+/// because the recurrence, not a faster `sin`, is what saves the calls.
 fn octaves(x: f32, freqs: &[f32], sin: &mut [f32], cos: &mut [f32]) {
-    let Some(&f0) = freqs.first() else { return };
+    let (Some(&f0), Some(&top)) = (freqs.first(), freqs.last()) else { return };
     debug_assert!(freqs.iter().enumerate().all(|(k, &f)| f == f0 * (1u64 << k) as f32));
+    if !(x * top).is_finite() {
+        for (k, &f) in freqs.iter().enumerate() {
+            sin[3 * k] = (x * f).sin();
+            cos[3 * k] = (x * f).cos();
+        }
+        return;
+    }
     let (mut s, mut c) = f64::from(x * f0).sin_cos();
     for k in 0..freqs.len() {
         sin[3 * k] = s as f32;
@@ -507,6 +517,8 @@ pub fn fields_forward(shape: &FieldNetShape, inputs: &FieldInputs<'_>) -> Result
 /// widths), against a second forward pass inside the backward without them.
 #[derive(Debug)]
 pub struct FieldActivations {
+    /// The network they belong to.
+    shape: FieldNetShape,
     /// Points `N` of the call.
     n: usize,
     /// One per block of [`POINTS_PER_BLOCK`] points, in order.
@@ -539,7 +551,7 @@ pub fn fields_forward_saved(
 ) -> Result<(Vec<f32>, FieldActivations)> {
     let (out, blocks) = forward_blocks(shape, inputs, true)?;
     let n = out.len() / shape.outputs();
-    Ok((out, FieldActivations { n, blocks }))
+    Ok((out, FieldActivations { shape: shape.clone(), n, blocks }))
 }
 
 /// The forward over every block in parallel; returns the output and, with `keep`, the blocks.
@@ -707,7 +719,13 @@ fn backward_blocks(
     check_len("grad_out", grad_out.len(), n * outs, || format!("[N={n}, {outs}]"))?;
     let blocks = n.div_ceil(POINTS_PER_BLOCK);
     if let Some(saved) = saved {
-        check_len("saved activations", saved.n, n, || format!("the forward's N = {n} points"))?;
+        if &saved.shape != shape {
+            return Err(KernelError::Invalid {
+                what: "saved activations",
+                detail: "they come from a field network of another shape".into(),
+            });
+        }
+        check_len("saved activations", saved.n, n, || format!("this call's N = {n} points"))?;
         check_len("saved activation blocks", saved.blocks.len(), blocks, || format!("{blocks} blocks"))?;
     }
     let plan = shape.plan();
@@ -848,33 +866,39 @@ mod tests {
         v.iter().map(|x| f64::from(*x)).collect()
     }
 
+    /// The f32 spacing at `v` (one unit in the last place of `|v|` rounded to f32).
+    fn ulp(v: f64) -> f64 {
+        let a = (v.abs() as f32).max(f32::from_bits(1));
+        f64::from(f32::from_bits(a.to_bits() + 1) - a)
+    }
+
     /// The double-angle recurrence against `sin` / `cos` of each octave's own f32 argument
-    /// `x f_k`, evaluated in f64: within half a unit in the last place of f32 (correctly rounded
-    /// but for rounding ties), over the inputs' range and past it.
+    /// `x f_k`, evaluated in f64: within half an f32 spacing plus the recurrence's own absolute
+    /// error (1e-13), over the inputs' range and past it, at arguments next to zeros of the
+    /// sine and cosine of the top octave, and at zero, tiny and overflowing inputs.
     #[test]
     fn octaves_equal_each_frequency_s_own_sine() {
         let freqs = frequencies(8);
         let mut rng = rng_from(11);
         let (mut sin, mut cos) = (vec![0.0f32; 3 * 8], vec![0.0f32; 3 * 8]);
-        for i in 0..20_000 {
-            let x: f32 = if i < 10 {
-                [0.0, -0.0, 1.0, -1.0, 0.5, 1e-30, 3.0, -2.5, 0.25, 1e-7][i]
-            } else {
-                rng.random_range(-3.0..3.0)
-            };
+        let top = f64::from(freqs[7]);
+        // x with x f_7 next to a multiple of pi / 2 (a zero of the top octave's sine or cosine).
+        let near_zeros = (1..200).map(|m| (f64::from(m) * std::f64::consts::FRAC_PI_2 / top) as f32);
+        let fixed = [0.0, -0.0, 1.0, -1.0, 0.5, 1e-30, 3.0, -2.5, 0.25, 1e-7];
+        let random = (0..20_000).map(|_| rng.random_range(-3.0f32..3.0));
+        for x in fixed.into_iter().chain(near_zeros).chain(random) {
             octaves(x, &freqs, &mut sin, &mut cos);
             for (k, &f) in freqs.iter().enumerate() {
                 let arg = f64::from(x * f);
                 for (got, exact) in [(sin[3 * k], arg.sin()), (cos[3 * k], arg.cos())] {
-                    let half_ulp =
-                        f64::from(f32::EPSILON) * 0.5 * exact.abs().max(f64::from(f32::MIN_POSITIVE));
-                    assert!(
-                        (f64::from(got) - exact).abs() <= half_ulp * 1.0001,
-                        "x {x}, octave {k}: {got} vs {exact}"
-                    );
+                    let bound = 0.5 * ulp(exact) + 1e-13;
+                    assert!((f64::from(got) - exact).abs() <= bound, "x {x}, octave {k}: {got} vs {exact}");
                 }
             }
         }
+        // An overflowing product gives NaN, as f32 `sin` of it does.
+        octaves(3e38, &freqs, &mut sin, &mut cos);
+        assert!(sin[3 * 7].is_nan() && cos[3 * 7].is_nan());
     }
 
     #[test]
@@ -978,29 +1002,60 @@ mod tests {
 
     #[test]
     fn the_saved_forward_gives_the_recomputing_backward_s_bits() {
-        let shape = shape(3, 1);
-        let n = 2 * POINTS_PER_BLOCK + 9;
-        let case = Case::new(&shape, n, 5);
-        let probe: Vec<f32> = (0..n * shape.outputs()).map(|i| ((i % 13) as f32 - 6.0) / 6.0).collect();
-        let (out, saved) = fields_forward_saved(&shape, &case.inputs()).unwrap();
-        assert_eq!(out, fields_forward(&shape, &case.inputs()).unwrap());
-        // Trunk input, trunk output, the colour head's input, each head's hidden and output columns.
-        let columns = shape.trunk_input() + 9 + (9 + encoded_width(2)) + 2 * (7 + 1) + (7 + 3);
-        assert_eq!(saved.bytes(), 4 * n * columns);
-        assert_eq!(shape.activation_columns(), columns);
-        for (want_points, want_directions) in [(true, true), (false, false)] {
-            assert_eq!(
-                fields_backward_saved(&shape, &case.inputs(), &saved, &probe, want_points, want_directions)
+        // The test layout; no trunk layer (h is the trunk's input); heads without hidden layers.
+        let bare = FieldNetShape {
+            trunk: vec![],
+            heads: vec![
+                HeadShape { hidden: vec![], outputs: 1, direction: false },
+                HeadShape { hidden: vec![], outputs: 3, direction: true },
+            ],
+            ..shape(2, 0)
+        };
+        let columns = |s: &FieldNetShape| match s.trunk.len() {
+            // Trunk input, trunk output, the colour head's input, each head's hidden and output columns.
+            1 => s.trunk_input() + 9 + (9 + encoded_width(2)) + 2 * (7 + 1) + (7 + 3),
+            // Trunk input, the direction head's input, the outputs.
+            _ => s.trunk_input() + (s.trunk_input() + encoded_width(2)) + 1 + 3,
+        };
+        for shape in [shape(3, 1), bare] {
+            let n = 2 * POINTS_PER_BLOCK + 9;
+            let case = Case::new(&shape, n, 5);
+            let probe: Vec<f32> = (0..n * shape.outputs()).map(|i| ((i % 13) as f32 - 6.0) / 6.0).collect();
+            let (out, saved) = fields_forward_saved(&shape, &case.inputs()).unwrap();
+            assert_eq!(out, fields_forward(&shape, &case.inputs()).unwrap());
+            assert_eq!(shape.activation_columns(), columns(&shape));
+            assert_eq!(saved.bytes(), 4 * n * columns(&shape));
+            for (want_points, want_directions) in [(true, true), (false, false)] {
+                assert_eq!(
+                    fields_backward_saved(
+                        &shape,
+                        &case.inputs(),
+                        &saved,
+                        &probe,
+                        want_points,
+                        want_directions
+                    )
                     .unwrap(),
-                fields_backward(&shape, &case.inputs(), &probe, want_points, want_directions).unwrap()
-            );
+                    fields_backward(&shape, &case.inputs(), &probe, want_points, want_directions).unwrap()
+                );
+            }
+            // Activations of another call are refused, not read.
+            let other = Case::new(&shape, n - POINTS_PER_BLOCK, 5);
+            let short = &probe[..(n - POINTS_PER_BLOCK) * shape.outputs()];
+            assert!(matches!(
+                fields_backward_saved(&shape, &other.inputs(), &saved, short, false, false),
+                Err(KernelError::Length { what: "saved activations", .. })
+            ));
         }
-        // Activations of another call are refused, not read.
-        let other = Case::new(&shape, n - POINTS_PER_BLOCK, 5);
-        let short = &probe[..(n - POINTS_PER_BLOCK) * shape.outputs()];
+        // And so are those of another network.
+        let (a, b) = (shape(3, 1), shape(3, 2));
+        let case = Case::new(&a, 10, 6);
+        let (_, saved) = fields_forward_saved(&a, &case.inputs()).unwrap();
+        let other = Case::new(&b, 10, 6);
+        let probe = vec![0.5; 10 * b.outputs()];
         assert!(matches!(
-            fields_backward_saved(&shape, &other.inputs(), &saved, short, false, false),
-            Err(KernelError::Length { what: "saved activations", .. })
+            fields_backward_saved(&b, &other.inputs(), &saved, &probe, false, false),
+            Err(KernelError::Invalid { what: "saved activations", .. })
         ));
     }
 

@@ -758,7 +758,9 @@ impl<B: Backend> HostFields<B> {
 
 /// The largest forward intermediates a tracked fused field-network call keeps for its backward
 /// (512 MiB: about 330,000 points at the model's `small` widths, 1.6 KB each); a larger call's
-/// backward recomputes its forward pass instead (a quarter more arithmetic, no memory held).
+/// backward recomputes its forward pass instead (a third more products, no memory held). The
+/// cap is per call: a graph over several frames holds each call's intermediates until its
+/// backward.
 const SAVED_FIELDS_MAX_BYTES: usize = 512 << 20;
 
 /// The autodiff node of the fused field network: parents `[params, points, features,
