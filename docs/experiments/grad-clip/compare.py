@@ -1,13 +1,13 @@
 """Section 28 of docs/experiments.md: per-tensor gradient clipping on against off, paired by seed.
 
 Usage: python3 compare.py RUNS_DIR
-RUNS_DIR holds run-base-s{0..3} and run-noclip-s{0..3}, each trained with this folder's config of
+RUNS_DIR holds run-base-sN and run-noclip-sN (any of seeds 0-7), each trained with this folder's config of
 that name and evaluated with `sslcounter eval --split test` and `--split train` (eval-test.json,
 eval-train.json). Prints the table rows and the paired Student-t intervals.
 """
 import json, math, os, statistics as st, sys
 
-T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571}
+T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365}
 BANDS = [(0, 20), (20, 30), (30, 40), (40, 1e9)]
 
 
@@ -26,13 +26,13 @@ def stats(e):
 def main(root):
     rows = {}
     for arm in ("base", "noclip"):
-        for s in range(4):
+        for s in range(8):
             for split in ("test", "train"):
                 path = os.path.join(root, f"run-{arm}-s{s}", f"eval-{split}.json")
                 if os.path.exists(path):
                     rows[(arm, s, split)] = stats(json.load(open(path)))
     for split in ("test", "train"):
-        for s in range(4):
+        for s in range(8):
             for arm in ("base", "noclip"):
                 if (arm, s, split) in rows:
                     r = rows[(arm, s, split)]
@@ -40,7 +40,7 @@ def main(root):
                           f"{r[4]:.2f} | " + " | ".join(r[5]) + " |")
     for name, split, idx in [("scene MAE", "test", 0), ("per-view MAE", "test", 4), ("r", "test", 2),
                              ("slope", "test", 3), ("scene MAE", "train", 0), ("slope", "train", 3)]:
-        seeds = [s for s in range(4) if ("noclip", s, split) in rows and ("base", s, split) in rows]
+        seeds = [s for s in range(8) if ("noclip", s, split) in rows and ("base", s, split) in rows]
         d = [rows[("noclip", s, split)][idx] - rows[("base", s, split)][idx] for s in seeds]
         if len(d) < 2:
             continue
